@@ -1,0 +1,316 @@
+"""The paper's 2DOF PID law (Fig. 6), discretised at the controller period.
+
+    r_f = F_sp(r)                      set-point filter 1/(1 + s τ_sp)            (eq. 24)
+    y_f, ẏ_f = F_n(y)                  measurement filter 1/(1 + s/(2 N ω0))²      (eq. 23)
+    v = b kp r_f − kp y_f + I − kd ẏ_f   (G_ff = b kp + ki/s on r_f, PID on y_f)    (eq. 22)
+    İ = ki (r_f − y_f) + (sat(v) − v)/T_t     back-calculation anti-windup
+    u = D(sat(v))                      inverse overlap dead-zone, |u| <= 1
+
+`v` is in units of the valve opening z of the linearised plant; the opening saturates at
+±(1 − δ) (the spool end stops), which is where the anti-windup acts. D(v) adds the overlap δ so
+that the spool command `u` opens the valve by `v`.
+
+Discretisation (documented choice, `discretisation=`): both filters are linear state-space
+systems discretised by scipy's `cont2discrete` — Tustin (bilinear, the default: no half-sample
+phase lag, frequency warping only) or ZOH (step invariant). The derivative is not a numerical
+difference: ẏ_f is an output of the discretised F_n state, so D needs no extra filter. The
+integrator is forward Euler with the back-calculation term. `tests/test_law.py` checks the
+discrete controller against the continuous one up to half the Nyquist frequency.
+
+The state is explicit (`LawState`) and every input may be a float or an array of shape (N,)
+for N runs at once (the vectorised Monte Carlo of `hil sim`). This module never imports the
+plant model: the controller process loads it.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from scipy import signal
+
+from hil.errors import ConfigError
+
+Discretisation = Literal["tustin", "zoh"]
+_METHODS = {"tustin": "bilinear", "zoh": "zoh"}
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains and structure of the 2DOF law. `hil design --out` writes the file it loads."""
+
+    kp: float
+    ki: float
+    kd: float
+    omega0: float                    # rad/s, F_n corner is 2 N ω0
+    b: float = 1.0                   # set-point weight on the proportional term
+    tau_sp: float = 0.0              # s, set-point filter time constant (0: no filter)
+    n: float = 5.0                   # N of F_n
+    overlap: float = 0.36            # δ of the inverse dead-zone (0: no compensation)
+    period_s: float = 0.01           # controller period (the paper's 10 ms)
+    setpoint_filter: bool = True     # False: skip F_sp even when tau_sp > 0 (`--no-fsp`)
+    antiwindup: bool = True          # False: plain integrator (`--no-antiwindup`)
+    tracking_time_s: float | None = None  # T_t; None: sqrt(T_i T_d) (Åström–Hägglund)
+    deadzone_band: float = 0.005     # |v| below this: D(v) is linear through 0 (no chatter)
+    discretisation: Discretisation = "tustin"
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "ki", "kd", "b", "tau_sp", "overlap", "deadzone_band"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ConfigError(f"controller {name} must be a finite number >= 0, got "
+                                  f"{value!r}")
+        for name in ("omega0", "n", "period_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"controller {name} must be a finite number > 0, got "
+                                  f"{value!r}")
+        if not 0.5e-3 - 1e-12 <= self.period_s <= 1.0:
+            raise ConfigError(f"controller period_s must be in [0.0005, 1] s, got "
+                              f"{self.period_s!r}")
+        if self.overlap >= 1:
+            raise ConfigError(f"controller overlap must be < 1, got {self.overlap!r}")
+        if self.discretisation not in _METHODS:
+            raise ConfigError(f"discretisation must be one of {sorted(_METHODS)}, got "
+                              f"{self.discretisation!r}")
+        if self.tracking_time_s is not None and not self.tracking_time_s > 0:
+            raise ConfigError(f"tracking_time_s must be > 0, got {self.tracking_time_s!r}")
+
+    @property
+    def output_limit(self) -> float:
+        """|v| limit: the valve opening at the spool end stops, 1 − δ."""
+        return 1.0 - self.overlap
+
+    @property
+    def tracking_time(self) -> float:
+        if self.tracking_time_s is not None:
+            return self.tracking_time_s
+        if self.ki > 0 and self.kd > 0 and self.kp > 0:
+            return math.sqrt((self.kp / self.ki) * (self.kd / self.kp))
+        return self.kp / self.ki if self.ki > 0 and self.kp > 0 else self.period_s
+
+    def with_(self, **changes: Any) -> ControllerConfig:
+        return replace(self, **changes)
+
+    @classmethod
+    def from_toml_dict(cls, data: dict[str, Any], source: str = "<dict>",
+                       **overrides: Any) -> ControllerConfig:
+        """Read the `hil design --out` layout: [pid] [setpoint] [filter] [deadzone] [law]."""
+        table = {"kp": ("pid", "kp"), "ki": ("pid", "ki"), "kd": ("pid", "kd"),
+                 "b": ("setpoint", "b"), "tau_sp": ("setpoint", "tau_sp"),
+                 "n": ("filter", "n"), "omega0": ("filter", "omega0"),
+                 "overlap": ("deadzone", "overlap")}
+        values: dict[str, Any] = {}
+        for name, (section, key) in table.items():
+            if key in data.get(section, {}):
+                values[name] = data[section][key]
+        missing = [f"{table[n][0]}.{table[n][1]}" for n in ("kp", "ki", "kd", "omega0")
+                   if n not in values]
+        if missing:
+            raise ConfigError(f"{source}: controller configuration lacks {', '.join(missing)}")
+        known = {f.name for f in cls.__dataclass_fields__.values()}  # type: ignore[attr-defined]
+        for key, value in data.get("law", {}).items():
+            if key not in known:
+                raise ConfigError(f"{source}: unknown key law.{key}")
+            values[key] = value
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        try:
+            return cls(**values)
+        except (TypeError, ConfigError) as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+    @classmethod
+    def load(cls, path: str | Path, **overrides: Any) -> ControllerConfig:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except OSError as exc:
+            raise ConfigError(f"cannot read controller configuration {path}: {exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+        return cls.from_toml_dict(data, str(path), **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class _Lti:
+    """A discrete state-space filter with explicit state (x has shape (n,) or (n, runs))."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, dt: float,
+                 method: str) -> None:
+        ad, bd, cd, dd, _ = signal.cont2discrete((a, b, c, d), dt, method=method)
+        self.ad, self.bd, self.cd, self.dd = ad, bd[:, 0], cd, dd[:, 0]
+        # x_ss = (I − A_d)^-1 B_d y0: the state that holds a constant input at rest.
+        self._ss = np.linalg.solve(np.eye(len(ad)) - ad, self.bd)
+
+    def steady_state(self, u0: Any) -> np.ndarray:
+        return np.multiply.outer(self._ss, np.asarray(u0, dtype=float))
+
+    def step(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray]:
+        u = np.asarray(u, dtype=float)
+        y = self.cd @ x + np.multiply.outer(self.dd, u)
+        return y, self.ad @ x + np.multiply.outer(self.bd, u)
+
+
+@dataclass
+class LawState:
+    """Everything the law remembers between periods."""
+
+    setpoint: np.ndarray   # F_sp state
+    feedback: np.ndarray   # F_n state
+    integral: Any          # I, in units of v
+
+
+@dataclass
+class LawOutput:
+    u: Any                 # spool command sent to the valve, |u| <= 1
+    v: Any                 # law output before saturation and dead-zone (opening units)
+    p_term: Any
+    i_term: Any
+    d_term: Any
+    reference_filtered: Any
+    measurement_filtered: Any
+    saturated: Any
+
+
+def deadzone_inverse(v: Any, overlap: float, band: float) -> Any:
+    """D(v): the spool command that opens the valve by v (paper, Fig. 6), limited to ±1."""
+    v = np.asarray(v, dtype=float)
+    if overlap == 0:
+        return np.clip(v, -1.0, 1.0)
+    if band > 0:
+        inner = v * (1.0 + overlap / band)
+        outer = v + overlap * np.sign(v)
+        out = np.where(np.abs(v) < band, inner, outer)
+    else:
+        out = v + overlap * np.sign(v)
+    return np.clip(out, -1.0, 1.0)
+
+
+@dataclass
+class TwoDofPid:
+    """The 2DOF PID of the paper as a small callable with explicit, inspectable state.
+
+    Call `reset(reference, measurement)` once (bumpless start: the first output is `u0`), then
+    `update(reference, measurement)` once per period. `set_gains` changes gains bumplessly.
+    `update(..., fresh=False)` marks a period without a new sample: the integrator holds.
+    """
+
+    config: ControllerConfig
+    state: LawState | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        self._build()
+
+    def _build(self) -> None:
+        cfg, method = self.config, _METHODS[self.config.discretisation]
+        dt = cfg.period_s
+        if cfg.setpoint_filter and cfg.tau_sp > 0:
+            t = cfg.tau_sp
+            self._fsp: _Lti | None = _Lti(np.array([[-1 / t]]), np.array([[1 / t]]),
+                                          np.array([[1.0]]), np.array([[0.0]]), dt, method)
+        else:
+            self._fsp = None
+        tf = 1.0 / (2.0 * cfg.n * cfg.omega0)
+        # F_n as two first-order lags; second output is the derivative of y_f, exact.
+        self._fn = _Lti(np.array([[-1 / tf, 0.0], [1 / tf, -1 / tf]]), np.array([[1 / tf], [0.0]]),
+                        np.array([[0.0, 1.0], [1 / tf, -1 / tf]]), np.zeros((2, 1)), dt, method)
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def reset(self, reference: Any, measurement: Any, u0: float = 0.0) -> None:
+        """Start at rest on (reference, measurement) with output v = u0 (bumpless start)."""
+        cfg = self.config
+        r = np.asarray(reference, dtype=float)
+        y = np.asarray(measurement, dtype=float)
+        sp = self._fsp.steady_state(r) if self._fsp else np.zeros((0, *r.shape))
+        fb = self._fn.steady_state(y)
+        integral = u0 - cfg.kp * (cfg.b * r - y)
+        self.state = LawState(sp, fb, np.asarray(integral + 0.0 * y, dtype=float))
+
+    def set_gains(self, **changes: Any) -> None:
+        """Change gains (kp, ki, kd, b, …) without a bump in the output."""
+        old_cfg = self.config
+        new_cfg = old_cfg.with_(**changes)
+        if self.state is None:
+            self.config = new_cfg
+            self._build()
+            return
+        r_f = self._peek_reference()
+        y_f, dy_f = self._fn.cd @ self.state.feedback
+        before = old_cfg.kp * (old_cfg.b * r_f - y_f) - old_cfg.kd * dy_f
+        after = new_cfg.kp * (new_cfg.b * r_f - y_f) - new_cfg.kd * dy_f
+        self.config = new_cfg
+        structural = {"n", "omega0", "tau_sp", "period_s", "setpoint_filter", "discretisation"}
+        if structural & set(changes):
+            self._build()
+        self.state.integral = self.state.integral + before - after
+
+    def _peek_reference(self) -> Any:
+        if self._fsp is None or self.state is None or self.state.setpoint.shape[0] == 0:
+            return self._last_reference
+        return (self._fsp.cd @ self.state.setpoint)[0]
+
+    _last_reference: Any = 0.0
+
+    # -- one period ---------------------------------------------------------------------------
+    def update(self, reference: Any, measurement: Any, *, fresh: Any = True) -> LawOutput:
+        """One controller period. `fresh=False` (or False entries of an array, per run): no new
+        sample since the last period, so the integrator holds."""
+        if self.state is None:
+            self.reset(reference, measurement)
+        cfg, st = self.config, self.state
+        assert st is not None
+        if self._fsp is not None:
+            (r_f,), st.setpoint = self._fsp.step(st.setpoint, reference)
+        else:
+            r_f = np.asarray(reference, dtype=float)
+        self._last_reference = r_f
+        (y_f, dy_f), st.feedback = self._fn.step(st.feedback, measurement)
+        p = cfg.kp * (cfg.b * r_f - y_f)
+        d = -cfg.kd * dy_f
+        i = st.integral
+        v = p + i + d
+        limit = cfg.output_limit
+        v_sat = np.clip(v, -limit, limit)
+        di = cfg.ki * (r_f - y_f)
+        if cfg.antiwindup:
+            di = di + (v_sat - v) / cfg.tracking_time
+        st.integral = np.where(fresh, i + cfg.period_s * di, i)
+        u = deadzone_inverse(v_sat, cfg.overlap, cfg.deadzone_band)
+        return LawOutput(u=u, v=v, p_term=p, i_term=i, d_term=d, reference_filtered=r_f,
+                         measurement_filtered=y_f, saturated=v != v_sat)
+
+    # -- analysis -----------------------------------------------------------------------------
+    def frequency_response(self, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Discrete responses at z = e^{iωT}: feedback C_d F_n,d (y → −v) and feedforward
+        (r → v), linear part only (no saturation, no dead-zone), for comparison with the
+        continuous design."""
+        cfg = self.config
+        z = np.exp(1j * np.asarray(omega) * cfg.period_s)
+
+        def resp(lti: _Lti, row: int) -> np.ndarray:
+            n = len(lti.ad)
+            return np.array([lti.cd[row] @ np.linalg.solve(zi * np.eye(n) - lti.ad, lti.bd)
+                             + lti.dd[row] for zi in z])
+
+        yf, dyf = resp(self._fn, 0), resp(self._fn, 1)
+        integ = cfg.period_s / (z - 1.0)  # forward Euler
+        feedback = (cfg.kp + cfg.ki * integ) * yf + cfg.kd * dyf
+        fsp = resp(self._fsp, 0) if self._fsp is not None else np.ones_like(z)
+        feedforward = (cfg.b * cfg.kp + cfg.ki * integ) * fsp
+        return feedback, feedforward
+
+
+def continuous_frequency_response(config: ControllerConfig,
+                                  omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The continuous design's C(iω) F_n(iω) and G_ff(iω) F_sp(iω)."""
+    s = 1j * np.asarray(omega)
+    fn = 1.0 / (1.0 + s / (2 * config.n * config.omega0)) ** 2
+    feedback = (config.kp + config.ki / s + config.kd * s) * fn
+    fsp = 1.0 / (1.0 + s * config.tau_sp) if (config.setpoint_filter and config.tau_sp > 0) \
+        else 1.0
+    return feedback, (config.b * config.kp + config.ki / s) * fsp
