@@ -10,12 +10,15 @@
 ±(1 − δ) (the spool end stops), which is where the anti-windup acts. D(v) adds the overlap δ so
 that the spool command `u` opens the valve by `v`.
 
-Discretisation (documented choice, `discretisation=`): both filters are linear state-space
-systems discretised by scipy's `cont2discrete` — Tustin (bilinear, the default: no half-sample
-phase lag, frequency warping only) or ZOH (step invariant). The derivative is not a numerical
-difference: ẏ_f is an output of the discretised F_n state, so D needs no extra filter. The
-integrator is forward Euler with the back-calculation term. `tests/test_law.py` checks the
-discrete controller against the continuous one up to half the Nyquist frequency.
+Discretisation: Tustin (bilinear) throughout, so the discrete controller is the continuous one
+at the warped frequency (2/T)·tan(ωT/2), with no half-sample phase lag. Both filters are
+state-space systems discretised by scipy's `cont2discrete(method="bilinear")`; the derivative
+is not a numerical difference but an output of the discretised F_n state (ẏ_f), so D needs no
+extra filter; the integrator is trapezoidal: I_k = S_k + (T/2)·ki·e_k with the running sum
+S_{k+1} = S_k + T·(ki·e_k + (sat(v_k) − v_k)/T_t). Bound, checked by `tests/test_law.py`: both
+paths (C·F_n on y, G_ff·F_sp on r) are within 5 % of the continuous ones below a fifth of the
+Nyquist frequency and within 25 % up to half of it (the warping tan(ωT/2)/(ωT/2) is 1.034 at
+ω_N/5 and 1.27 at ω_N/2; roll-off terms inherit it).
 
 The state is explicit (`LawState`) and every input may be a float or an array of shape (N,)
 for N runs at once (the vectorised Monte Carlo of `hil sim`). This module never imports the
@@ -28,15 +31,12 @@ import math
 import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from scipy import signal
 
 from hil.errors import ConfigError
-
-Discretisation = Literal["tustin", "zoh"]
-_METHODS = {"tustin": "bilinear", "zoh": "zoh"}
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,6 @@ class ControllerConfig:
     antiwindup: bool = True          # False: plain integrator (`--no-antiwindup`)
     tracking_time_s: float | None = None  # T_t; None: sqrt(T_i T_d) (Åström–Hägglund)
     deadzone_band: float = 0.005     # |v| below this: D(v) is linear through 0 (no chatter)
-    discretisation: Discretisation = "tustin"
 
     def __post_init__(self) -> None:
         for name in ("kp", "ki", "kd", "b", "tau_sp", "overlap", "deadzone_band"):
@@ -74,9 +73,6 @@ class ControllerConfig:
                               f"{self.period_s!r}")
         if self.overlap >= 1:
             raise ConfigError(f"controller overlap must be < 1, got {self.overlap!r}")
-        if self.discretisation not in _METHODS:
-            raise ConfigError(f"discretisation must be one of {sorted(_METHODS)}, got "
-                              f"{self.discretisation!r}")
         if self.tracking_time_s is not None and not self.tracking_time_s > 0:
             raise ConfigError(f"tracking_time_s must be > 0, got {self.tracking_time_s!r}")
 
@@ -140,9 +136,9 @@ class ControllerConfig:
 class _Lti:
     """A discrete state-space filter with explicit state (x has shape (n,) or (n, runs))."""
 
-    def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, dt: float,
-                 method: str) -> None:
-        ad, bd, cd, dd, _ = signal.cont2discrete((a, b, c, d), dt, method=method)
+    def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray,
+                 dt: float) -> None:
+        ad, bd, cd, dd, _ = signal.cont2discrete((a, b, c, d), dt, method="bilinear")
         self.ad, self.bd, self.cd, self.dd = ad, bd[:, 0], cd, dd[:, 0]
         # x_ss = (I − A_d)^-1 B_d y0: the state that holds a constant input at rest.
         self._ss = np.linalg.solve(np.eye(len(ad)) - ad, self.bd)
@@ -162,7 +158,7 @@ class LawState:
 
     setpoint: np.ndarray   # F_sp state
     feedback: np.ndarray   # F_n state
-    integral: Any          # I, in units of v
+    integral: Any          # S, the integrator's running sum (units of v)
 
 
 @dataclass
@@ -207,18 +203,19 @@ class TwoDofPid:
         self._build()
 
     def _build(self) -> None:
-        cfg, method = self.config, _METHODS[self.config.discretisation]
+        cfg = self.config
         dt = cfg.period_s
         if cfg.setpoint_filter and cfg.tau_sp > 0:
             t = cfg.tau_sp
             self._fsp: _Lti | None = _Lti(np.array([[-1 / t]]), np.array([[1 / t]]),
-                                          np.array([[1.0]]), np.array([[0.0]]), dt, method)
+                                          np.array([[1.0]]), np.array([[0.0]]), dt)
         else:
             self._fsp = None
         tf = 1.0 / (2.0 * cfg.n * cfg.omega0)
         # F_n as two first-order lags; second output is the derivative of y_f, exact.
         self._fn = _Lti(np.array([[-1 / tf, 0.0], [1 / tf, -1 / tf]]), np.array([[1 / tf], [0.0]]),
-                        np.array([[0.0, 1.0], [1 / tf, -1 / tf]]), np.zeros((2, 1)), dt, method)
+                        np.array([[0.0, 1.0], [1 / tf, -1 / tf]]), np.zeros((2, 1)), dt)
+        self._pending: ControllerConfig | None = None
 
     # -- lifecycle ----------------------------------------------------------------------------
     def reset(self, reference: Any, measurement: Any, u0: float = 0.0) -> None:
@@ -228,33 +225,24 @@ class TwoDofPid:
         y = np.asarray(measurement, dtype=float)
         sp = self._fsp.steady_state(r) if self._fsp else np.zeros((0, *r.shape))
         fb = self._fn.steady_state(y)
-        integral = u0 - cfg.kp * (cfg.b * r - y)
-        self.state = LawState(sp, fb, np.asarray(integral + 0.0 * y, dtype=float))
+        s0 = u0 - cfg.kp * (cfg.b * r - y) - 0.5 * cfg.period_s * cfg.ki * (r - y)
+        self.state = LawState(sp, fb, np.asarray(s0 + 0.0 * y, dtype=float))
+        self._pending = None
+
+    GAINS = frozenset({"kp", "ki", "kd", "b", "tracking_time_s", "antiwindup"})
 
     def set_gains(self, **changes: Any) -> None:
-        """Change gains (kp, ki, kd, b, …) without a bump in the output."""
-        old_cfg = self.config
-        new_cfg = old_cfg.with_(**changes)
-        if self.state is None:
-            self.config = new_cfg
-            self._build()
-            return
-        r_f = self._peek_reference()
-        y_f, dy_f = self._fn.cd @ self.state.feedback
-        before = old_cfg.kp * (old_cfg.b * r_f - y_f) - old_cfg.kd * dy_f
-        after = new_cfg.kp * (new_cfg.b * r_f - y_f) - new_cfg.kd * dy_f
-        self.config = new_cfg
-        structural = {"n", "omega0", "tau_sp", "period_s", "setpoint_filter", "discretisation"}
-        if structural & set(changes):
-            self._build()
-        self.state.integral = self.state.integral + before - after
+        """Change gains (kp, ki, kd, b, T_t) without a bump in the output.
 
-    def _peek_reference(self) -> Any:
-        if self._fsp is None or self.state is None or self.state.setpoint.shape[0] == 0:
-            return self._last_reference
-        return (self._fsp.cd @ self.state.setpoint)[0]
-
-    _last_reference: Any = 0.0
+        The integrator absorbs the jump at the next update, where the filtered signals that the
+        old and the new gains act on are known. Filters and period are structure, not gains:
+        build a new law for those."""
+        other = set(changes) - self.GAINS
+        if other:
+            raise ConfigError(f"set_gains changes gains only; {sorted(other)} need a new law")
+        if self.state is not None and self._pending is None:
+            self._pending = self.config
+        self.config = self.config.with_(**changes)
 
     # -- one period ---------------------------------------------------------------------------
     def update(self, reference: Any, measurement: Any, *, fresh: Any = True) -> LawOutput:
@@ -268,18 +256,24 @@ class TwoDofPid:
             (r_f,), st.setpoint = self._fsp.step(st.setpoint, reference)
         else:
             r_f = np.asarray(reference, dtype=float)
-        self._last_reference = r_f
         (y_f, dy_f), st.feedback = self._fn.step(st.feedback, measurement)
+        e = r_f - y_f
         p = cfg.kp * (cfg.b * r_f - y_f)
         d = -cfg.kd * dy_f
-        i = st.integral
+        if self._pending is not None:  # bumpless gain change: same v as the old gains give
+            old = self._pending
+            st.integral = st.integral + (old.kp * (old.b * r_f - y_f) - old.kd * dy_f
+                                         + 0.5 * old.period_s * old.ki * e) - (
+                p + 0.5 * cfg.period_s * cfg.ki * e + d)
+            self._pending = None
+        i = st.integral + 0.5 * cfg.period_s * cfg.ki * e
         v = p + i + d
         limit = cfg.output_limit
         v_sat = np.clip(v, -limit, limit)
-        di = cfg.ki * (r_f - y_f)
+        ds = cfg.ki * e
         if cfg.antiwindup:
-            di = di + (v_sat - v) / cfg.tracking_time
-        st.integral = np.where(fresh, i + cfg.period_s * di, i)
+            ds = ds + (v_sat - v) / cfg.tracking_time
+        st.integral = np.where(fresh, st.integral + cfg.period_s * ds, st.integral)
         u = deadzone_inverse(v_sat, cfg.overlap, cfg.deadzone_band)
         return LawOutput(u=u, v=v, p_term=p, i_term=i, d_term=d, reference_filtered=r_f,
                          measurement_filtered=y_f, saturated=v != v_sat)
@@ -298,7 +292,7 @@ class TwoDofPid:
                              + lti.dd[row] for zi in z])
 
         yf, dyf = resp(self._fn, 0), resp(self._fn, 1)
-        integ = cfg.period_s / (z - 1.0)  # forward Euler
+        integ = 0.5 * cfg.period_s * (z + 1.0) / (z - 1.0)  # trapezoidal (Tustin)
         feedback = (cfg.kp + cfg.ki * integ) * yf + cfg.kd * dyf
         fsp = resp(self._fsp, 0) if self._fsp is not None else np.ones_like(z)
         feedforward = (cfg.b * cfg.kp + cfg.ki * integ) * fsp
