@@ -1,0 +1,1330 @@
+"""Delay and loss models of the link, from spec strings shared by `hil sim` and the netem shim.
+
+One implementation serves both: the offline simulator draws whole ``(runs, messages)`` arrays
+at once, the netem shim draws one delay per forwarded message. ``docs/delay-models.md`` is the
+user's reference; this docstring is the summary.
+
+Delay specs
+-----------
+A spec is ``NAME:ARG,ARG,...``; each ``ARG`` is ``key=value``; ``const`` and ``trace`` take their
+value or file as the first, bare argument. All values are in seconds.
+
+``const:0.03``
+    Always 0.03 s.
+``gamma:shape=K,scale=THETA,loc=L``
+    Shifted gamma: ``L + Gamma(K, THETA)``; mean ``L + K*THETA``, minimum ``L`` (``loc``
+    defaults to 0).
+``gamma:mean=M,min=L[,shape=K]``
+    The same model given by its mean and minimum; ``shape`` defaults to 2. The canonical spec
+    is the ``shape/scale/loc`` form.
+``uniform:low=A,high=B``
+    Uniform on ``[A, B)``.
+``normal:mean=M,std=S``
+    Normal truncated at 0 by conditioning (negative draws are redrawn, not clipped): the
+    density is the normal one renormalised on ``[0, inf)``, so there is no point mass at 0, and
+    the mean is slightly above ``M`` when ``S`` is not small against ``M``.
+``lognormal:mu=MU,sigma=SIGMA[,loc=L]``
+    ``L + exp(MU + SIGMA*Z)`` with ``Z`` standard normal (``MU``, ``SIGMA`` are those of the
+    log of the delay above ``L``, in log-seconds).
+``lognormal:mean=M,std=S[,loc=L]``
+    The same model given by the mean and standard deviation of the delay itself (``M``
+    includes ``L``); the canonical spec is the ``mu/sigma/loc`` form.
+``trace:FILE.csv[,mode=cycle|resample]``
+    An empirical trace: one column of delays in seconds, an optional non-numeric header line,
+    ``#`` comments. ``cycle`` (default) plays the values back in order and wraps around;
+    ``resample`` draws them independently with replacement (bootstrap). The path may not
+    contain a comma; relative paths are resolved against the working directory.
+
+Modifiers, allowed after any model:
+
+``factor=F``
+    Multiplies every delay by ``F`` (> 0): the knob of the delay-scale sweep. ``scaled(F)``
+    does the same in code.
+``quantum=Q``
+    Quantises each delay to a multiple of ``Q`` after the factor. It rounds **up** (a message
+    is noticed at the next tick of a ``Q``-periodic clock, as the paper's 0.01 s histogram
+    columns come from the controller's 0.01 s period); ``round=nearest`` rounds to the nearest
+    multiple instead (halves go up). Rounding up adds about ``Q/2`` to the mean.
+
+`DEFAULT_DELAY_SPEC` is the paper's RTT: shifted gamma with mean 0.03 s, minimum 0.01 s and
+shape 2 (scale 0.01 s). Shape 2 puts the paper's ``tau_max = 0.11 s`` at the 99.95th percentile.
+
+Loss specs
+----------
+``none``; ``bernoulli:p=P`` (each message lost independently with probability ``P``);
+``gilbert:p=P,r=R[,h=H][,k=K]``: Gilbert-Elliott, a two-state Markov chain advanced once per
+message, ``P`` = P(good -> bad), ``R`` = P(bad -> good), ``H`` = probability that a message in
+the bad state gets *through* (default 0), ``K`` = the same in the good state (default 1); the
+same meaning as in the literature and in ``tc netem loss gemodel p r 1-h 1-k``. With the
+defaults it is the simple Gilbert model: loss rate ``P/(P+R)``, mean burst length ``1/R``.
+
+Ordered delay processes
+-----------------------
+`make_process` turns a model into a per-message delay sequence: ``independent`` draws
+(reorder freely), ``ar1`` (a Gaussian copula over an Ornstein-Uhlenbeck/AR(1) latent process:
+the marginal stays the model's, consecutive delays are correlated with correlation time
+``correlation_time_s``) and ``hold`` (a draw held for exponentially distributed times of mean
+``correlation_time_s``). The correlated modes let a link that cannot reorder (TCP) keep the
+target distribution far better than independent draws; `ordered_release` applies FIFO order.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy import special, stats
+from scipy.signal import lfilter
+
+from hil.errors import ConfigError
+
+__all__ = [
+    "DEFAULT_DELAY_SPEC",
+    "DEFAULT_LOSS_SPEC",
+    "NETEM_DIST_SCALE",
+    "NETEM_TABLE_SIZE",
+    "DelayModel",
+    "ConstDelay",
+    "GammaDelay",
+    "UniformDelay",
+    "NormalDelay",
+    "LognormalDelay",
+    "TraceDelay",
+    "parse_delay",
+    "DelayProcess",
+    "make_process",
+    "ordered_release",
+    "LossModel",
+    "NoLoss",
+    "BernoulliLoss",
+    "GilbertLoss",
+    "LossProcess",
+    "parse_loss",
+    "NetemTable",
+    "netem_table",
+]
+
+DEFAULT_DELAY_SPEC = "gamma:mean=0.03,min=0.01,shape=2"
+DEFAULT_LOSS_SPEC = "none"
+
+#: iproute2/kernel: table entries are the normalised inverse CDF times this (NETEM_DIST_SCALE).
+NETEM_DIST_SCALE = 8192
+#: Number of entries iproute2's maketable and normal tables ship (any count up to 16384 works).
+NETEM_TABLE_SIZE = 4096
+
+_MODIFIERS = ("factor", "quantum", "round")
+_ROUNDINGS = ("up", "nearest")
+# Tolerance (in quanta) so that a delay that is a multiple of the quantum up to float error
+# (0.01 * 3 / 0.01 = 3.0000000000000004) is not pushed to the next quantum.
+_QUANTUM_EPS = 1e-9
+# Largest grid the exact mean/std of a quantised model sums over before falling back to the
+# Sheppard approximation (error far below the quantum then).
+_MAX_GRID = 2_000_000
+
+
+# --------------------------------------------------------------------------------------------
+# Spec parsing helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _split(spec: str, what: str) -> tuple[str, list[str], dict[str, str]]:
+    """Split ``NAME:a,k=v,...`` into the name, bare arguments and keyword arguments."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise ConfigError(f"empty {what} spec {spec!r}")
+    name, _, rest = spec.strip().partition(":")
+    name = name.strip().lower()
+    bare: list[str] = []
+    kw: dict[str, str] = {}
+    if rest.strip():
+        for item in rest.split(","):
+            item = item.strip()
+            if not item:
+                raise ConfigError(f"{what} spec {spec!r}: empty argument")
+            key, eq, value = item.partition("=")
+            if not eq:
+                if kw:
+                    raise ConfigError(
+                        f"{what} spec {spec!r}: bare argument {item!r} after key=value ones"
+                    )
+                bare.append(item)
+                continue
+            key = key.strip().lower()
+            if not key:
+                raise ConfigError(f"{what} spec {spec!r}: argument {item!r} has no name")
+            if key in kw:
+                raise ConfigError(f"{what} spec {spec!r}: parameter {key!r} given twice")
+            kw[key] = value.strip()
+    return name, bare, kw
+
+
+def _number(spec: str, key: str, text: str, *, minimum: float = 0.0, strict: bool = False) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ConfigError(f"spec {spec!r}: {key}={text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ConfigError(f"spec {spec!r}: {key}={text!r} is not finite")
+    if value < minimum or (strict and value == minimum):
+        bound = "greater than" if strict else "at least"
+        raise ConfigError(f"spec {spec!r}: {key}={text!r} must be {bound} {_fmt(minimum)}")
+    return value
+
+
+def _check_keys(spec: str, kw: dict[str, str], allowed: tuple[str, ...]) -> None:
+    unknown = sorted(set(kw) - set(allowed))
+    if unknown:
+        raise ConfigError(
+            f"spec {spec!r}: unknown parameter(s) {', '.join(unknown)} "
+            f"(allowed: {', '.join(allowed)})"
+        )
+
+
+def _require(spec: str, kw: dict[str, str], keys: tuple[str, ...]) -> None:
+    missing = [k for k in keys if k not in kw]
+    if missing:
+        raise ConfigError(f"spec {spec!r}: missing parameter(s) {', '.join(missing)}")
+
+
+def _fmt(x: float) -> str:
+    """Shortest text that parses back to exactly ``x`` (integers without a trailing .0)."""
+    if x == int(x) and abs(x) < 1e15:
+        return str(int(x))
+    return repr(float(x))
+
+
+def _tidy(x: float) -> float:
+    """Round a derived parameter to 15 significant digits, so (0.03-0.01)/2 is 0.01."""
+    return float(f"{x:.15g}")
+
+
+# --------------------------------------------------------------------------------------------
+# Delay models
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class DelayModel(ABC):
+    """A distribution of one-way or round-trip delays, in seconds.
+
+    Build one with `parse_delay`. Models are immutable; two models are equal when their
+    canonical specs are (and, for traces, their values).
+
+    Attributes
+    ----------
+    factor : float
+        Every delay is multiplied by this (1 = unscaled).
+    quantum : float
+        Quantisation step in seconds after the factor, 0 for none.
+    rounding : str
+        ``"up"`` or ``"nearest"``: how the quantum rounds.
+    """
+
+    factor: float = field(default=1.0, kw_only=True)
+    quantum: float = field(default=0.0, kw_only=True)
+    rounding: str = field(default="up", kw_only=True)
+
+    # ---- what each model provides (at factor 1, before quantisation) ----
+
+    @abstractmethod
+    def _param_spec(self) -> str:
+        """``name:params`` without the modifiers."""
+
+    @abstractmethod
+    def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
+        """Independent draws (trace cycling: consecutive values along the last axis)."""
+
+    @abstractmethod
+    def _ppf_base(self, q: np.ndarray) -> np.ndarray: ...
+
+    @abstractmethod
+    def _cdf_base(self, x: np.ndarray) -> np.ndarray: ...
+
+    @abstractmethod
+    def _mean_base(self) -> float: ...
+
+    @abstractmethod
+    def _std_base(self) -> float: ...
+
+    def _support_max_base(self) -> float:
+        return math.inf
+
+    def _split_base(self, fraction: float) -> tuple[DelayModel, DelayModel] | None:
+        """An exact split of the unquantised model, or None when there is none."""
+        return None
+
+    # ---- public API ----
+
+    @property
+    def spec(self) -> str:
+        """Canonical spec string; ``parse_delay(m.spec) == m``."""
+        parts = [self._param_spec()]
+        if self.factor != 1.0:
+            parts.append(f"factor={_fmt(self.factor)}")
+        if self.quantum > 0.0:
+            parts.append(f"quantum={_fmt(self.quantum)}")
+            if self.rounding != "up":
+                parts.append(f"round={self.rounding}")
+        return ",".join(parts)
+
+    def __str__(self) -> str:
+        return self.spec
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, DelayModel)
+            and type(other) is type(self)
+            and (other.spec == self.spec)
+        )
+
+    def __hash__(self) -> int:
+        return hash(self.spec)
+
+    @property
+    def scipy_dist(self) -> Any:
+        """The scipy.stats frozen distribution of the model including ``factor`` but before
+        quantisation, or None where scipy has none (constant, trace)."""
+        return None
+
+    def sample(self, rng: np.random.Generator, size: int | tuple[int, ...]) -> np.ndarray:
+        """Draw delays in seconds (float64) of shape ``size``.
+
+        Draws are independent, except for a cycling trace, which returns consecutive trace
+        values along the last axis, each row starting at its own random offset.
+        """
+        shape = (size,) if isinstance(size, (int, np.integer)) else tuple(size)
+        return self._quantise(self._sample_base(rng, shape) * self.factor)
+
+    def ppf(self, q: ArrayLike) -> np.ndarray | float:
+        """Quantile function (inverse CDF) in seconds."""
+        qa = np.asarray(q, dtype=float)
+        if np.any((qa < 0) | (qa > 1)):
+            raise ValueError(f"quantiles must lie in [0, 1], got {q!r}")
+        out = self._quantise(self._ppf_base(qa) * self.factor)
+        return float(out) if out.ndim == 0 else out
+
+    def cdf(self, x: ArrayLike) -> np.ndarray | float:
+        """P(delay <= x)."""
+        xa = np.asarray(x, dtype=float)
+        if self.quantum > 0.0:
+            q = self.quantum
+            n = np.floor(xa / q + _QUANTUM_EPS)
+            # The quantised delay is <= n*q exactly when the raw one is <= n*q (up) or
+            # < (n + 1/2)*q (nearest).
+            edge = n * q if self.rounding == "up" else (n + 0.5) * q
+            out = np.where(n >= 0, self._cdf_base(edge / self.factor), 0.0)
+        else:
+            out = self._cdf_base(xa / self.factor)
+        out = np.asarray(out, dtype=float)
+        return float(out) if out.ndim == 0 else out
+
+    def mean(self) -> float:
+        """Mean delay in seconds (exact, including the quantisation)."""
+        if self.quantum <= 0.0:
+            return self._mean_base() * self.factor
+        return self._quantised_moments()[0]
+
+    def std(self) -> float:
+        """Standard deviation of the delay in seconds (including the quantisation)."""
+        if self.quantum <= 0.0:
+            return self._std_base() * self.factor
+        return self._quantised_moments()[1]
+
+    def scaled(self, factor: float) -> DelayModel:
+        """The same model with every delay multiplied by ``factor`` (quantum unchanged)."""
+        if not (math.isfinite(factor) and factor > 0):
+            raise ConfigError(f"delay scale factor must be positive, got {factor!r}")
+        return replace(self, factor=_tidy(self.factor * factor))
+
+    def split(self, fraction_uplink: float) -> tuple[DelayModel, DelayModel]:
+        """Split a round-trip model into (uplink, downlink) models whose sum is this model.
+
+        Gamma: both parts keep the scale, the shapes are ``f*k`` and ``(1-f)*k`` and the
+        shifts ``f*loc`` and ``(1-f)*loc``, so the sum of independent draws is exactly the
+        round-trip gamma. Constant: ``f*c`` and ``(1-f)*c``. Every other model, and any model
+        with a quantum (a sum of quantised parts is not the quantised sum), cannot be split
+        exactly: the whole model goes to the side with the larger fraction (uplink on a tie)
+        and the other side gets ``const:0``. ``f`` of 0 or 1 puts everything on one side.
+        """
+        f = float(fraction_uplink)
+        if not (0.0 <= f <= 1.0):
+            raise ConfigError(f"uplink fraction must lie in [0, 1], got {fraction_uplink!r}")
+        zero = ConstDelay(0.0)
+        if f in (0.0, 1.0) or self.quantum > 0.0:
+            exact = None
+        else:
+            exact = self._split_base(f)
+        if exact is None:
+            return (self, zero) if f >= 0.5 else (zero, self)
+        up, down = exact
+        return replace(up, factor=self.factor), replace(down, factor=self.factor)
+
+    # ---- helpers ----
+
+    def _quantise(self, x: np.ndarray) -> np.ndarray:
+        if self.quantum <= 0.0:
+            return x
+        q = self.quantum
+        if self.rounding == "up":
+            return np.ceil(x / q - _QUANTUM_EPS) * q
+        return np.floor(x / q + 0.5) * q
+
+    @cached_property
+    def _moments_cache(self) -> tuple[float, float]:
+        q = self.quantum
+        top = self._support_max_base() * self.factor
+        if not math.isfinite(top):
+            top = float(self._ppf_base(np.asarray(1.0 - 1e-15))) * self.factor
+        n_max = int(math.ceil(top / q)) + 2
+        if n_max > _MAX_GRID:
+            # Far more quanta than the spread: Sheppard's correction is exact to well below q.
+            m, s = self._mean_base() * self.factor, self._std_base() * self.factor
+            shift = q / 2 if self.rounding == "up" else 0.0
+            return m + shift, math.sqrt(s * s + q * q / 12)
+        n = np.arange(n_max + 1, dtype=float)
+        cdf = np.asarray(self.cdf(n * q), dtype=float)
+        pmf = np.diff(np.concatenate(([0.0], cdf)))
+        grid = n * q
+        mean = float(np.sum(pmf * grid))
+        var = float(np.sum(pmf * (grid - mean) ** 2))
+        return mean, math.sqrt(max(var, 0.0))
+
+    def _quantised_moments(self) -> tuple[float, float]:
+        return self._moments_cache
+
+
+@dataclass(frozen=True, eq=False)
+class ConstDelay(DelayModel):
+    """Always the same delay ``value`` seconds."""
+
+    value: float
+
+    def _param_spec(self) -> str:
+        return f"const:{_fmt(self.value)}"
+
+    def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
+        return np.full(size, self.value, dtype=float)
+
+    def _ppf_base(self, q: np.ndarray) -> np.ndarray:
+        return np.full(q.shape, self.value, dtype=float)
+
+    def _cdf_base(self, x: np.ndarray) -> np.ndarray:
+        return (x >= self.value).astype(float)
+
+    def _mean_base(self) -> float:
+        return self.value
+
+    def _std_base(self) -> float:
+        return 0.0
+
+    def _support_max_base(self) -> float:
+        return self.value
+
+    def _split_base(self, fraction: float) -> tuple[DelayModel, DelayModel]:
+        return ConstDelay(_tidy(fraction * self.value)), ConstDelay(
+            _tidy((1 - fraction) * self.value)
+        )
+
+    def mean(self) -> float:
+        return float(self._quantise(np.asarray(self.value * self.factor)))
+
+    def std(self) -> float:
+        return 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class GammaDelay(DelayModel):
+    """Shifted gamma ``loc + Gamma(shape, scale)``."""
+
+    shape: float
+    scale: float
+    loc: float = 0.0
+
+    def _param_spec(self) -> str:
+        return f"gamma:shape={_fmt(self.shape)},scale={_fmt(self.scale)},loc={_fmt(self.loc)}"
+
+    @property
+    def scipy_dist(self) -> Any:
+        f = self.factor
+        return stats.gamma(self.shape, loc=self.loc * f, scale=self.scale * f)
+
+    def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
+        return self.loc + rng.gamma(self.shape, self.scale, size)
+
+    def _ppf_base(self, q: np.ndarray) -> np.ndarray:
+        return self.loc + self.scale * special.gammaincinv(self.shape, q)
+
+    def _cdf_base(self, x: np.ndarray) -> np.ndarray:
+        return special.gammainc(self.shape, np.maximum((x - self.loc) / self.scale, 0.0))
+
+    def _mean_base(self) -> float:
+        return self.loc + self.shape * self.scale
+
+    def _std_base(self) -> float:
+        return math.sqrt(self.shape) * self.scale
+
+    def _split_base(self, fraction: float) -> tuple[DelayModel, DelayModel]:
+        g = 1.0 - fraction
+        return (
+            GammaDelay(_tidy(fraction * self.shape), self.scale, _tidy(fraction * self.loc)),
+            GammaDelay(_tidy(g * self.shape), self.scale, _tidy(g * self.loc)),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class UniformDelay(DelayModel):
+    """Uniform on ``[low, high)``."""
+
+    low: float
+    high: float
+
+    def _param_spec(self) -> str:
+        return f"uniform:low={_fmt(self.low)},high={_fmt(self.high)}"
+
+    @property
+    def scipy_dist(self) -> Any:
+        f = self.factor
+        return stats.uniform(loc=self.low * f, scale=(self.high - self.low) * f)
+
+    def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
+        return rng.uniform(self.low, self.high, size)
+
+    def _ppf_base(self, q: np.ndarray) -> np.ndarray:
+        return self.low + q * (self.high - self.low)
+
+    def _cdf_base(self, x: np.ndarray) -> np.ndarray:
+        return np.clip((x - self.low) / (self.high - self.low), 0.0, 1.0)
+
+    def _mean_base(self) -> float:
+        return 0.5 * (self.low + self.high)
+
+    def _std_base(self) -> float:
+        return (self.high - self.low) / math.sqrt(12.0)
+
+    def _support_max_base(self) -> float:
+        return self.high
+
+
+@dataclass(frozen=True, eq=False)
+class NormalDelay(DelayModel):
+    """Normal ``N(mean, std**2)`` conditioned on being >= 0 (truncated, not clipped)."""
+
+    mu: float
+    sd: float
+
+    def _param_spec(self) -> str:
+        return f"normal:mean={_fmt(self.mu)},std={_fmt(self.sd)}"
+
+    @cached_property
+    def _frozen(self) -> Any:
+        return stats.truncnorm(-self.mu / self.sd, np.inf, loc=self.mu, scale=self.sd)
+
+    @property
+    def scipy_dist(self) -> Any:
+        f = self.factor
+        return stats.truncnorm(-self.mu / self.sd, np.inf, loc=self.mu * f, scale=self.sd * f)
+
+    def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
+        out = rng.normal(self.mu, self.sd, size)
+        bad = out < 0
+        # Rejection keeps the exact truncated law; the loop ends fast unless mean << std.
+        while np.any(bad):
+            out[bad] = rng.normal(self.mu, self.sd, int(bad.sum()))
+            bad = out < 0
+        return out
+
+    def _ppf_base(self, q: np.ndarray) -> np.ndarray:
+        return np.asarray(self._frozen.ppf(q), dtype=float)
+
+    def _cdf_base(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(self._frozen.cdf(x), dtype=float)
+
+    def _mean_base(self) -> float:
+        return float(self._frozen.mean())
+
+    def _std_base(self) -> float:
+        return float(self._frozen.std())
+
+
+@dataclass(frozen=True, eq=False)
+class LognormalDelay(DelayModel):
+    """``loc + exp(mu + sigma*Z)``, Z standard normal."""
+
+    mu: float
+    sigma: float
+    loc: float = 0.0
+
+    def _param_spec(self) -> str:
+        return f"lognormal:mu={_fmt(self.mu)},sigma={_fmt(self.sigma)},loc={_fmt(self.loc)}"
+
+    @property
+    def scipy_dist(self) -> Any:
+        f = self.factor
+        return stats.lognorm(self.sigma, loc=self.loc * f, scale=math.exp(self.mu) * f)
+
+    def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
+        return self.loc + rng.lognormal(self.mu, self.sigma, size)
+
+    def _ppf_base(self, q: np.ndarray) -> np.ndarray:
+        return self.loc + np.exp(self.mu + self.sigma * special.ndtri(q))
+
+    def _cdf_base(self, x: np.ndarray) -> np.ndarray:
+        above = np.maximum(x - self.loc, 0.0)
+        with np.errstate(divide="ignore"):
+            z = (np.log(above) - self.mu) / self.sigma
+        return special.ndtr(z)
+
+    def _mean_base(self) -> float:
+        return self.loc + math.exp(self.mu + 0.5 * self.sigma**2)
+
+    def _std_base(self) -> float:
+        s2 = self.sigma**2
+        return math.sqrt(math.expm1(s2)) * math.exp(self.mu + 0.5 * s2)
+
+
+@dataclass(frozen=True, eq=False)
+class TraceDelay(DelayModel):
+    """An empirical trace of delays read from a CSV file; its own empirical distribution."""
+
+    path: str
+    values: np.ndarray = field(repr=False)
+    mode: str = "cycle"
+
+    def _param_spec(self) -> str:
+        return f"trace:{self.path}" + (",mode=resample" if self.mode == "resample" else "")
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, TraceDelay)
+            and other.spec == self.spec
+            and np.array_equal(other.values, self.values)
+        )
+
+    def __hash__(self) -> int:
+        return hash(self.spec)
+
+    @cached_property
+    def _sorted(self) -> np.ndarray:
+        return np.sort(self.values)
+
+    def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
+        n = self.values.size
+        if self.mode == "resample":
+            return self.values[rng.integers(0, n, size)]
+        if not size:
+            return self.values[rng.integers(0, n, size)]
+        start = rng.integers(0, n, size[:-1] + (1,))
+        return self.values[(start + np.arange(size[-1])) % n]
+
+    def _ppf_base(self, q: np.ndarray) -> np.ndarray:
+        # Inverse of the right-continuous empirical CDF: the smallest x with ecdf(x) >= q.
+        n = self._sorted.size
+        idx = np.clip(np.ceil(q * n - 1e-9).astype(int) - 1, 0, n - 1)
+        return self._sorted[idx]
+
+    def _cdf_base(self, x: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self._sorted, x, side="right") / self._sorted.size
+
+    def _mean_base(self) -> float:
+        return float(np.mean(self.values))
+
+    def _std_base(self) -> float:
+        return float(np.std(self.values))
+
+    def _support_max_base(self) -> float:
+        return float(self._sorted[-1])
+
+    def _quantised_moments(self) -> tuple[float, float]:
+        q = self._quantise(self.values * self.factor)
+        return float(np.mean(q)), float(np.std(q))
+
+
+def _read_trace(spec: str, path: str) -> np.ndarray:
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"spec {spec!r}: cannot read trace file {path!r}: {exc}") from None
+    values: list[float] = []
+    first = True
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if len(cells) != 1:
+            raise ConfigError(
+                f"trace file {path!r} line {lineno}: expected one column of seconds, "
+                f"got {len(cells)}"
+            )
+        try:
+            value = float(cells[0])
+        except ValueError:
+            if first:  # a header line
+                first = False
+                continue
+            raise ConfigError(
+                f"trace file {path!r} line {lineno}: {cells[0]!r} is not a number"
+            ) from None
+        first = False
+        if not math.isfinite(value) or value < 0:
+            raise ConfigError(
+                f"trace file {path!r} line {lineno}: delay {cells[0]!r} must be finite and >= 0"
+            )
+        values.append(value)
+    if not values:
+        raise ConfigError(f"spec {spec!r}: trace file {path!r} holds no delays")
+    return np.asarray(values, dtype=float)
+
+
+_MODELS = ("const", "gamma", "uniform", "normal", "lognormal", "trace")
+
+
+def parse_delay(spec: str) -> DelayModel:
+    """Build a `DelayModel` from a spec string (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        Unknown model, missing, unknown, non-numeric or out-of-range parameter, unreadable or
+        malformed trace file. The message names the offending part.
+    """
+    name, bare, kw = _split(spec, "delay")
+    if name not in _MODELS:
+        raise ConfigError(
+            f"delay spec {spec!r}: unknown model {name!r} (known: {', '.join(_MODELS)})"
+        )
+    mods: dict[str, Any] = {}
+    if "factor" in kw:
+        mods["factor"] = _number(spec, "factor", kw.pop("factor"), strict=True)
+    if "quantum" in kw:
+        mods["quantum"] = _number(spec, "quantum", kw.pop("quantum"), strict=True)
+    if "round" in kw:
+        rounding = kw.pop("round").lower()
+        if rounding not in _ROUNDINGS:
+            raise ConfigError(f"delay spec {spec!r}: round={rounding!r} must be up or nearest")
+        if "quantum" not in mods:
+            raise ConfigError(f"delay spec {spec!r}: round= needs a quantum=")
+        mods["rounding"] = rounding
+    if bare and name not in ("const", "trace"):
+        raise ConfigError(
+            f"delay spec {spec!r}: {name} takes key=value parameters, not {bare[0]!r}"
+        )
+    if len(bare) > 1:
+        raise ConfigError(f"delay spec {spec!r}: {name} takes one bare argument, got {bare}")
+
+    def num(key: str, **kwargs: Any) -> float:
+        return _number(spec, key, kw[key], **kwargs)
+
+    if name == "const":
+        if bare and "value" in kw:
+            raise ConfigError(f"delay spec {spec!r}: value given twice")
+        if bare:
+            kw["value"] = bare[0]
+        _check_keys(spec, kw, ("value",) + _MODIFIERS)
+        _require(spec, kw, ("value",))
+        return ConstDelay(num("value"), **mods)
+
+    if name == "gamma":
+        _check_keys(spec, kw, ("shape", "scale", "loc", "mean", "min") + _MODIFIERS)
+        if "mean" in kw or "min" in kw:
+            clash = [k for k in ("scale", "loc") if k in kw]
+            if clash:
+                raise ConfigError(
+                    f"delay spec {spec!r}: give either mean/min or scale/loc, not {clash[0]} "
+                    "with mean/min"
+                )
+            _require(spec, kw, ("mean", "min"))
+            shape = num("shape", strict=True) if "shape" in kw else 2.0
+            mean, low = num("mean"), num("min")
+            if mean <= low:
+                raise ConfigError(
+                    f"delay spec {spec!r}: mean={kw['mean']} must exceed min={kw['min']}"
+                )
+            return GammaDelay(shape, _tidy((mean - low) / shape), low, **mods)
+        _require(spec, kw, ("shape", "scale"))
+        loc = num("loc") if "loc" in kw else 0.0
+        return GammaDelay(num("shape", strict=True), num("scale", strict=True), loc, **mods)
+
+    if name == "uniform":
+        _check_keys(spec, kw, ("low", "high") + _MODIFIERS)
+        _require(spec, kw, ("low", "high"))
+        low, high = num("low"), num("high")
+        if high <= low:
+            raise ConfigError(
+                f"delay spec {spec!r}: high={kw['high']} must exceed low={kw['low']} "
+                "(use const: for a fixed delay)"
+            )
+        return UniformDelay(low, high, **mods)
+
+    if name == "normal":
+        _check_keys(spec, kw, ("mean", "std") + _MODIFIERS)
+        _require(spec, kw, ("mean", "std"))
+        return NormalDelay(num("mean"), num("std", strict=True), **mods)
+
+    if name == "lognormal":
+        _check_keys(spec, kw, ("mu", "sigma", "mean", "std", "loc") + _MODIFIERS)
+        loc = num("loc") if "loc" in kw else 0.0
+        if "mean" in kw or "std" in kw:
+            clash = [k for k in ("mu", "sigma") if k in kw]
+            if clash:
+                raise ConfigError(
+                    f"delay spec {spec!r}: give either mean/std or mu/sigma, not both ({clash[0]})"
+                )
+            _require(spec, kw, ("mean", "std"))
+            mean, std = num("mean"), num("std", strict=True)
+            if mean <= loc:
+                raise ConfigError(
+                    f"delay spec {spec!r}: mean={kw['mean']} must exceed loc={_fmt(loc)}"
+                )
+            m = mean - loc
+            s2 = math.log1p((std / m) ** 2)
+            return LognormalDelay(_tidy(math.log(m) - 0.5 * s2), _tidy(math.sqrt(s2)), loc, **mods)
+        _require(spec, kw, ("mu", "sigma"))
+        mu = _number(spec, "mu", kw["mu"], minimum=-math.inf)
+        return LognormalDelay(mu, num("sigma", strict=True), loc, **mods)
+
+    # trace
+    _check_keys(spec, kw, ("mode",) + _MODIFIERS)
+    if not bare:
+        raise ConfigError(f"delay spec {spec!r}: trace needs a file, e.g. trace:rtt.csv")
+    mode = kw.get("mode", "cycle").lower()
+    if mode not in ("cycle", "resample"):
+        raise ConfigError(f"delay spec {spec!r}: mode={mode!r} must be cycle or resample")
+    return TraceDelay(bare[0], _read_trace(spec, bare[0]), mode, **mods)
+
+
+# --------------------------------------------------------------------------------------------
+# Order-keeping delay processes
+# --------------------------------------------------------------------------------------------
+
+
+def _as_times(times_s: ArrayLike, runs: int | None) -> np.ndarray:
+    t = np.asarray(times_s, dtype=float)
+    if t.ndim not in (1, 2):
+        raise ValueError(f"times must be 1-D or 2-D (runs, messages), got shape {t.shape}")
+    if t.ndim == 2 and runs is not None and runs != t.shape[0]:
+        raise ValueError(f"runs={runs} does not match times of shape {t.shape}")
+    if np.any(np.diff(t, axis=-1) < 0):
+        raise ValueError("message times must not decrease")
+    if t.ndim == 1 and runs is not None:
+        t = np.broadcast_to(t, (runs, t.size))
+    return t
+
+
+def _u_from_latent(x: np.ndarray) -> np.ndarray:
+    # Phi(x) kept strictly inside (0, 1) so that ppf never returns inf.
+    tiny = np.finfo(float).tiny
+    return np.clip(special.ndtr(x), tiny, 1.0 - np.finfo(float).epsneg)
+
+
+class DelayProcess(ABC):
+    """A per-message delay sequence drawn from a `DelayModel`, seeded.
+
+    ``next(t)`` continues one sequence for messages arriving at ``t`` (s, non-decreasing);
+    ``sample_path(times)`` draws fresh, independent realisations for whole arrays of message
+    times at once (it does not touch the state of ``next``).
+    """
+
+    mode: str = ""
+
+    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any) -> None:
+        self.model = model
+        self.correlation_time_s = float(correlation_time_s)
+        self.rng = np.random.default_rng(seed)
+        self._last_t: float | None = None
+
+    def _dt(self, t: float) -> float:
+        if self._last_t is None:
+            self._last_t = t
+            return math.inf
+        dt = t - self._last_t
+        if dt < 0:
+            raise ValueError(f"arrival time {t!r} s is before the previous one {self._last_t!r} s")
+        self._last_t = t
+        return dt
+
+    @abstractmethod
+    def next(self, arrival_time_s: float) -> float:
+        """The delay in seconds for the next message, arriving at ``arrival_time_s``."""
+
+    @abstractmethod
+    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
+        """Delays for messages at ``times_s``: shape (n,), (runs, n) when ``runs`` is given,
+        or the shape of a 2-D ``times_s`` (one row per run)."""
+
+
+class IndependentProcess(DelayProcess):
+    """Independent draws (a cycling trace walks through its values in order)."""
+
+    mode = "independent"
+    _BATCH = 1024
+
+    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any) -> None:
+        super().__init__(model, correlation_time_s, seed)
+        self._buffer = np.empty(0)
+        self._pos = 0
+        self._cycle = isinstance(model, TraceDelay) and model.mode == "cycle"
+        if self._cycle:
+            self._pos = int(self.rng.integers(0, model.values.size))  # type: ignore[union-attr]
+
+    def next(self, arrival_time_s: float) -> float:
+        self._dt(arrival_time_s)
+        if self._cycle:
+            tr: TraceDelay = self.model  # type: ignore[assignment]
+            value = tr._quantise(np.asarray(tr.values[self._pos] * tr.factor))
+            self._pos = (self._pos + 1) % tr.values.size
+            return float(value)
+        if self._pos >= self._buffer.size:
+            self._buffer = self.model.sample(self.rng, self._BATCH)
+            self._pos = 0
+        value = self._buffer[self._pos]
+        self._pos += 1
+        return float(value)
+
+    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
+        t = _as_times(times_s, runs)
+        return self.model.sample(self.rng, t.shape)
+
+
+class AR1Process(DelayProcess):
+    """Gaussian copula over an AR(1) (sampled Ornstein-Uhlenbeck) latent process.
+
+    ``x_k = rho_k x_{k-1} + sqrt(1 - rho_k**2) eps_k`` with ``rho_k = exp(-dt_k / tau)``, the
+    latent starts stationary (``x_0 ~ N(0, 1)``), and ``delay_k = F^-1(Phi(x_k))`` with ``F``
+    the model's CDF: every delay has exactly the model's distribution, and consecutive delays
+    have the rank correlation ``(6/pi) asin(rho/2)`` of a Gaussian copula.
+    """
+
+    mode = "ar1"
+
+    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any) -> None:
+        super().__init__(model, correlation_time_s, seed)
+        self._x = 0.0
+
+    def rho(self, dt_s: float) -> float:
+        """Lag correlation of the latent process for messages ``dt_s`` apart."""
+        return math.exp(-dt_s / self.correlation_time_s)
+
+    def next(self, arrival_time_s: float) -> float:
+        dt = self._dt(arrival_time_s)
+        eps = float(self.rng.standard_normal())
+        if math.isinf(dt):
+            self._x = eps
+        else:
+            r = self.rho(dt)
+            self._x = r * self._x + math.sqrt(1.0 - r * r) * eps
+        return float(self.model.ppf(_u_from_latent(np.asarray(self._x))))
+
+    def latent_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
+        """The standard-normal latent AR(1) path behind `sample_path`."""
+        t = _as_times(times_s, runs)
+        rows = t.reshape(-1, t.shape[-1])
+        eps = self.rng.standard_normal(rows.shape)
+        if rows.shape[1] <= 1:
+            return eps.reshape(t.shape)
+        dt = np.diff(rows, axis=1)
+        rho = np.exp(-dt / self.correlation_time_s)
+        if np.allclose(rho, rho[0, 0], rtol=0.0, atol=1e-12):
+            # Regular message times: one IIR filter over all rows at once.
+            r = float(rho[0, 0])
+            x = np.empty_like(eps)
+            x[:, 0] = eps[:, 0]
+            x[:, 1:] = lfilter(
+                [math.sqrt(1.0 - r * r)], [1.0, -r], eps[:, 1:], axis=1, zi=r * eps[:, :1]
+            )[0]
+        else:
+            gain = np.sqrt(1.0 - rho * rho)
+            x = np.empty_like(eps)
+            x[:, 0] = eps[:, 0]
+            for k in range(1, rows.shape[1]):
+                x[:, k] = rho[:, k - 1] * x[:, k - 1] + gain[:, k - 1] * eps[:, k]
+        return x.reshape(t.shape)
+
+    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
+        x = self.latent_path(times_s, runs)
+        return np.asarray(self.model.ppf(_u_from_latent(x)), dtype=float).reshape(x.shape)
+
+
+class HoldProcess(DelayProcess):
+    """A draw held until the next event of a Poisson process of rate 1/tau.
+
+    Between messages ``dt`` apart the delay is redrawn with probability ``1 - exp(-dt/tau)``
+    (always for the first message), so the delay's autocorrelation is ``exp(-dt/tau)``. A
+    cycling trace advances to its next value at each redraw.
+    """
+
+    mode = "hold"
+
+    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any) -> None:
+        super().__init__(model, correlation_time_s, seed)
+        self._inner = IndependentProcess(model, 0.0, self.rng)
+        self._value = 0.0
+
+    def next(self, arrival_time_s: float) -> float:
+        dt = self._dt(arrival_time_s)
+        if math.isinf(dt) or self.rng.random() >= math.exp(-dt / self.correlation_time_s):
+            self._value = self._inner.next(arrival_time_s)
+        return self._value
+
+    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
+        t = _as_times(times_s, runs)
+        rows = t.reshape(-1, t.shape[-1])
+        stay = np.exp(-np.diff(rows, axis=1) / self.correlation_time_s)
+        redraw = np.ones(rows.shape, dtype=bool)
+        redraw[:, 1:] = self.rng.random(stay.shape) >= stay
+        segment = np.cumsum(redraw, axis=1) - 1
+        draws = self.model.sample(self.rng, rows.shape)
+        return np.take_along_axis(draws, segment, axis=1).reshape(t.shape)
+
+
+_PROCESSES: dict[str, type[DelayProcess]] = {
+    "independent": IndependentProcess,
+    "ar1": AR1Process,
+    "hold": HoldProcess,
+}
+
+
+def make_process(
+    model: DelayModel | str,
+    mode: str = "independent",
+    correlation_time_s: float | None = None,
+    seed: Any = None,
+) -> DelayProcess:
+    """A seeded per-message delay process.
+
+    Parameters
+    ----------
+    model : DelayModel or str
+        The marginal distribution (a spec string is parsed).
+    mode : {"independent", "ar1", "hold"}
+        ``independent`` draws (messages may overtake each other), ``ar1`` (Gaussian copula
+        over AR(1)), ``hold`` (draws held for exponential times).
+    correlation_time_s : float
+        tau > 0, required for ``ar1`` and ``hold``: the latent's correlation between messages
+        ``dt`` apart is ``exp(-dt/tau)``.
+    seed
+        Anything `numpy.random.default_rng` accepts.
+    """
+    if isinstance(model, str):
+        model = parse_delay(model)
+    if mode not in _PROCESSES:
+        raise ConfigError(f"unknown delay process mode {mode!r} (known: {', '.join(_PROCESSES)})")
+    tau = 0.0
+    if mode != "independent":
+        if correlation_time_s is None:
+            raise ConfigError(f"delay process mode {mode!r} needs a correlation time")
+        tau = float(correlation_time_s)
+        if not (math.isfinite(tau) and tau > 0):
+            raise ConfigError(
+                f"correlation time must be a positive number of seconds, got {correlation_time_s!r}"
+            )
+    return _PROCESSES[mode](model, tau, seed)
+
+
+def ordered_release(arrival_s: ArrayLike, delay_s: ArrayLike) -> np.ndarray:
+    """Release times on a link that keeps order (FIFO, e.g. TCP).
+
+    A message leaves at ``arrival + delay`` unless an earlier message is still held, in which
+    case it leaves right after it: ``release_k = max(arrival_k + delay_k, release_{k-1})``.
+    Works along the last axis.
+    """
+    target = np.asarray(arrival_s, dtype=float) + np.asarray(delay_s, dtype=float)
+    return np.maximum.accumulate(target, axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Loss models
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LossModel(ABC):
+    """Which messages the link drops. Build one with `parse_loss`."""
+
+    @property
+    @abstractmethod
+    def spec(self) -> str:
+        """Canonical spec; ``parse_loss(m.spec) == m``."""
+
+    @abstractmethod
+    def loss_rate(self) -> float:
+        """Stationary fraction of messages lost."""
+
+    @abstractmethod
+    def sample(self, rng: np.random.Generator, size: int | tuple[int, ...]) -> np.ndarray:
+        """Boolean array, True = lost; each row along the last axis is one message sequence
+        starting in the stationary state."""
+
+    def process(self, seed: Any = None) -> LossProcess:
+        """A stateful per-message loss sequence (`LossProcess.next`)."""
+        return LossProcess(self, seed)
+
+    def __str__(self) -> str:
+        return self.spec
+
+
+def _shape(size: int | tuple[int, ...]) -> tuple[int, ...]:
+    return (size,) if isinstance(size, (int, np.integer)) else tuple(size)
+
+
+@dataclass(frozen=True)
+class NoLoss(LossModel):
+    """Nothing is lost."""
+
+    @property
+    def spec(self) -> str:
+        return "none"
+
+    def loss_rate(self) -> float:
+        return 0.0
+
+    def sample(self, rng: np.random.Generator, size: int | tuple[int, ...]) -> np.ndarray:
+        return np.zeros(_shape(size), dtype=bool)
+
+
+@dataclass(frozen=True)
+class BernoulliLoss(LossModel):
+    """Each message is lost independently with probability ``p``."""
+
+    p: float
+
+    @property
+    def spec(self) -> str:
+        return f"bernoulli:p={_fmt(self.p)}"
+
+    def loss_rate(self) -> float:
+        return self.p
+
+    def sample(self, rng: np.random.Generator, size: int | tuple[int, ...]) -> np.ndarray:
+        return rng.random(_shape(size)) < self.p
+
+
+@dataclass(frozen=True)
+class GilbertLoss(LossModel):
+    """Gilbert-Elliott: good/bad Markov chain, one step per message.
+
+    Attributes
+    ----------
+    p, r : float
+        P(good -> bad) and P(bad -> good) per message.
+    h, k : float
+        Probability that a message gets through in the bad and in the good state.
+    """
+
+    p: float
+    r: float
+    h: float = 0.0
+    k: float = 1.0
+
+    @property
+    def spec(self) -> str:
+        return f"gilbert:p={_fmt(self.p)},r={_fmt(self.r)},h={_fmt(self.h)},k={_fmt(self.k)}"
+
+    @property
+    def bad_fraction(self) -> float:
+        """Stationary probability of the bad state, p / (p + r)."""
+        return self.p / (self.p + self.r)
+
+    def loss_rate(self) -> float:
+        b = self.bad_fraction
+        return b * (1.0 - self.h) + (1.0 - b) * (1.0 - self.k)
+
+    def states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """One chain of ``n`` states (True = bad), from the stationary distribution."""
+        if self.p == 0.0:
+            return np.zeros(n, dtype=bool)
+        if self.r == 0.0:
+            return np.ones(n, dtype=bool)
+        bad = bool(rng.random() < self.bad_fraction)
+        pieces: list[np.ndarray] = []
+        total = 0
+        # Sojourns are geometric; draw them in batches of pairs until n messages are covered.
+        pairs = int(n * self.p * self.r / (self.p + self.r) * 1.2) + 8
+        while total < n:
+            first = rng.geometric(self.r if bad else self.p, pairs)
+            second = rng.geometric(self.p if bad else self.r, pairs)
+            lengths = np.column_stack((first, second)).ravel()
+            flags = np.tile([bad, not bad], pairs)
+            pieces.append(np.repeat(flags, lengths))
+            total += int(lengths.sum())
+        return np.concatenate(pieces)[:n]
+
+    def sample(self, rng: np.random.Generator, size: int | tuple[int, ...]) -> np.ndarray:
+        shape = _shape(size)
+        if not shape:
+            return self.sample(rng, 1).reshape(())
+        n = shape[-1]
+        rows = int(np.prod(shape[:-1], dtype=int))
+        bad = np.empty((rows, n), dtype=bool)
+        for i in range(rows):
+            bad[i] = self.states(rng, n)
+        u = rng.random((rows, n))
+        lost = np.where(bad, u >= self.h, u >= self.k)
+        return lost.reshape(shape)
+
+
+class LossProcess:
+    """Per-message loss decisions from a `LossModel`, seeded."""
+
+    def __init__(self, model: LossModel, seed: Any = None) -> None:
+        self.model = model
+        self.rng = np.random.default_rng(seed)
+        self._bad: bool | None = None
+
+    def next(self) -> bool:
+        """True if the next message is lost."""
+        m = self.model
+        if isinstance(m, NoLoss):
+            return False
+        if isinstance(m, BernoulliLoss):
+            return bool(self.rng.random() < m.p)
+        assert isinstance(m, GilbertLoss)
+        if self._bad is None:
+            self._bad = bool(m.states(self.rng, 1)[0])
+        else:
+            switch = self.rng.random() < (m.r if self._bad else m.p)
+            self._bad = self._bad != switch
+        return bool(self.rng.random() >= (m.h if self._bad else m.k))
+
+
+def parse_loss(spec: str) -> LossModel:
+    """Build a `LossModel` from ``none``, ``bernoulli:p=P`` or ``gilbert:p=,r=[,h=][,k=]``."""
+    name, bare, kw = _split(spec, "loss")
+    if bare:
+        raise ConfigError(f"loss spec {spec!r}: {name} takes key=value parameters, not {bare[0]!r}")
+
+    def prob(key: str) -> float:
+        value = _number(spec, key, kw[key])
+        if value > 1.0:
+            raise ConfigError(f"spec {spec!r}: {key}={kw[key]!r} is a probability, must be <= 1")
+        return value
+
+    if name == "none":
+        _check_keys(spec, kw, ())
+        return NoLoss()
+    if name == "bernoulli":
+        _check_keys(spec, kw, ("p",))
+        _require(spec, kw, ("p",))
+        return BernoulliLoss(prob("p"))
+    if name == "gilbert":
+        _check_keys(spec, kw, ("p", "r", "h", "k"))
+        _require(spec, kw, ("p", "r"))
+        p, r = prob("p"), prob("r")
+        if p == 0.0 and r == 0.0:
+            raise ConfigError(f"loss spec {spec!r}: p and r cannot both be 0")
+        h = prob("h") if "h" in kw else 0.0
+        k = prob("k") if "k" in kw else 1.0
+        return GilbertLoss(p, r, h, k)
+    raise ConfigError(
+        f"loss spec {spec!r}: unknown model {name!r} (known: none, bernoulli, gilbert)"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Linux tc netem distribution tables
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NetemTable:
+    """A model exported as a ``tc netem`` distribution table.
+
+    The kernel draws ``mean + jitter * t / 8192`` with ``t`` a uniformly chosen table entry;
+    install ``text`` as ``NAME.dist`` in tc's lib directory (e.g. /usr/lib/tc, or
+    ``TC_LIB_DIR``) and run ``tc qdisc add dev DEV root netem`` + `tc_args`.
+
+    Attributes
+    ----------
+    text : str
+        The ``.dist`` file: a ``#`` comment line, then the entries eight to a line.
+    table : numpy.ndarray
+        The int16 entries.
+    mean_s, jitter_s : float
+        The ``delay MEAN JITTER`` to pass to tc (jitter is the normalising sigma).
+    clipped_fraction : float
+        Probability mass of the model outside the int16 range of the table.
+    table_mean_s, table_max_s : float
+        Mean and largest delay netem will actually draw from this table.
+    warning : str
+        What the table clips, or "" when it clips nothing.
+    """
+
+    text: str
+    table: np.ndarray = field(repr=False)
+    mean_s: float
+    jitter_s: float
+    clipped_fraction: float
+    table_mean_s: float
+    table_max_s: float
+    warning: str
+
+    def tc_args(self, name: str) -> str:
+        """``delay MEANus JITTERus distribution NAME`` for ``tc qdisc ... netem``."""
+        return f"delay {self.mean_s * 1e6:.0f}us {self.jitter_s * 1e6:.0f}us distribution {name}"
+
+    def __str__(self) -> str:
+        return self.text
+
+
+def netem_table(
+    model: DelayModel | str, jitter_s: float | None = None, size: int = NETEM_TABLE_SIZE
+) -> NetemTable:
+    """Export a delay model as an iproute2 ``.dist`` table for ``tc netem``.
+
+    Entry ``i`` is ``round(8192 * (F^-1((i + 1/2) / size) - mean) / jitter)`` clipped to int16,
+    with ``F^-1`` the model's quantile function: the table is the normalised inverse CDF at
+    the midpoints of ``size`` equal-probability cells, so a uniformly drawn entry reproduces
+    the model (iproute2's own normal.dist uses the same layout). ``jitter_s`` defaults to the
+    model's standard deviation, which limits the table to about mean +/- 4 sigma; pass a larger
+    one to keep more of a long tail at a coarser resolution (jitter/8192 per step).
+    """
+    if isinstance(model, str):
+        model = parse_delay(model)
+    if not (1 <= size <= 16384):
+        raise ConfigError(f"netem tables hold 1..16384 entries, got {size}")
+    mean = model.mean()
+    sigma = model.std() if jitter_s is None else float(jitter_s)
+    if not (math.isfinite(sigma) and sigma > 0):
+        raise ConfigError(
+            f"netem needs a positive jitter; model {model.spec} has sigma {sigma!r} "
+            "(use plain 'delay MEAN' for a constant)"
+        )
+    q = (np.arange(size) + 0.5) / size
+    z = (np.asarray(model.ppf(q)) - mean) / sigma * NETEM_DIST_SCALE
+    lo, hi = np.iinfo(np.int16).min, np.iinfo(np.int16).max
+    table = np.clip(np.rint(z), lo, hi).astype(np.int16)
+    low_s = mean + sigma * lo / NETEM_DIST_SCALE
+    high_s = mean + sigma * hi / NETEM_DIST_SCALE
+    below = float(model.cdf(np.nextafter(low_s, -math.inf))) if low_s > 0 else 0.0
+    above = 1.0 - float(model.cdf(high_s))
+    clipped = below + above
+    table_s = mean + sigma * table.astype(float) / NETEM_DIST_SCALE
+    table_mean, table_max = float(np.mean(table_s)), float(np.max(table_s))
+    warning = ""
+    if clipped > 0:
+        warning = (
+            f"netem's int16 table spans mean {mean:.6g} s +/- {hi / NETEM_DIST_SCALE:.2f} x "
+            f"jitter {sigma:.6g} s = [{max(low_s, 0.0):.6g}, {high_s:.6g}] s and clips "
+            f"{clipped:.3g} of the model's probability ({above:.3g} above {high_s:.6g} s"
+            + (f", {below:.3g} below {low_s:.6g} s" if below > 0 else "")
+            + f"); netem's largest delay is {table_max:.6g} s and its mean {table_mean:.6g} s "
+            f"(model {mean:.6g} s). A larger jitter_s widens the range."
+        )
+    lines = [f"# netem distribution table for {model.spec}: mean {mean!r} s, jitter {sigma!r} s"]
+    for start in range(0, size, 8):
+        lines.append(" " + " ".join(str(v) for v in table[start : start + 8]))
+    return NetemTable(
+        text="\n".join(lines) + "\n",
+        table=table,
+        mean_s=mean,
+        jitter_s=sigma,
+        clipped_fraction=clipped,
+        table_mean_s=table_mean,
+        table_max_s=table_max,
+        warning=warning,
+    )

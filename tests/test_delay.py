@@ -1,0 +1,652 @@
+"""Delay models, order-keeping delay processes, loss models and the tc netem table export.
+
+Statistical checks run at fixed seeds (so they cannot fail by chance) against thresholds of
+about the 0.1 % critical value of their statistic (so a wrong distribution cannot pass by
+luck); where draws are correlated the threshold uses a lower bound on the effective sample
+size, not the raw count.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import special, stats
+
+from hil.delay import (
+    DEFAULT_DELAY_SPEC,
+    NETEM_DIST_SCALE,
+    BernoulliLoss,
+    ConstDelay,
+    GammaDelay,
+    GilbertLoss,
+    NoLoss,
+    TraceDelay,
+    make_process,
+    netem_table,
+    ordered_release,
+    parse_delay,
+    parse_loss,
+)
+from hil.errors import ConfigError
+
+# Kolmogorov distribution: P(sqrt(n) * KS > 1.95) ~ 0.001.
+KS_CRIT = 1.95
+
+
+def ks(sample: np.ndarray, cdf) -> float:
+    return float(stats.kstest(np.ravel(sample), cdf).statistic)
+
+
+# ---------------------------------------------------------------------------------------------
+# Parsing and canonical specs
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("spec", "canonical"),
+    [
+        ("const:0.03", "const:0.03"),
+        ("const:value=0.03", "const:0.03"),
+        ("gamma:shape=2,scale=0.01,loc=0.01", "gamma:shape=2,scale=0.01,loc=0.01"),
+        ("gamma:shape=2,scale=0.01", "gamma:shape=2,scale=0.01,loc=0"),
+        ("gamma:mean=0.03,min=0.01", "gamma:shape=2,scale=0.01,loc=0.01"),
+        ("gamma:mean=0.03,min=0.01,shape=4", "gamma:shape=4,scale=0.005,loc=0.01"),
+        (" Gamma : shape=2 , scale=0.01 ", "gamma:shape=2,scale=0.01,loc=0"),
+        ("uniform:low=0.01,high=0.05", "uniform:low=0.01,high=0.05"),
+        ("normal:mean=0.03,std=0.005", "normal:mean=0.03,std=0.005"),
+        ("lognormal:mu=-4,sigma=0.5", "lognormal:mu=-4,sigma=0.5,loc=0"),
+        ("gamma:shape=2,scale=0.01,factor=1.5", "gamma:shape=2,scale=0.01,loc=0,factor=1.5"),
+        ("const:0.03,quantum=0.01", "const:0.03,quantum=0.01"),
+        ("const:0.03,quantum=0.01,round=up", "const:0.03,quantum=0.01"),
+        ("const:0.03,round=nearest,quantum=0.01", "const:0.03,quantum=0.01,round=nearest"),
+    ],
+)
+def test_canonical_spec_parses_back_to_an_equal_model(spec: str, canonical: str) -> None:
+    model = parse_delay(spec)
+    assert model.spec == canonical
+    again = parse_delay(model.spec)
+    assert again == model and hash(again) == hash(model)
+    assert str(model) == canonical
+
+
+def test_default_is_the_papers_gamma() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    assert isinstance(model, GammaDelay)
+    assert (model.shape, model.scale, model.loc) == (2.0, 0.01, 0.01)
+    assert model.mean() == pytest.approx(0.03, rel=1e-12)
+    assert model.ppf(0.0) == pytest.approx(0.01)
+    # The paper's tau_max = 0.11 s sits at the 99.95th percentile with shape 2.
+    assert model.cdf(0.11) == pytest.approx(1 - 11 * math.exp(-10), rel=1e-9)
+
+
+def test_lognormal_mean_std_form_gives_that_mean_and_std() -> None:
+    model = parse_delay("lognormal:mean=0.03,std=0.01,loc=0.01")
+    assert model.spec.startswith("lognormal:mu=")
+    assert model.mean() == pytest.approx(0.03, rel=1e-12)
+    assert model.std() == pytest.approx(0.01, rel=1e-12)
+    assert model.scipy_dist.mean() == pytest.approx(0.03, rel=1e-12)
+    assert parse_delay(model.spec) == model
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ("", "empty"),
+        ("pareto:alpha=2", "unknown model 'pareto'"),
+        ("gamma:shape=2", "missing parameter.*scale"),
+        ("gamma:shape=2,scale=0.01,shift=1", "unknown parameter.*shift"),
+        ("gamma:shape=two,scale=0.01", "shape='two' is not a number"),
+        ("gamma:shape=2,scale=-0.01", "scale='-0.01' must be greater than 0"),
+        ("gamma:shape=0,scale=0.01", "shape='0' must be greater than 0"),
+        ("gamma:shape=2,scale=0.01,loc=-1", "loc='-1' must be at least 0"),
+        ("gamma:shape=2,scale=nan", "not finite"),
+        ("gamma:mean=0.01,min=0.03", "mean=0.01 must exceed min=0.03"),
+        ("gamma:mean=0.03,min=0.01,scale=0.01", "either mean/min or scale/loc"),
+        ("gamma:mean=0.03", "missing parameter.*min"),
+        ("gamma:0.03", "key=value parameters"),
+        ("const:", "missing parameter.*value"),
+        ("const:-0.01", "value='-0.01' must be at least 0"),
+        ("const:0.01,0.02", "one bare argument"),
+        ("uniform:low=0.05,high=0.01", "high=0.01 must exceed low=0.05"),
+        ("normal:mean=0.03,std=0", "std='0' must be greater than 0"),
+        ("lognormal:mu=-4,sigma=0.5,mean=0.03,std=0.01", "either mean/std or mu/sigma"),
+        ("lognormal:mean=0.01,std=0.01,loc=0.02", "must exceed loc"),
+        ("const:0.03,factor=0", "factor='0' must be greater than 0"),
+        ("const:0.03,quantum=-0.01", "quantum='-0.01'"),
+        ("const:0.03,round=nearest", "round= needs a quantum"),
+        ("const:0.03,quantum=0.01,round=down", "round='down'"),
+        ("gamma:shape=2,shape=3,scale=1", "'shape' given twice"),
+        ("gamma:shape=2,,scale=1", "empty argument"),
+        ("trace:", "needs a file"),
+        ("trace:/nonexistent/rtt.csv", "cannot read trace file '/nonexistent/rtt.csv'"),
+    ],
+)
+def test_bad_specs_raise_config_error_naming_the_part(spec: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        parse_delay(spec)
+
+
+def test_config_error_is_a_value_error() -> None:
+    with pytest.raises(ValueError):
+        parse_delay("nope:1")
+
+
+# ---------------------------------------------------------------------------------------------
+# Distributions against scipy
+# ---------------------------------------------------------------------------------------------
+
+PARAMETRIC = [
+    "gamma:shape=2,scale=0.01,loc=0.01",
+    "gamma:shape=0.7,scale=0.02,loc=0,factor=1.5",
+    "uniform:low=0.01,high=0.05",
+    "normal:mean=0.03,std=0.005",
+    "normal:mean=0.01,std=0.01",  # heavy truncation: 16 % of the normal lies below 0
+    "lognormal:mu=-4,sigma=0.5,loc=0.005",
+]
+
+
+@pytest.mark.parametrize("spec", PARAMETRIC)
+def test_ppf_cdf_mean_std_match_scipy(spec: str) -> None:
+    model = parse_delay(spec)
+    ref = model.scipy_dist
+    q = np.linspace(0.001, 0.999, 101)
+    np.testing.assert_allclose(model.ppf(q), ref.ppf(q), rtol=1e-9)
+    x = ref.ppf(q)
+    np.testing.assert_allclose(model.cdf(x), q, rtol=1e-8, atol=1e-12)
+    assert model.mean() == pytest.approx(float(ref.mean()), rel=1e-9)
+    assert model.std() == pytest.approx(float(ref.std()), rel=1e-9)
+
+
+@pytest.mark.parametrize("spec", PARAMETRIC)
+def test_samples_follow_the_distribution(spec: str) -> None:
+    model = parse_delay(spec)
+    draws = model.sample(np.random.default_rng(7), (40, 500))
+    assert draws.shape == (40, 500) and draws.dtype == np.float64
+    assert np.all(draws >= 0)
+    assert ks(draws, model.scipy_dist.cdf) <= KS_CRIT / math.sqrt(draws.size)
+
+
+def test_ks_check_has_power_against_a_nearby_gamma() -> None:
+    # The sample test above would reject a shape-2.3 gamma of the same mean: it is not vacuous.
+    wrong = GammaDelay(2.3, 0.02 / 2.3, 0.01).sample(np.random.default_rng(7), 20_000)
+    target = parse_delay(DEFAULT_DELAY_SPEC)
+    assert ks(wrong, target.cdf) > 1.5 * KS_CRIT / math.sqrt(20_000)
+
+
+def test_sampling_is_seeded() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    a = model.sample(np.random.default_rng(3), 100)
+    b = model.sample(np.random.default_rng(3), 100)
+    c = model.sample(np.random.default_rng(4), 100)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_const() -> None:
+    model = parse_delay("const:0.03")
+    assert np.all(model.sample(np.random.default_rng(0), (3, 4)) == 0.03)
+    assert model.mean() == 0.03 and model.std() == 0.0
+    assert model.cdf(0.029) == 0.0 and model.cdf(0.03) == 1.0
+    assert model.ppf(0.5) == 0.03
+    assert model.scipy_dist is None
+
+
+# ---------------------------------------------------------------------------------------------
+# Factor, quantum, split
+# ---------------------------------------------------------------------------------------------
+
+
+def test_factor_multiplies_every_delay() -> None:
+    base = parse_delay(DEFAULT_DELAY_SPEC)
+    big = base.scaled(1.5)
+    assert big == parse_delay(DEFAULT_DELAY_SPEC + ",factor=1.5")
+    assert big.spec == "gamma:shape=2,scale=0.01,loc=0.01,factor=1.5"
+    a = base.sample(np.random.default_rng(1), 1000)
+    b = big.sample(np.random.default_rng(1), 1000)
+    np.testing.assert_allclose(b, 1.5 * a, rtol=1e-15)
+    assert big.mean() == pytest.approx(0.045)
+    assert big.ppf(0.3) == pytest.approx(1.5 * base.ppf(0.3))
+    assert big.cdf(1.5 * 0.04) == pytest.approx(base.cdf(0.04))
+    assert big.scaled(2.0).factor == 3.0
+    with pytest.raises(ConfigError, match="positive"):
+        base.scaled(0.0)
+
+
+def test_quantum_rounds_up_by_default() -> None:
+    raw = parse_delay(DEFAULT_DELAY_SPEC)
+    quant = parse_delay(DEFAULT_DELAY_SPEC + ",quantum=0.01")
+    a = raw.sample(np.random.default_rng(2), 50_000)
+    b = quant.sample(np.random.default_rng(2), 50_000)
+    steps = b / 0.01
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)
+    assert np.all(b >= a - 1e-12) and np.all(b - a < 0.01 + 1e-12)
+    # The minimum 0.01 s stays 0.01 s (no float error pushes it to 0.02 s).
+    assert parse_delay("const:0.03,quantum=0.01").sample(np.random.default_rng(0), 1)[0] == 0.03
+    assert quant.ppf(0.0) == pytest.approx(0.01)
+    # Exact discrete mean/std against the sample (SE ~ 6e-5 s).
+    assert quant.mean() == pytest.approx(b.mean(), abs=3e-4)
+    assert quant.std() == pytest.approx(b.std(), abs=3e-4)
+    assert quant.mean() == pytest.approx(raw.mean() + 0.005, abs=3e-4)
+    # cdf at the grid is the fraction of draws at or below it.
+    for g in (0.01, 0.02, 0.03, 0.05, 0.08):
+        assert quant.cdf(g) == pytest.approx(np.mean(b <= g + 1e-12), abs=0.01)
+        assert quant.cdf(g + 0.004) == quant.cdf(g)
+
+
+def test_quantum_nearest() -> None:
+    quant = parse_delay("uniform:low=0,high=0.1,quantum=0.01,round=nearest")
+    b = quant.sample(np.random.default_rng(5), 100_000)
+    values, counts = np.unique(np.round(b, 9), return_counts=True)
+    np.testing.assert_allclose(values, np.arange(11) * 0.01, atol=1e-12)
+    # Half-width end cells, full-width inner cells.
+    expected = np.r_[0.05, np.full(9, 0.1), 0.05]
+    np.testing.assert_allclose(counts / b.size, expected, atol=0.004)
+    assert quant.mean() == pytest.approx(0.05, abs=1e-12)
+    assert quant.cdf(0.0) == pytest.approx(0.05)
+    assert quant.ppf(0.5) == pytest.approx(0.05)
+
+
+def test_huge_grid_falls_back_to_sheppard() -> None:
+    model = parse_delay("gamma:shape=2,scale=1,quantum=1e-9")
+    assert model.mean() == pytest.approx(2.0 + 0.5e-9, rel=1e-12)
+    assert model.std() == pytest.approx(math.sqrt(2.0), rel=1e-12)
+
+
+def test_gamma_split_sums_exactly_to_the_rtt_gamma() -> None:
+    rtt = parse_delay(DEFAULT_DELAY_SPEC + ",factor=1.2")
+    up, down = rtt.split(0.25)
+    assert up.spec == "gamma:shape=0.5,scale=0.01,loc=0.0025,factor=1.2"
+    assert down.spec == "gamma:shape=1.5,scale=0.01,loc=0.0075,factor=1.2"
+    rng = np.random.default_rng(11)
+    total = up.sample(rng, 30_000) + down.sample(rng, 30_000)
+    assert ks(total, rtt.scipy_dist.cdf) <= KS_CRIT / math.sqrt(total.size)
+    assert up.mean() + down.mean() == pytest.approx(rtt.mean(), rel=1e-12)
+
+
+def test_const_split_and_one_sided_splits() -> None:
+    up, down = parse_delay("const:0.03").split(0.5)
+    assert (up.spec, down.spec) == ("const:0.015", "const:0.015")
+    normal = parse_delay("normal:mean=0.03,std=0.005")
+    assert normal.split(0.5) == (normal, ConstDelay(0.0))
+    assert normal.split(0.2) == (ConstDelay(0.0), normal)
+    quant = parse_delay(DEFAULT_DELAY_SPEC + ",quantum=0.01")
+    assert quant.split(0.7) == (quant, ConstDelay(0.0))
+    gamma = parse_delay(DEFAULT_DELAY_SPEC)
+    assert gamma.split(1.0) == (gamma, ConstDelay(0.0))
+    assert gamma.split(0.0) == (ConstDelay(0.0), gamma)
+    with pytest.raises(ConfigError, match="fraction"):
+        gamma.split(1.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Traces
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def trace_file(tmp_path: Path) -> Path:
+    path = tmp_path / "rtt.csv"
+    path.write_text("rtt_s\n0.01\n0.02\n# a comment\n0.03\n\n0.05\n0.04\n")
+    return path
+
+
+def test_trace_cycles_in_order_from_a_random_offset(trace_file: Path) -> None:
+    model = parse_delay(f"trace:{trace_file}")
+    assert isinstance(model, TraceDelay)
+    assert model.spec == f"trace:{trace_file}"
+    values = np.array([0.01, 0.02, 0.03, 0.05, 0.04])
+    np.testing.assert_array_equal(model.values, values)
+    rows = model.sample(np.random.default_rng(0), (6, 12))
+    starts = set()
+    for row in rows:
+        start = int(np.flatnonzero(values == row[0])[0])
+        starts.add(start)
+        np.testing.assert_array_equal(row, values[(start + np.arange(12)) % 5])
+    assert len(starts) > 1  # Monte Carlo runs do not all replay the same stretch
+    proc = make_process(model, "independent", seed=1)
+    seq = [proc.next(0.001 * i) for i in range(10)]
+    start = int(np.flatnonzero(values == seq[0])[0])
+    np.testing.assert_array_equal(seq, values[(start + np.arange(10)) % 5])
+
+
+def test_trace_resample_and_empirical_distribution(trace_file: Path) -> None:
+    model = parse_delay(f"trace:{trace_file},mode=resample,factor=2")
+    assert model.spec == f"trace:{trace_file},mode=resample,factor=2"
+    assert parse_delay(model.spec) == model
+    draws = model.sample(np.random.default_rng(0), 50_000)
+    values, counts = np.unique(draws, return_counts=True)
+    np.testing.assert_allclose(values, [0.02, 0.04, 0.06, 0.08, 0.10])
+    np.testing.assert_allclose(counts / draws.size, 0.2, atol=0.01)
+    assert model.mean() == pytest.approx(0.06)
+    assert model.std() == pytest.approx(2 * np.std([0.01, 0.02, 0.03, 0.04, 0.05]))
+    assert model.cdf(0.059) == pytest.approx(0.4) and model.cdf(0.06) == pytest.approx(0.6)
+    assert model.ppf(0.4) == pytest.approx(0.04) and model.ppf(0.41) == pytest.approx(0.06)
+    assert model.ppf(1.0) == pytest.approx(0.10) and model.ppf(0.0) == pytest.approx(0.02)
+
+
+@pytest.mark.parametrize(
+    ("content", "match"),
+    [
+        ("", "holds no delays"),
+        ("rtt\n", "holds no delays"),
+        ("0.01\nabc\n", "line 2: 'abc' is not a number"),
+        ("0.01\n-0.02\n", "line 2: delay '-0.02' must be finite and >= 0"),
+        ("0.01,0.02\n", "line 1: expected one column"),
+    ],
+)
+def test_bad_trace_files(tmp_path: Path, content: str, match: str) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_text(content)
+    with pytest.raises(ConfigError, match=match):
+        parse_delay(f"trace:{path}")
+
+
+def test_bad_trace_mode(trace_file: Path) -> None:
+    with pytest.raises(ConfigError, match="mode='shuffle'"):
+        parse_delay(f"trace:{trace_file},mode=shuffle")
+
+
+# ---------------------------------------------------------------------------------------------
+# Delay processes
+# ---------------------------------------------------------------------------------------------
+
+DT = 0.0005  # the plant's 2 kHz uplink
+
+
+def test_ar1_marginal_is_the_target() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    n, tau = 200_000, 0.001
+    times = np.arange(n) * DT
+    proc = make_process(model, "ar1", correlation_time_s=tau, seed=21)
+    path = proc.sample_path(times)
+    rho = math.exp(-DT / tau)
+    # Indicators of a monotone function of a Gaussian AR(1) correlate at lag j by at most
+    # rho**j (the maximal correlation of a bivariate normal is |rho|), so the empirical CDF
+    # has the variance of at least n (1 - rho) / (1 + rho) independent draws.
+    ess = n * (1 - rho) / (1 + rho)
+    assert ess > 45_000
+    threshold = KS_CRIT / math.sqrt(ess)
+    assert ks(path, model.cdf) <= min(threshold, 0.03)
+    # The same check rejects a latent of the wrong variance (forgetting sqrt(1 - rho**2)).
+    latent = proc.latent_path(times) * math.sqrt(1.6)
+    wrong = model.ppf(special.ndtr(latent))
+    assert ks(wrong, model.cdf) > 3 * threshold
+
+
+def test_ar1_lag_correlation_is_rho() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    n, tau = 200_000, 0.002
+    rho = math.exp(-DT / tau)
+    proc = make_process(model, "ar1", correlation_time_s=tau, seed=5)
+    times = np.arange(n) * DT
+    latent = proc.latent_path(times)
+    assert np.corrcoef(latent[:-1], latent[1:])[0, 1] == pytest.approx(rho, abs=0.01)
+    assert np.var(latent) == pytest.approx(1.0, abs=0.05)
+    path = proc.sample_path(times)
+    spearman = stats.spearmanr(path[:-1], path[1:]).statistic
+    assert spearman == pytest.approx(6 / math.pi * math.asin(rho / 2), abs=0.01)
+
+
+def test_ar1_irregular_times_use_exp_of_each_gap() -> None:
+    # Alternating gaps of 0.5 ms and 5 ms exercise the per-step branch.
+    tau = 0.004
+    gaps = np.tile([0.0005, 0.005], 50_000)
+    times = np.concatenate(([0.0], np.cumsum(gaps)))
+    proc = make_process(DEFAULT_DELAY_SPEC, "ar1", correlation_time_s=tau, seed=8)
+    x = proc.latent_path(times)
+    short = np.corrcoef(x[0:-1:2], x[1::2])[0, 1]
+    long = np.corrcoef(x[1:-1:2], x[2::2])[0, 1]
+    assert short == pytest.approx(math.exp(-0.0005 / tau), abs=0.01)
+    assert long == pytest.approx(math.exp(-0.005 / tau), abs=0.01)
+
+
+def test_ar1_runs_are_independent_rows() -> None:
+    proc = make_process(DEFAULT_DELAY_SPEC, "ar1", correlation_time_s=0.01, seed=2)
+    paths = proc.sample_path(np.arange(2000) * DT, runs=50)
+    assert paths.shape == (50, 2000)
+    corr = np.corrcoef(paths[:, -1], paths[:, -2])[0, 1]  # within a run: strongly correlated
+    across = np.corrcoef(paths[:-1, -1], paths[1:, -1])[0, 1]
+    assert corr > 0.9 and abs(across) < 0.4
+
+
+def test_ar1_next_follows_the_marginal_and_refuses_time_going_back() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    tau = 0.001
+    proc = make_process(model, "ar1", correlation_time_s=tau, seed=4)
+    n = 20_000
+    seq = np.array([proc.next(k * DT) for k in range(n)])
+    rho = math.exp(-DT / tau)
+    assert ks(seq, model.cdf) <= KS_CRIT / math.sqrt(n * (1 - rho) / (1 + rho))
+    assert stats.spearmanr(seq[:-1], seq[1:]).statistic == pytest.approx(
+        6 / math.pi * math.asin(rho / 2), abs=0.03
+    )
+    with pytest.raises(ValueError, match="before the previous"):
+        proc.next(0.0)
+
+
+def test_hold_keeps_a_draw_for_exponential_times() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    n, tau = 200_000, 0.005
+    stay = math.exp(-DT / tau)
+    proc = make_process(model, "hold", correlation_time_s=tau, seed=9)
+    path = proc.sample_path(np.arange(n) * DT)
+    changed = np.mean(np.diff(path) != 0)
+    assert changed == pytest.approx(1 - stay, abs=0.003)
+    assert np.corrcoef(path[:-1], path[1:])[0, 1] == pytest.approx(stay, abs=0.01)
+    # Marginal: the n / (mean hold in messages) independent draws behind the path.
+    draws = n * (1 - stay)
+    assert ks(path, model.cdf) <= KS_CRIT * math.sqrt((1 + stay) / (1 - stay)) / math.sqrt(n)
+    assert draws > 9000
+    seq = [proc.next(k * DT) for k in range(20_000)]
+    assert np.mean(np.diff(seq) != 0) == pytest.approx(1 - stay, abs=0.01)
+
+
+def test_correlated_modes_keep_order_far_more_often() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    times = np.arange(200_000) * DT
+
+    def in_order(mode: str, tau: float | None) -> float:
+        delays = make_process(model, mode, tau, seed=13).sample_path(times)
+        return float(np.mean(np.diff(times + delays) >= 0))
+
+    independent = in_order("independent", None)
+    ar1 = in_order("ar1", 1.0)
+    hold = in_order("hold", 0.1)
+    assert independent < 0.55  # about half the messages would overtake their predecessor
+    assert ar1 > 0.88
+    assert hold > 0.99
+    assert (1 - ar1) < (1 - independent) / 4
+
+
+def test_ordered_release_is_fifo() -> None:
+    arrivals = np.array([0.0, 0.001, 0.002, 0.003])
+    delays = np.array([0.010, 0.002, 0.020, 0.001])
+    np.testing.assert_allclose(
+        ordered_release(arrivals, delays), [0.010, 0.010, 0.022, 0.022]
+    )
+
+
+def test_make_process_validation() -> None:
+    with pytest.raises(ConfigError, match="unknown delay process mode 'ar2'"):
+        make_process(DEFAULT_DELAY_SPEC, "ar2", 0.1)
+    with pytest.raises(ConfigError, match="needs a correlation time"):
+        make_process(DEFAULT_DELAY_SPEC, "ar1")
+    with pytest.raises(ConfigError, match="positive"):
+        make_process(DEFAULT_DELAY_SPEC, "hold", -1.0)
+    proc = make_process(DEFAULT_DELAY_SPEC, "independent", seed=0)
+    with pytest.raises(ValueError, match="must not decrease"):
+        proc.sample_path([0.0, 0.002, 0.001])
+
+
+# ---------------------------------------------------------------------------------------------
+# Loss
+# ---------------------------------------------------------------------------------------------
+
+
+def _bursts(lost: np.ndarray) -> np.ndarray:
+    edges = np.diff(np.concatenate(([0], lost.astype(int), [0])))
+    return np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+
+
+def test_loss_specs() -> None:
+    assert parse_loss("none") == NoLoss()
+    assert parse_loss("bernoulli:p=0.01") == BernoulliLoss(0.01)
+    model = parse_loss("gilbert:p=0.01,r=0.3")
+    assert model == GilbertLoss(0.01, 0.3, 0.0, 1.0)
+    assert model.spec == "gilbert:p=0.01,r=0.3,h=0,k=1"
+    for m in (NoLoss(), BernoulliLoss(0.2), model, GilbertLoss(0.1, 0.2, 0.3, 0.9)):
+        assert parse_loss(m.spec) == m
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ("drop:p=0.1", "unknown model 'drop'"),
+        ("bernoulli", "missing parameter.*p"),
+        ("bernoulli:p=1.5", "must be <= 1"),
+        ("bernoulli:p=-0.1", "must be at least 0"),
+        ("gilbert:p=0.1", "missing parameter.*r"),
+        ("gilbert:p=0,r=0", "cannot both be 0"),
+        ("gilbert:p=0.1,r=0.2,q=3", "unknown parameter.*q"),
+        ("none:p=0.1", "unknown parameter"),
+        ("bernoulli:0.1", "key=value"),
+    ],
+)
+def test_bad_loss_specs(spec: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        parse_loss(spec)
+
+
+def test_bernoulli_rate_and_bursts() -> None:
+    model = parse_loss("bernoulli:p=0.05")
+    lost = model.sample(np.random.default_rng(1), 400_000)
+    assert lost.dtype == bool
+    assert lost.mean() == pytest.approx(0.05, abs=0.0015)
+    assert _bursts(lost).mean() == pytest.approx(1 / 0.95, abs=0.02)
+    proc = model.process(seed=2)
+    assert np.mean([proc.next() for _ in range(40_000)]) == pytest.approx(0.05, abs=0.005)
+
+
+def test_gilbert_stationary_rate_and_mean_burst_length() -> None:
+    model = parse_loss("gilbert:p=0.01,r=0.3")
+    assert model.loss_rate() == pytest.approx(0.01 / 0.31)
+    lost = model.sample(np.random.default_rng(3), 1_000_000)
+    assert lost.mean() == pytest.approx(model.loss_rate(), abs=0.003)
+    bursts = _bursts(lost)
+    assert bursts.size > 8000
+    assert bursts.mean() == pytest.approx(1 / 0.3, abs=0.15)  # SE ~ 0.03
+    # Vectorised over runs: every row is its own stationary chain.
+    runs = model.sample(np.random.default_rng(4), (200, 5000))
+    assert runs.shape == (200, 5000)
+    assert runs.mean() == pytest.approx(model.loss_rate(), abs=0.004)
+    assert runs[:, 0].mean() == pytest.approx(model.loss_rate(), abs=0.04)
+    proc = model.process(seed=5)
+    seq = np.array([proc.next() for _ in range(100_000)])
+    assert seq.mean() == pytest.approx(model.loss_rate(), abs=0.008)
+    assert _bursts(seq).mean() == pytest.approx(1 / 0.3, abs=0.4)
+
+
+def test_gilbert_elliott_with_partial_loss_in_each_state() -> None:
+    model = parse_loss("gilbert:p=0.05,r=0.2,h=0.4,k=0.98")
+    expected = 0.2 * 0.6 + 0.8 * 0.02
+    assert model.loss_rate() == pytest.approx(expected)
+    lost = model.sample(np.random.default_rng(6), 1_000_000)
+    assert lost.mean() == pytest.approx(expected, abs=0.004)
+    assert parse_loss("gilbert:p=0,r=0.5").sample(np.random.default_rng(0), 100).sum() == 0
+    assert parse_loss("gilbert:p=0.5,r=0").sample(np.random.default_rng(0), 100).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# tc netem tables
+# ---------------------------------------------------------------------------------------------
+
+
+def _read_dist(text: str) -> np.ndarray:
+    """Parse a .dist file the way iproute2's tc does (skip '#' lines, strtol every token)."""
+    values = []
+    for line in text.splitlines(keepends=True):
+        if line.startswith("\n") or line.startswith("#"):
+            continue
+        values.extend(int(tok, 0) for tok in line.split())
+    return np.asarray(values)
+
+
+def test_netem_table_of_a_normal_reproduces_normal_quantiles() -> None:
+    # mean >> std: the truncation at 0 is below 1e-300 here.
+    model = parse_delay("normal:mean=1,std=0.01")
+    table = netem_table(model)
+    values = _read_dist(table.text)
+    assert values.size == 4096
+    np.testing.assert_array_equal(values, table.table)
+    assert table.mean_s == pytest.approx(1.0) and table.jitter_s == pytest.approx(0.01)
+    z = special.ndtri((np.arange(4096) + 0.5) / 4096)
+    expected = np.clip(np.rint(z * NETEM_DIST_SCALE), -32768, 32767)
+    assert np.max(np.abs(values - expected)) <= 1
+    assert values.min() >= -32768 and values.max() <= 32767
+    # Format: a comment line, then eight entries per line.
+    lines = table.text.splitlines()
+    assert lines[0].startswith("#")
+    assert all(len(line.split()) == 8 for line in lines[1:]) and len(lines) == 513
+    # A 4096-entry normal table reaches |z| = 3.5 only: nothing is clipped.
+    assert table.clipped_fraction < 1e-3
+    assert table.tc_args("hil") == "delay 1000000us 10000us distribution hil"
+
+
+def test_netem_normal_table_agrees_with_iproute2s_normal_dist() -> None:
+    shipped = next(
+        (
+            p
+            for p in (
+                Path("/usr/lib/x86_64-linux-gnu/tc/normal.dist"),
+                Path("/usr/lib/tc/normal.dist"),
+                Path("/usr/share/tc/normal.dist"),
+            )
+            if p.exists()
+        ),
+        None,
+    )
+    if shipped is None:
+        pytest.skip("iproute2's normal.dist is not installed")
+    theirs = _read_dist(shipped.read_text())
+    ours = netem_table(parse_delay("normal:mean=1,std=0.01")).table.astype(int)
+    assert theirs.size == ours.size == 4096
+    # iproute2 samples the inverse CDF at (i + 1/8)/4096 instead of the cell midpoints, which
+    # moves each entry by 3/8 of a cell: allow exactly that (plus rounding) and nothing more.
+    i = np.arange(1, 4095)
+    z_mid = special.ndtri((i + 0.5) / 4096)
+    z_theirs = special.ndtri((i + 0.125) / 4096)
+    allowed = np.abs(z_mid - z_theirs) * NETEM_DIST_SCALE + 3
+    assert np.all(np.abs(ours[i] - theirs[i]) <= allowed)
+    assert abs(np.mean(theirs) - np.mean(ours)) / NETEM_DIST_SCALE < 0.01
+
+
+def test_netem_table_of_the_default_gamma_warns_about_the_clipped_tail() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    table = netem_table(model)
+    top = 0.03 + model.std() * 32767 / NETEM_DIST_SCALE
+    assert table.clipped_fraction == pytest.approx(float(model.scipy_dist.sf(top)), rel=1e-9)
+    assert 0.003 < table.clipped_fraction < 0.005
+    assert "clips" in table.warning and f"{top:.6g}" in table.warning
+    assert table.table_max_s == pytest.approx(top, abs=2e-6)
+    # What netem draws: mean + jitter * t / 8192 for a uniformly chosen entry t.
+    draws = table.mean_s + table.jitter_s * table.table / NETEM_DIST_SCALE
+    assert ks(draws, model.cdf) <= table.clipped_fraction + 1 / 4096 + 1e-4
+    assert np.mean(draws) == pytest.approx(table.table_mean_s)
+    assert table.table_mean_s < model.mean()  # clipping the tail lowers the mean
+    # A wider jitter keeps more of the tail.
+    wide = netem_table(model, jitter_s=3 * model.std())
+    assert wide.clipped_fraction < 1e-6 < table.clipped_fraction
+    assert np.mean(wide.mean_s + wide.jitter_s * wide.table / 8192) == pytest.approx(
+        model.mean(), abs=5e-5
+    )
+
+
+def test_netem_table_without_tail_and_errors() -> None:
+    table = netem_table("uniform:low=0.01,high=0.05")
+    assert table.warning == "" and table.clipped_fraction == 0.0
+    with pytest.raises(ConfigError, match="positive jitter"):
+        netem_table("const:0.03")
+    with pytest.raises(ConfigError, match="16384"):
+        netem_table(DEFAULT_DELAY_SPEC, size=20_000)
