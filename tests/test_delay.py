@@ -463,9 +463,7 @@ def test_correlated_modes_keep_order_far_more_often() -> None:
 def test_ordered_release_is_fifo() -> None:
     arrivals = np.array([0.0, 0.001, 0.002, 0.003])
     delays = np.array([0.010, 0.002, 0.020, 0.001])
-    np.testing.assert_allclose(
-        ordered_release(arrivals, delays), [0.010, 0.010, 0.022, 0.022]
-    )
+    np.testing.assert_allclose(ordered_release(arrivals, delays), [0.010, 0.010, 0.022, 0.022])
 
 
 def test_make_process_validation() -> None:
