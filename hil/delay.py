@@ -60,12 +60,21 @@ defaults it is the simple Gilbert model: loss rate ``P/(P+R)``, mean burst lengt
 
 Ordered delay processes
 -----------------------
-`make_process` turns a model into a per-message delay sequence: ``independent`` draws
-(reorder freely), ``ar1`` (a Gaussian copula over an Ornstein-Uhlenbeck/AR(1) latent process:
-the marginal stays the model's, consecutive delays are correlated with correlation time
-``correlation_time_s``) and ``hold`` (a draw held for exponentially distributed times of mean
-``correlation_time_s``). The correlated modes let a link that cannot reorder (TCP) keep the
-target distribution far better than independent draws; `ordered_release` applies FIFO order.
+`make_process` (or `parse_process` from ``independent``, ``ar1:tau=S``, ``hold:tau=S``,
+``fifo:interval=S``) turns a model into a seeded per-message delay sequence:
+
+``independent``
+    Independent draws; messages may overtake each other (fine for zenoh, which may reorder).
+``ar1``
+    A Gaussian copula over an Ornstein-Uhlenbeck/AR(1) latent process: every delay has the
+    model's distribution, consecutive delays are correlated with correlation time ``tau``.
+``hold``
+    A draw held for exponentially distributed times of mean ``tau``.
+``fifo``
+    The delays an order-keeping queue releases, built so that they have exactly the model's
+    distribution (per-message draws from ``G(x)/G(x+dt)``, then FIFO); never reorders.
+
+`ordered_release` applies FIFO order to any delay sequence (what a TCP link does to it).
 """
 
 from __future__ import annotations
@@ -98,7 +107,12 @@ __all__ = [
     "TraceDelay",
     "parse_delay",
     "DelayProcess",
+    "IndependentProcess",
+    "AR1Process",
+    "HoldProcess",
+    "FifoProcess",
     "make_process",
+    "parse_process",
     "ordered_release",
     "LossModel",
     "NoLoss",
@@ -832,9 +846,8 @@ class DelayProcess(ABC):
 
     mode: str = ""
 
-    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any) -> None:
+    def __init__(self, model: DelayModel, seed: Any) -> None:
         self.model = model
-        self.correlation_time_s = float(correlation_time_s)
         self.rng = np.random.default_rng(seed)
         self._last_t: float | None = None
 
@@ -864,8 +877,8 @@ class IndependentProcess(DelayProcess):
     mode = "independent"
     _BATCH = 1024
 
-    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any) -> None:
-        super().__init__(model, correlation_time_s, seed)
+    def __init__(self, model: DelayModel, seed: Any = None) -> None:
+        super().__init__(model, seed)
         self._buffer = np.empty(0)
         self._pos = 0
         self._cycle = isinstance(model, TraceDelay) and model.mode == "cycle"
@@ -902,8 +915,9 @@ class AR1Process(DelayProcess):
 
     mode = "ar1"
 
-    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any) -> None:
-        super().__init__(model, correlation_time_s, seed)
+    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any = None) -> None:
+        super().__init__(model, seed)
+        self.correlation_time_s = float(correlation_time_s)
         self._x = 0.0
 
     def rho(self, dt_s: float) -> float:
@@ -960,9 +974,10 @@ class HoldProcess(DelayProcess):
 
     mode = "hold"
 
-    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any) -> None:
-        super().__init__(model, correlation_time_s, seed)
-        self._inner = IndependentProcess(model, 0.0, self.rng)
+    def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any = None) -> None:
+        super().__init__(model, seed)
+        self.correlation_time_s = float(correlation_time_s)
+        self._inner = IndependentProcess(model, self.rng)
         self._value = 0.0
 
     def next(self, arrival_time_s: float) -> float:
@@ -982,11 +997,76 @@ class HoldProcess(DelayProcess):
         return np.take_along_axis(draws, segment, axis=1).reshape(t.shape)
 
 
-_PROCESSES: dict[str, type[DelayProcess]] = {
-    "independent": IndependentProcess,
-    "ar1": AR1Process,
-    "hold": HoldProcess,
-}
+class FifoProcess(DelayProcess):
+    """The delays a FIFO link releases, with exactly the model's distribution.
+
+    A link that keeps order delays message ``k`` by ``e_k = max(d_k, e_{k-1} - dt_k)``: it
+    waits for its own draw ``d_k`` or for the message before it. If the draws came from the
+    target ``G`` the queueing would push the delays up; here they come from
+    ``F(x) = G(x) / G(x + dt)`` for the nominal message interval ``dt``, the distribution
+    for which the stationary law of ``e`` is exactly ``G`` (``G(x) = F(x) G(x + dt)``), and
+    ``e_0`` is drawn from ``G`` itself, so every ``e_k`` has the law ``G`` while
+    ``arrival_k + e_k`` never decreases. ``F`` is a distribution whenever ``G`` is
+    log-concave, which holds for every parametric model here. The path rises in jumps and
+    falls at slope -1 (messages queued behind a late one, like TCP head-of-line blocking);
+    its correlation time follows from the distribution (about the mean minus the minimum).
+    With irregular arrivals the order is still kept, and the marginal is exact only for
+    gaps equal to ``interval_s``.
+    """
+
+    mode = "fifo"
+    #: Grid points per nominal interval when tabulating F (its scale is dt near the minimum).
+    _PER_INTERVAL = 20
+    _MAX_POINTS = 400_001
+
+    def __init__(self, model: DelayModel, interval_s: float, seed: Any = None) -> None:
+        super().__init__(model, seed)
+        if isinstance(model, TraceDelay) or model.quantum > 0:
+            raise ConfigError(
+                f"fifo mode needs a continuous delay model, not {model.spec!r} (its released "
+                "delays fall off the trace's or the quantum's values); use ar1 or hold"
+            )
+        self.interval_s = float(interval_s)
+        self._e: float | None = None
+        lo = float(model.ppf(0.0))
+        hi = float(model.ppf(1.0 - 1e-12))
+        if hi <= lo:  # a constant: the draws are the constant
+            self._x = np.array([lo, lo])
+            self._f = np.array([0.0, 1.0])
+            return
+        step = min(self.interval_s / self._PER_INTERVAL, (hi - lo) / 2000)
+        points = min(int((hi - lo) / step) + 1, self._MAX_POINTS)
+        x = np.linspace(lo, hi, points)
+        g = np.asarray(model.cdf(x))
+        g_next = np.asarray(model.cdf(x + self.interval_s))
+        f = np.divide(g, g_next, out=np.zeros_like(g), where=g_next > 0)
+        self._x = x
+        self._f = np.maximum.accumulate(np.clip(f, 0.0, 1.0))  # guards float noise only
+
+    def draw_f(self, size: int | tuple[int, ...]) -> np.ndarray:
+        """Draws from ``F``, the law of the link's own per-message delay before queueing."""
+        return np.interp(self.rng.random(size), self._f, self._x)
+
+    def next(self, arrival_time_s: float) -> float:
+        dt = self._dt(arrival_time_s)
+        if self._e is None or math.isinf(dt):
+            self._e = float(self.model.sample(self.rng, 1)[0])
+        else:
+            self._e = max(float(self.draw_f(())), self._e - dt)
+        return self._e
+
+    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
+        t = _as_times(times_s, runs)
+        rows = t.reshape(-1, t.shape[-1])
+        if rows.shape[1] == 0:
+            return np.empty(t.shape)
+        d = self.draw_f(rows.shape)
+        d[:, 0] = self.model.sample(self.rng, rows.shape[0])
+        release = np.maximum.accumulate(rows + d, axis=1)
+        return (release - rows).reshape(t.shape)
+
+
+_MODES = ("independent", "ar1", "hold", "fifo")
 
 
 def make_process(
@@ -994,6 +1074,8 @@ def make_process(
     mode: str = "independent",
     correlation_time_s: float | None = None,
     seed: Any = None,
+    *,
+    interval_s: float | None = None,
 ) -> DelayProcess:
     """A seeded per-message delay process.
 
@@ -1001,29 +1083,63 @@ def make_process(
     ----------
     model : DelayModel or str
         The marginal distribution (a spec string is parsed).
-    mode : {"independent", "ar1", "hold"}
+    mode : {"independent", "ar1", "hold", "fifo"}
         ``independent`` draws (messages may overtake each other), ``ar1`` (Gaussian copula
-        over AR(1)), ``hold`` (draws held for exponential times).
+        over AR(1)), ``hold`` (draws held for exponential times), ``fifo`` (the delays of an
+        order-keeping queue whose output has the model's distribution).
     correlation_time_s : float
         tau > 0, required for ``ar1`` and ``hold``: the latent's correlation between messages
         ``dt`` apart is ``exp(-dt/tau)``.
     seed
         Anything `numpy.random.default_rng` accepts.
+    interval_s : float
+        The nominal message interval, required for ``fifo`` (e.g. 0.0005 for the 2 kHz
+        uplink).
     """
     if isinstance(model, str):
         model = parse_delay(model)
-    if mode not in _PROCESSES:
-        raise ConfigError(f"unknown delay process mode {mode!r} (known: {', '.join(_PROCESSES)})")
-    tau = 0.0
-    if mode != "independent":
-        if correlation_time_s is None:
-            raise ConfigError(f"delay process mode {mode!r} needs a correlation time")
-        tau = float(correlation_time_s)
-        if not (math.isfinite(tau) and tau > 0):
-            raise ConfigError(
-                f"correlation time must be a positive number of seconds, got {correlation_time_s!r}"
-            )
-    return _PROCESSES[mode](model, tau, seed)
+    if mode not in _MODES:
+        raise ConfigError(f"unknown delay process mode {mode!r} (known: {', '.join(_MODES)})")
+    if mode == "fifo":
+        if correlation_time_s is not None:
+            raise ConfigError("fifo mode takes no correlation time (it follows from the model)")
+        if interval_s is None:
+            raise ConfigError("fifo mode needs the nominal message interval interval_s")
+        if not (math.isfinite(interval_s) and interval_s > 0):
+            raise ConfigError(f"message interval must be positive seconds, got {interval_s!r}")
+        return FifoProcess(model, interval_s, seed)
+    if mode == "independent":
+        return IndependentProcess(model, seed)
+    if correlation_time_s is None:
+        raise ConfigError(f"delay process mode {mode!r} needs a correlation time")
+    tau = float(correlation_time_s)
+    if not (math.isfinite(tau) and tau > 0):
+        raise ConfigError(
+            f"correlation time must be a positive number of seconds, got {correlation_time_s!r}"
+        )
+    return (AR1Process if mode == "ar1" else HoldProcess)(model, tau, seed)
+
+
+def parse_process(spec: str, model: DelayModel | str, seed: Any = None) -> DelayProcess:
+    """A delay process from an order spec: ``independent``, ``ar1:tau=S``, ``hold:tau=S`` or
+    ``fifo:interval=S`` (seconds), e.g. for a ``--order`` flag."""
+    name, bare, kw = _split(spec, "order")
+    if bare:
+        raise ConfigError(f"order spec {spec!r}: {name} takes key=value parameters")
+    if name == "independent":
+        _check_keys(spec, kw, ())
+        return make_process(model, "independent", seed=seed)
+    if name in ("ar1", "hold"):
+        _check_keys(spec, kw, ("tau",))
+        _require(spec, kw, ("tau",))
+        tau = _number(spec, "tau", kw["tau"], strict=True)
+        return make_process(model, name, tau, seed)
+    if name == "fifo":
+        _check_keys(spec, kw, ("interval",))
+        _require(spec, kw, ("interval",))
+        interval = _number(spec, "interval", kw["interval"], strict=True)
+        return make_process(model, "fifo", seed=seed, interval_s=interval)
+    raise ConfigError(f"order spec {spec!r}: unknown mode {name!r} (known: {', '.join(_MODES)})")
 
 
 def ordered_release(arrival_s: ArrayLike, delay_s: ArrayLike) -> np.ndarray:

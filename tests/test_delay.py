@@ -18,10 +18,14 @@ from scipy import special, stats
 from hil.delay import (
     DEFAULT_DELAY_SPEC,
     NETEM_DIST_SCALE,
+    AR1Process,
     BernoulliLoss,
     ConstDelay,
+    FifoProcess,
     GammaDelay,
     GilbertLoss,
+    HoldProcess,
+    IndependentProcess,
     NoLoss,
     TraceDelay,
     make_process,
@@ -29,6 +33,7 @@ from hil.delay import (
     ordered_release,
     parse_delay,
     parse_loss,
+    parse_process,
 )
 from hil.errors import ConfigError
 
@@ -454,10 +459,81 @@ def test_correlated_modes_keep_order_far_more_often() -> None:
     independent = in_order("independent", None)
     ar1 = in_order("ar1", 1.0)
     hold = in_order("hold", 0.1)
+    fifo = make_process(model, "fifo", seed=13, interval_s=DT).sample_path(times)
+    assert np.all(np.diff(times + fifo) >= -1e-15)
     assert independent < 0.55  # about half the messages would overtake their predecessor
     assert ar1 > 0.88
     assert hold > 0.99
     assert (1 - ar1) < (1 - independent) / 4
+
+
+@pytest.mark.parametrize("interval", [0.0005, 0.01])
+def test_fifo_mode_keeps_order_and_the_exact_marginal(interval: float) -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    rows, n = 20_000, 100
+    times = np.arange(n) * interval
+    proc = make_process(model, "fifo", seed=17, interval_s=interval)
+    paths = proc.sample_path(times, runs=rows)
+    assert np.all(np.diff(times + paths, axis=1) >= -1e-15)
+    # Rows are independent realisations: any one column is an i.i.d. sample of the marginal.
+    threshold = KS_CRIT / math.sqrt(rows)
+    for k in (0, 1, n // 2, n - 1):
+        assert ks(paths[:, k], model.cdf) <= threshold
+    # Without the compensated draws, a FIFO of independent target draws is far off.
+    naive = ordered_release(times, model.sample(np.random.default_rng(17), (rows, n))) - times
+    assert ks(naive[:, -1], model.cdf) > 5 * threshold
+
+
+def test_fifo_next_keeps_order_and_the_marginal() -> None:
+    model = parse_delay("lognormal:mean=0.03,std=0.02,loc=0.01")
+    interval = 0.01
+    proc = make_process(model, "fifo", seed=3, interval_s=interval)
+    times = np.arange(20_000) * interval
+    seq = np.array([proc.next(t) for t in times])
+    assert np.all(np.diff(times + seq) >= -1e-15)
+    # At 10 ms spacing the path decorrelates within a few messages (lag-10 autocorrelation
+    # ~ 0.1); a quarter of the draws is a safe lower bound on the effective sample size.
+    x = seq - seq.mean()
+    assert np.dot(x[:-10], x[10:]) / np.dot(x, x) < 0.2
+    assert ks(seq, model.cdf) <= KS_CRIT / math.sqrt(seq.size / 4)
+    # Irregular arrivals still never overtake.
+    gaps = np.random.default_rng(0).exponential(interval, 5000)
+    irregular = np.cumsum(gaps)
+    path = proc.sample_path(irregular)
+    assert np.all(np.diff(irregular + path) >= -1e-15)
+
+
+def test_fifo_needs_a_continuous_model(tmp_path: Path) -> None:
+    path = tmp_path / "rtt.csv"
+    path.write_text("0.01\n0.02\n")
+    for spec in (f"trace:{path}", DEFAULT_DELAY_SPEC + ",quantum=0.01"):
+        with pytest.raises(ConfigError, match="fifo mode needs a continuous delay model"):
+            make_process(spec, "fifo", interval_s=0.001)
+    with pytest.raises(ConfigError, match="interval"):
+        make_process(DEFAULT_DELAY_SPEC, "fifo")
+    with pytest.raises(ConfigError, match="no correlation time"):
+        make_process(DEFAULT_DELAY_SPEC, "fifo", 0.1, interval_s=0.001)
+    const = make_process("const:0.02", "fifo", seed=0, interval_s=0.001)
+    np.testing.assert_allclose(const.sample_path(np.arange(10) * 0.001), 0.02)
+
+
+def test_parse_process() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    assert isinstance(parse_process("independent", model), IndependentProcess)
+    ar1 = parse_process("ar1:tau=0.5", model, seed=1)
+    assert isinstance(ar1, AR1Process) and ar1.correlation_time_s == 0.5
+    hold = parse_process("hold:tau=0.1", DEFAULT_DELAY_SPEC)
+    assert isinstance(hold, HoldProcess) and hold.correlation_time_s == 0.1
+    fifo = parse_process("fifo:interval=0.0005", model)
+    assert isinstance(fifo, FifoProcess) and fifo.interval_s == 0.0005
+    for bad, match in [
+        ("ar1", "missing parameter.*tau"),
+        ("ar1:tau=0", "greater than 0"),
+        ("fifo:tau=1", "unknown parameter.*tau"),
+        ("smooth:tau=1", "unknown mode 'smooth'"),
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            parse_process(bad, model)
 
 
 def test_ordered_release_is_fifo() -> None:
