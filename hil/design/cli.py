@@ -1,0 +1,176 @@
+"""`hil design`: the paper's robust 2DOF PID design for a plant, as a command.
+
+Options override the session TOML of `--config` (see `hil.design.config`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from typing import Any
+
+from hil.errors import ConfigError
+
+
+def register(subparsers: Any) -> None:
+    """Add the `design` subcommand to the `hil` parser."""
+    p = subparsers.add_parser(
+        "design", help="design the robust 2DOF PID (paper Sections II-III)",
+        description="Linearise the plant, fit the RTT model, maximise ki under the Ms "
+                    "constraint, check margins and robust stability, choose Fn, b and F_sp.")
+    src = p.add_argument_group("plant")
+    src.add_argument("--config", metavar="FILE", help="session TOML ([plant], [design])")
+    src.add_argument("--params", metavar="FILE", help="HydraulicParams TOML to linearise")
+    src.add_argument("--num", type=float, nargs="+", metavar="C",
+                     help="transfer-function numerator, highest power first")
+    src.add_argument("--den", type=float, nargs="+", metavar="C",
+                     help="transfer-function denominator, highest power first")
+    src.add_argument("--delay", type=float, metavar="S",
+                     help="plant delay in s (default: mean of the RTT model)")
+    d = p.add_argument_group("design")
+    d.add_argument("--ms", type=float, help="maximum sensitivity (default 1.1)")
+    d.add_argument("--pi", action="store_true", default=None, help="PI instead of PID")
+    d.add_argument("--kd-max", type=float, metavar="KD", help="upper bound on kd")
+    d.add_argument("--rtt-samples", metavar="FILE",
+                   help="CSV of RTT samples in s (one column, header optional)")
+    d.add_argument("--rtt-quantum", type=float, metavar="S",
+                   help="quantisation of the samples (default 0.01 s; 0 = exact)")
+    d.add_argument("--tau-max-quantile", type=float, metavar="Q",
+                   help="tau_max = this quantile of the RTT model (default 0.999)")
+    d.add_argument("--uncertainty-delay", choices=("excess", "total"),
+                   help="delay the uncertainty weight covers: tau - tau_nom (excess, default) "
+                        "or tau from 0 (total, as the paper writes)")
+    d.add_argument("--gain-range", type=float, nargs=2, metavar=("LO", "HI"),
+                   help="plant gain factors k/k_nom to be robust against")
+    d.add_argument("--omega0", type=float, help="omega0 of Fn in rad/s (default kp/(2 kd))")
+    d.add_argument("--b", type=float, help="fix the set-point weight b")
+    d.add_argument("--overlap", type=float, help="dead-zone overlap for the controller")
+    o = p.add_argument_group("output")
+    o.add_argument("--json", action="store_true", help="print one JSON object")
+    o.add_argument("--out", metavar="FILE", help="write the controller configuration (TOML)")
+    o.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.design.config import load_design_config
+    from hil.design.rtt import load_rtt_csv
+    from hil.design.run import run_design
+    from hil.hydraulics.params import HydraulicParams
+
+    kwargs: dict[str, Any] = load_design_config(args.config) if args.config else {}
+    if args.params:
+        kwargs.pop("num", None)
+        kwargs.pop("den", None)
+        kwargs["params"] = HydraulicParams.load(args.params)
+    if (args.num is None) != (args.den is None):
+        raise ConfigError("--num and --den go together")
+    if args.num is not None:
+        if args.params:
+            raise ConfigError("give either --params or --num/--den, not both")
+        kwargs.pop("params", None)
+        kwargs["num"], kwargs["den"] = args.num, args.den
+    if args.rtt_samples:
+        kwargs["rtt_samples"] = load_rtt_csv(args.rtt_samples)
+    for flag, key in (("delay", "delay"), ("ms", "ms"), ("pi", "pi_only"), ("kd_max", "kd_max"),
+                      ("rtt_quantum", "rtt_quantum"), ("tau_max_quantile", "tau_max_quantile"),
+                      ("uncertainty_delay", "uncertainty_delay"), ("omega0", "omega0"),
+                      ("b", "b"), ("overlap", "overlap")):
+        value = getattr(args, flag)
+        if value is not None:
+            kwargs[key] = value
+    if args.gain_range is not None:
+        kwargs["gain_range"] = tuple(args.gain_range)
+    result = run_design(**kwargs)
+    if args.out:
+        result.write_controller_config(args.out)
+    written = []
+    if args.plots:
+        from hil.design.plots import write_plots
+
+        written = write_plots(result, args.plots)
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=2))
+    else:
+        _summary(result.to_dict(), args.out, written)
+    return 0
+
+
+def _fmt(v: Any, unit: str = "") -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if v == 0 or math.isfinite(v) and 1e-3 <= abs(v) < 1e5:
+            text = f"{v:.6g}"
+        else:
+            text = f"{v:.4e}"
+        return f"{text} {unit}".rstrip()
+    if isinstance(v, list):
+        return ", ".join(_fmt(x) for x in v) + (f" {unit}" if unit else "")
+    return f"{v} {unit}".rstrip()
+
+
+def _summary(d: dict[str, Any], out: str | None, plots: list) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    pl, de, pid, mg, rb, fi, sp = (d[k] for k in ("plant", "delay", "pid", "margins", "robust",
+                                                 "filter", "setpoint"))
+    rows: list[tuple[str, str, str]] = [
+        ("plant", "P_nom(s)",
+         f"{_fmt(pl['num'])} / ({_fmt(pl['den'])}) · e^(-{pl['delay_s']:.4g}s)"),
+        ("", "b0, a1, a0", f"{_fmt(pl['b0'])}, {_fmt(pl['a1'])}, {_fmt(pl['a0'])}"),
+        ("", "max deviation k, ωn, ξ",
+         f"{_fmt(pl['dev_k'])}, {_fmt(pl['dev_wn'])}, {_fmt(pl['dev_zeta'])}"),
+        ("", "gain range k/k_nom", f"{_fmt(pl['gain_range'])} ({pl['gain_range_source']})"),
+        ("RTT", "shifted gamma", f"shape {_fmt(de['shape'])}, scale {_fmt(de['scale'], 's')}, "
+                                 f"loc {_fmt(de['loc'], 's')} ({de['source']})"),
+        ("", "KS statistic, p", f"{_fmt(de['ks_statistic'])}, {_fmt(de['ks_pvalue'])}"),
+        ("", "τ_nom, τ_max", f"{_fmt(de['tau_nom'], 's')}, {_fmt(de['tau_max'], 's')} "
+                             f"(q{de['tau_max_quantile']})"),
+        ("PID", "kp, ki, kd", f"{_fmt(pid['kp'])}, {_fmt(pid['ki'])}, {_fmt(pid['kd'])}"),
+        ("", "Ms achieved (target)", f"{_fmt(pid['ms'])} ({_fmt(pid['ms_target'])})"),
+        ("", "touches the circle at", _fmt(pid["tangency_rad_s"], "rad/s")),
+        ("margins", "gain", f"{_fmt(mg['gain'])} ({_fmt(mg['gain_db'], 'dB')}) at "
+                            f"{_fmt(mg['phase_crossover_rad_s'], 'rad/s')}"),
+        ("", "phase", f"{_fmt(mg['phase_deg'], '°')} at {_fmt(mg['crossover_rad_s'], 'rad/s')}"),
+        ("", "delay margin (total)", f"{_fmt(mg['delay_margin_s'], 's')} nominal gain, "
+                                     f"{_fmt(mg['delay_margin_worst_gain_s'], 's')} at gain "
+                                     f"{_fmt(mg['worst_gain'])}"),
+        ("robust", f"||W_U T||∞ ({rb['uncertainty_delay']})",
+         f"{_fmt(rb['peak_wu_t'])} → {'holds' if rb['holds'] else 'fails'}"),
+    ]
+    other = "total" if rb["uncertainty_delay"] == "excess" else "excess"
+    rows += [
+        ("", f"||W_U T||∞ ({other})",
+         f"{_fmt(rb[other]['peak_wu_t'])} → {'holds' if rb[other]['holds'] else 'fails'}"),
+        ("", "best possible weight", f"{_fmt(rb['peak_bound_t'])}"),
+        ("", "exact (all k, τ ≤ τ_max)",
+         f"{'holds' if rb['exact_holds'] else 'fails'} (worst delay margin "
+         f"{_fmt(rb['exact_worst_delay_margin_s'], 's')})"),
+        ("", "paper's claim τ_max = 0.11 s",
+         f"test: {_fmt(rb['paper_claim']['holds_excess'])} (excess), "
+         f"{_fmt(rb['paper_claim']['holds_total'])} (total); exact: "
+         f"{_fmt(rb['paper_claim']['exact_holds'])}"),
+        ("2DOF", "Fn ω0, N", f"{_fmt(fi['omega0'], 'rad/s')}, {fi['n']}"),
+        ("", "Ms with Fn", _fmt(fi["ms_with_filter"])),
+        ("", "b, τ_sp", f"{_fmt(sp['b'])}, {_fmt(sp['tau_sp'], 's')}"),
+        ("", "max|W| without / with F_sp", f"{_fmt(sp['mw_without_filter'])} / {_fmt(sp['mw'])}"),
+        ("", "step overshoot without / with",
+         f"{_fmt(sp['overshoot_without_filter'])} / {_fmt(sp['overshoot'])}"),
+    ]
+    table = Table(title="hil design", show_header=False)
+    for _ in range(3):
+        table.add_column()
+    for row in rows:
+        table.add_row(*row)
+    console = Console()
+    console.print(table)
+    if out:
+        console.print(f"controller configuration written to {out}")
+    for path in plots:
+        console.print(f"figure written: {path}")
+    console.print(f"runtime {d['runtime_s']:.2f} s")
