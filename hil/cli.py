@@ -27,7 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-        ep.load()(sub)
+        try:
+            register = ep.load()
+        except Exception as exc:  # a broken plug-in must not take every other command down
+            print(f"hil: command {ep.name!r} unavailable ({ep.value}): {exc}", file=sys.stderr)
+            continue
+        register(sub)
     return parser
 
 

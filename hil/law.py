@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import asdict, dataclass, field, replace
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,8 @@ import numpy as np
 from scipy import signal
 
 from hil.errors import ConfigError
+
+DEFAULT_DESIGN_FILE = "controller_default.toml"
 
 
 @dataclass(frozen=True)
@@ -120,7 +123,13 @@ class ControllerConfig:
             raise ConfigError(f"{source}: {exc}") from None
 
     @classmethod
-    def load(cls, path: str | Path, **overrides: Any) -> ControllerConfig:
+    def load(cls, path: str | Path | None, **overrides: Any) -> ControllerConfig:
+        """Load a `hil design --out` file; None loads the shipped design of the paper's case
+        (hil/data/controller_default.toml, written by `hil design --out`)."""
+        if path is None:
+            text = resources.files("hil.data").joinpath(DEFAULT_DESIGN_FILE).read_text()
+            return cls.from_toml_dict(tomllib.loads(text), f"hil/data/{DEFAULT_DESIGN_FILE}",
+                                      **overrides)
         try:
             data = tomllib.loads(Path(path).read_text())
         except OSError as exc:

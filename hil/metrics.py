@@ -99,7 +99,8 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
         if how == "absmax":
             return stack[np.nanargmax(np.abs(stack), axis=0), np.arange(runs)]
         # max, but NaN (never settled) wins: a run that does not settle has no settling time
-        return np.where(np.isnan(stack).any(axis=0), np.nan, np.nanmax(stack, axis=0))
+        return np.where(np.isnan(stack).any(axis=0), np.nan,
+                        np.max(np.where(np.isnan(stack), -np.inf, stack), axis=0))
 
     out: dict[str, Any] = {
         "overshoot": worst(overshoot, "max"),

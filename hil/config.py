@@ -1,0 +1,219 @@
+"""Session configuration: one TOML file per session, overridden by environment variables
+(what docker-compose sets) and then by CLI flags. Defaults reproduce the paper.
+
+Layers, later wins: built-in defaults < `--config FILE` < environment < flags. Every key is
+`section.key` (see `DEFAULTS`); the environment names a key as `HIL_SECTION_KEY`
+(`HIL_PLANT_TICK_S`), and a few short aliases exist for compose (`ENV_ALIASES`). Values from
+the environment are parsed as TOML values when they look like numbers or booleans.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from hil.delay import DEFAULT_DELAY_SPEC
+from hil.errors import ConfigError
+from hil.profiles import DEFAULT_PROFILE_SPEC
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "session": {
+        "name": "lab",
+        "duration_s": 30.0,     # 0: run until stopped
+        "seed": 0,
+        "out": "recordings",
+        "key": "",              # pre-shared session key (hex) for command authentication
+    },
+    "plant": {
+        "params": "",           # HydraulicParams TOML; "" = the shipped default set
+        "driver": "sim",        # plant driver by name or entry point (hil.plant_drivers)
+        "tick_s": 0.0005,
+        "integrator": "semi-implicit",
+        "substeps": 10,
+        "initial_position_m": 0.05,
+        "watchdog_s": 0.1,
+        "publish_every": 1,     # publish every n-th tick
+        "max_overruns": 0,      # stop after this many overruns; 0 = never stop, count and warn
+    },
+    "controller": {
+        "design": "",           # `hil design --out` file; "" = the shipped default design
+        "period_s": 0.01,
+        "mode": "periodic",     # "periodic": newest sample at its period; "every-sample"
+        "profile": DEFAULT_PROFILE_SPEC,
+        "setpoint_filter": True,
+        "antiwindup": True,
+        "stale_s": 0.1,         # no new sample for this long: hold the integrator
+    },
+    "link": {
+        "transport": "zenoh",   # tcp | zenoh
+        "plant_listen": "",     # endpoint the plant listens on ("" = transport default)
+        "controller_connect": "",
+        "prefix": "hil/session",
+    },
+    "netem": {
+        "delay": DEFAULT_DELAY_SPEC,  # round-trip delay model (docs/delay-models.md)
+        "uplink_fraction": 0.5,
+        "loss": "none",
+        "order": "ar1",         # how draws keep frame order on links that cannot reorder
+        "listen": "",
+        "connect": "",
+    },
+}
+
+ENV_ALIASES: dict[str, str] = {
+    "HIL_TRANSPORT": "link.transport",
+    "HIL_DURATION": "session.duration_s",
+    "HIL_DELAY": "netem.delay",
+    "HIL_SEED": "session.seed",
+    "HIL_PREFIX": "link.prefix",
+    "HIL_KEY": "session.key",
+    "HIL_OUT": "session.out",
+}
+
+
+def _coerce(key: str, value: Any, like: Any) -> Any:
+    """Give `value` the type of the default `like`, or fail naming the key."""
+    if isinstance(like, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in {"true", "1", "yes", "on", "false", "0",
+                                                        "no", "off"}:
+            return value.lower() in {"true", "1", "yes", "on"}
+        raise ConfigError(f"{key} must be true or false, got {value!r}")
+    if isinstance(like, int):
+        try:
+            if isinstance(value, bool) or float(value) != int(float(value)):
+                raise ValueError
+            return int(float(value))
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key} must be an integer, got {value!r}") from None
+    if isinstance(like, float):
+        try:
+            if isinstance(value, bool):
+                raise ValueError
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key} must be a number, got {value!r}") from None
+    if not isinstance(value, str):
+        raise ConfigError(f"{key} must be a string, got {value!r}")
+    return value
+
+
+class SessionConfig:
+    """A resolved session configuration: `cfg["plant.tick_s"]` or `cfg.section("plant")`."""
+
+    def __init__(self, data: dict[str, dict[str, Any]], sources: dict[str, str]) -> None:
+        self._data = data
+        self.sources = sources  # key -> where its value came from (default, file, env, flag)
+
+    def __getitem__(self, dotted: str) -> Any:
+        section, _, key = dotted.partition(".")
+        try:
+            return self._data[section][key]
+        except KeyError:
+            raise ConfigError(f"unknown configuration key {dotted!r}") from None
+
+    def section(self, name: str) -> dict[str, Any]:
+        return dict(self._data[name])
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return copy.deepcopy(self._data)
+
+    def path(self, dotted: str) -> Path | None:
+        """A path-valued key, None when empty."""
+        value = self[dotted]
+        return Path(value) if value else None
+
+
+def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | None = None,
+                 overrides: Mapping[str, Any] | None = None) -> SessionConfig:
+    """Resolve the layers. `overrides` maps `section.key` to flag values (None = not given)."""
+    data = copy.deepcopy(DEFAULTS)
+    sources = {f"{s}.{k}": "default" for s, t in DEFAULTS.items() for k in t}
+
+    def put(dotted: str, value: Any, source: str) -> None:
+        section, _, key = dotted.partition(".")
+        if section not in data or key not in data[section]:
+            raise ConfigError(f"{source}: unknown configuration key {dotted!r}")
+        data[section][key] = _coerce(dotted, value, DEFAULTS[section][key])
+        sources[dotted] = source
+
+    if path is not None:
+        try:
+            file_data = tomllib.loads(Path(path).read_text())
+        except OSError as exc:
+            raise ConfigError(f"cannot read session configuration {path}: {exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+        for section, table in file_data.items():
+            if not isinstance(table, dict):
+                raise ConfigError(f"{path}: top-level key {section!r} must be a [section]")
+            for key, value in table.items():
+                put(f"{section}.{key}", value, str(path))
+    environ = os.environ if env is None else env
+    for name, value in environ.items():
+        if name in ENV_ALIASES:
+            put(ENV_ALIASES[name], value, f"${name}")
+        elif name.startswith("HIL_"):
+            rest = name[4:].lower()
+            for section in data:
+                if rest.startswith(section + "_") and rest[len(section) + 1:] in data[section]:
+                    put(f"{section}.{rest[len(section) + 1:]}", value, f"${name}")
+                    break
+    for dotted, value in (overrides or {}).items():
+        if value is not None:
+            put(dotted, value, "flag")
+    if data["session"]["duration_s"] < 0:
+        raise ConfigError(f"session.duration_s must be >= 0, got {data['session']['duration_s']}")
+    if data["link"]["transport"] not in {"tcp", "zenoh", "loopback"}:
+        raise ConfigError(f"link.transport must be tcp or zenoh, got "
+                          f"{data['link']['transport']!r}")
+    if data["controller"]["mode"] not in {"periodic", "every-sample"}:
+        raise ConfigError(f"controller.mode must be 'periodic' or 'every-sample', got "
+                          f"{data['controller']['mode']!r}")
+    return SessionConfig(data, sources)
+
+
+# -- flags shared by every node (`hil plant`, `hil controller`, `hil netem`) ------------------
+
+def add_node_arguments(parser: Any) -> None:
+    """The flags every node takes; `node_overrides` maps them onto configuration keys."""
+    parser.add_argument("--config", help="session TOML")
+    parser.add_argument("--transport", choices=["tcp", "zenoh"],
+                        help="link transport (default zenoh; $HIL_TRANSPORT)")
+    parser.add_argument("--listen", help="endpoint to listen on (tcp HOST:PORT, zenoh "
+                                         "tcp/HOST:PORT)")
+    parser.add_argument("--connect", help="endpoint to connect to")
+    parser.add_argument("--duration", type=float, help="seconds to run; 0 = until stopped")
+    parser.add_argument("--record", help="MCAP file to record to")
+    parser.add_argument("--prefix", help="zenoh key prefix of the session")
+    parser.add_argument("--seed", type=int)
+
+
+def node_overrides(args: Any, *, listen_key: str, connect_key: str) -> dict[str, Any]:
+    return {"link.transport": args.transport, listen_key: args.listen,
+            connect_key: args.connect, "session.duration_s": args.duration,
+            "link.prefix": args.prefix, "session.seed": args.seed}
+
+
+def link_options(session: SessionConfig) -> dict[str, Any]:
+    """Back-end options of `hil.transport.open_link` that come from the session."""
+    return {"prefix": session["link.prefix"]} if session["link.transport"] == "zenoh" else {}
+
+
+def session_key(session: SessionConfig) -> bytes | None:
+    """The pre-shared session key (hex in `session.key`), None when authentication is off."""
+    text = session["session.key"].strip()
+    if not text:
+        return None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise ConfigError("session.key must be hex (e.g. `openssl rand -hex 32`)") from None
+    if len(key) < 16:
+        raise ConfigError(f"session.key must be at least 16 bytes, got {len(key)}")
+    return key

@@ -1,0 +1,128 @@
+"""Real-time helpers for the node loops: the best scheduling Linux gives a Python process, and
+a ticker on absolute deadlines.
+
+`configure_realtime` tries, in turn: 1 ns timer slack (prctl PR_SET_TIMERSLACK, so sleeps end
+on time instead of being coalesced up to 50 µs late), SCHED_FIFO priority, CPU affinity and
+mlockall (no page faults in the loop). Each step that the host refuses (no CAP_SYS_NICE in a
+container, say) is logged and reported, and the loop runs anyway.
+
+`Ticker` keeps absolute deadlines (deadline_k = start + k·period, no drift); it sleeps until
+`spin_ns` before a deadline and busy-waits the rest, which trades CPU for wake-up accuracy. On a
+`FakeClock` it never sleeps.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+import os
+import sys
+from dataclasses import dataclass
+
+from hil.clock import Clock
+
+log = logging.getLogger(__name__)
+
+_PR_SET_TIMERSLACK = 29
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+
+def configure_realtime(*, priority: int = 0, cpu: int | None = None, lock_memory: bool = False,
+                       switch_interval_s: float | None = 0.0002) -> dict[str, str]:
+    """Apply what the host allows to the calling thread; return {setting: outcome}.
+
+    Call it after the threads that must not inherit it (transport, recorder) have started:
+    Linux applies scheduling policy and affinity per thread.
+    """
+    outcome: dict[str, str] = {}
+    libc = _libc()
+    if sys.platform.startswith("linux") and libc is not None:
+        if libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
+            outcome["timerslack"] = "1 ns"
+        else:
+            outcome["timerslack"] = f"refused (errno {ctypes.get_errno()})"
+    else:
+        outcome["timerslack"] = "not available on this platform"
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            outcome["scheduler"] = f"SCHED_FIFO {priority}"
+        except (PermissionError, OSError, AttributeError) as exc:
+            outcome["scheduler"] = f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
+    else:
+        outcome["scheduler"] = "SCHED_OTHER (no priority asked)"
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            outcome["affinity"] = f"CPU {cpu}"
+        except (OSError, ValueError, AttributeError) as exc:
+            outcome["affinity"] = f"any CPU (pinning to {cpu} refused: {exc})"
+    if lock_memory and libc is not None:
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            outcome["mlockall"] = "locked"
+        else:
+            outcome["mlockall"] = f"refused (errno {ctypes.get_errno()})"
+    if switch_interval_s is not None:
+        # Another Python thread holding the GIL delays our wake-up by up to this interval.
+        sys.setswitchinterval(switch_interval_s)
+        outcome["switchinterval"] = f"{switch_interval_s * 1e6:.0f} us"
+    for key, value in outcome.items():
+        (log.warning if "refused" in value else log.info)("real-time %s: %s", key, value)
+    return outcome
+
+
+@dataclass
+class Tick:
+    index: int          # tick number since start (skipped ticks included)
+    deadline_ns: int    # when it should have started (monotonic)
+    woke_ns: int        # when it did
+    skipped: int        # deadlines missed entirely before this one
+
+    @property
+    def lateness_ns(self) -> int:
+        return self.woke_ns - self.deadline_ns
+
+
+class Ticker:
+    """Absolute-deadline periodic wake-ups on an injected clock."""
+
+    def __init__(self, period_ns: int, clock: Clock, *, spin_ns: int = 0,
+                 start_ns: int | None = None) -> None:
+        if period_ns <= 0:
+            raise ValueError(f"period_ns must be > 0, got {period_ns}")
+        self.period_ns = int(period_ns)
+        self.clock = clock
+        self.spin_ns = max(0, int(spin_ns))
+        self._next = (clock.monotonic_ns() if start_ns is None else start_ns) + self.period_ns
+        self._index = 0
+        self.skipped_total = 0
+
+    def wait(self) -> Tick:
+        """Sleep until the next deadline. When a whole period or more was missed, the missed
+        deadlines are skipped (counted), so the schedule stays on the original grid."""
+        clock, deadline = self.clock, self._next
+        now = clock.monotonic_ns()
+        skipped = 0
+        if now >= deadline + self.period_ns:
+            skipped = (now - deadline) // self.period_ns
+            deadline += skipped * self.period_ns
+            self.skipped_total += skipped
+        if self.spin_ns:
+            clock.sleep_until_ns(deadline - self.spin_ns)
+            while clock.monotonic_ns() < deadline:
+                pass
+        else:
+            clock.sleep_until_ns(deadline)
+        woke = clock.monotonic_ns()
+        self._index += 1 + skipped
+        self._next = deadline + self.period_ns
+        return Tick(self._index, deadline, woke, skipped)

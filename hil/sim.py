@@ -1,0 +1,221 @@
+"""Offline closed loop (`hil sim`): the plant model and the 2DOF law with a delay channel
+between them, on simulated time (no sleeping).
+
+Timing, as the real nodes will run:
+
+- the plant ticks every `tick_s` (0.5 ms): it publishes sample j (the measured position at
+  t = j·tick) and then steps the model under the newest command that has arrived (ZOH);
+- the controller runs every `period_s` on the newest sample that has arrived (largest
+  sequence number), and its command echoes that sample;
+- each sample gets an uplink delay and each command a downlink delay, drawn per message from
+  the round-trip delay model split over the two directions (`DelayModel.split`);
+- the plant measures the RTT of every command it receives as (tick at which it sees the
+  command) − (stamp of the echoed sample), exactly as plant_node does. It therefore includes the
+  controller's wait for its next period and the plant's tick quantisation on top of the network
+  delay.
+
+With `runs=N` the N delay realisations advance together as arrays (the plant model and the law
+are vectorised; there is no Python loop over runs). Which sample the controller sees and which
+command the plant applies depend only on the delays, so they are computed up front for all runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from hil.delay import DEFAULT_DELAY_SPEC, parse_delay
+from hil.errors import ConfigError
+from hil.hydraulics.linear import LinearCylinder
+from hil.hydraulics.model import Cylinder
+from hil.hydraulics.params import HydraulicParams
+from hil.law import ControllerConfig, TwoDofPid
+from hil.metrics import METRIC_NAMES, distribution, tracking_metrics
+from hil.profiles import DEFAULT_PROFILE_SPEC, parse_profile
+
+PlantKind = Literal["nonlinear", "linear"]
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """What to simulate. Defaults: the paper's square pulse over the paper's RTT model."""
+
+    duration_s: float = 6.0
+    tick_s: float = 5e-4
+    delay: str = DEFAULT_DELAY_SPEC
+    delay_scale: float = 1.0
+    uplink_fraction: float = 0.5
+    seed: int = 0
+    runs: int = 1
+    profile: str = DEFAULT_PROFILE_SPEC
+    plant: PlantKind = "nonlinear"
+    integrator: str = "semi-implicit"
+    substeps: int = 10
+
+    def __post_init__(self) -> None:
+        if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
+            raise ConfigError(f"duration must be > 0 s, got {self.duration_s!r}")
+        if self.runs < 1:
+            raise ConfigError(f"runs must be >= 1, got {self.runs!r}")
+        if not 0 <= self.uplink_fraction <= 1:
+            raise ConfigError(f"uplink fraction must be in [0, 1], got {self.uplink_fraction!r}")
+        if not self.delay_scale >= 0:
+            raise ConfigError(f"delay scale must be >= 0, got {self.delay_scale!r}")
+        if self.plant not in ("nonlinear", "linear"):
+            raise ConfigError(f"plant must be 'nonlinear' or 'linear', got {self.plant!r}")
+
+
+@dataclass
+class SimResult:
+    """Traces of a simulation. Arrays with a run axis have shape (runs, …)."""
+
+    settings: SimSettings
+    controller: ControllerConfig
+    t: np.ndarray                 # plant tick times (s)
+    reference: np.ndarray         # raw reference at each tick (m)
+    position: np.ndarray          # measured position (runs, ticks)
+    applied_u: np.ndarray         # valve command applied at each tick (runs, ticks)
+    command_t: np.ndarray         # controller period times (s)
+    command_u: np.ndarray         # commands sent (runs, periods)
+    command_v: np.ndarray
+    terms: dict[str, np.ndarray]  # p_term, i_term, d_term, reference_filtered (runs, periods)
+    echo: np.ndarray              # sample each command answers (runs, periods), -1: none yet
+    arrival_tick: np.ndarray      # tick at which the plant sees each command (runs, periods)
+    rtt_s: np.ndarray             # RTT the plant measures per command, NaN if never arrived
+    uplink_delay_s: np.ndarray    # injected per sample (runs, ticks)
+    downlink_delay_s: np.ndarray  # injected per command (runs, periods)
+    extra: dict[str, np.ndarray] = field(default_factory=dict)  # velocity, pressure, spool
+
+    def metrics(self) -> dict[str, Any]:
+        """`hil sim --json` metrics: flat for one run, distributions for several."""
+        m = tracking_metrics(self.t, self.reference, self.position, self.command_u)
+        rtt = self.rtt_s
+        if self.settings.runs == 1:
+            out = {k: _py(m[k][0]) for k in METRIC_NAMES}
+            r = rtt[0][np.isfinite(rtt[0])]
+            out["unstable"] = bool(m["unstable"][0])
+            out["rtt"] = {"mean_s": _py(r.mean()) if r.size else None,
+                          "p99_s": _py(np.percentile(r, 99)) if r.size else None,
+                          "n": int(r.size)}
+            return out
+        out = {"runs": self.settings.runs,
+               "unstable_fraction": float(np.mean(m["unstable"]))}
+        for k in METRIC_NAMES:
+            out[k] = distribution(m[k])
+        finite = np.where(np.isfinite(rtt), rtt, np.nan)
+        out["rtt"] = {"mean_s": distribution(np.nanmean(finite, axis=1)),
+                      "p99_s": distribution(np.nanpercentile(finite, 99, axis=1))}
+        return out
+
+
+def _py(value: Any) -> Any:
+    f = float(value)
+    return None if not math.isfinite(f) else f
+
+
+def latest_available(bins: np.ndarray, n_bins: int) -> np.ndarray:
+    """For messages k = 0..m-1 that become available at bins[:, k], the newest message (largest
+    k) available at each bin: shape (runs, n_bins), -1 where none has arrived yet."""
+    runs, m = bins.shape
+    newest = np.full(runs * n_bins, -1, dtype=np.int64)
+    ok = (bins >= 0) & (bins < n_bins)
+    run_idx, k_idx = np.nonzero(ok)
+    np.maximum.at(newest, run_idx * n_bins + bins[ok], k_idx)
+    return np.maximum.accumulate(newest.reshape(runs, n_bins), axis=1)
+
+
+def simulate(controller: ControllerConfig, settings: SimSettings | None = None, *,
+             params: HydraulicParams | None = None,
+             linear_tf: tuple[list[float], list[float]] | None = None,
+             channel: tuple[np.ndarray, np.ndarray] | None = None) -> SimResult:
+    """Run the closed loop.
+
+    Parameters
+    ----------
+    linear_tf : (num, den) of z → x, required for the linear plant.
+    channel : (uplink, downlink) delays in s, shapes (runs, ticks) and (runs, periods), to
+        replay a given delay sequence (e.g. a recording's) instead of drawing one.
+    """
+    s = settings or SimSettings()
+    params = params or HydraulicParams.default()
+    dt, ts = s.tick_s, controller.period_s
+    ratio = round(ts / dt)
+    if ratio < 1 or abs(ratio * dt - ts) > 1e-9:
+        raise ConfigError(f"controller period {ts!r} s must be a multiple of the plant tick "
+                          f"{dt!r} s")
+    n_ticks = int(round(s.duration_s / dt))
+    n_ctrl = (n_ticks + ratio - 1) // ratio
+    runs = s.runs
+    profile = parse_profile(s.profile)
+    t = np.arange(n_ticks) * dt
+    t_ctrl = np.arange(n_ctrl) * ts
+    reference = np.asarray(profile(t), dtype=float)
+    ref_ctrl = np.asarray(profile(t_ctrl), dtype=float)
+    x0 = float(reference[0])
+
+    # -- the channel, for all runs up front ---------------------------------------------------
+    if channel is None:
+        rng = np.random.default_rng(s.seed)
+        up_model, down_model = parse_delay(s.delay).scaled(s.delay_scale).split(
+            s.uplink_fraction)
+        d_up = np.asarray(up_model.sample(rng, (runs, n_ticks)), dtype=float)
+        d_dn = np.asarray(down_model.sample(rng, (runs, n_ctrl)), dtype=float)
+    else:
+        d_up, d_dn = (np.asarray(c, dtype=float) for c in channel)
+        if d_up.shape != (runs, n_ticks) or d_dn.shape != (runs, n_ctrl):
+            raise ConfigError(f"channel delays must have shapes {(runs, n_ticks)} and "
+                              f"{(runs, n_ctrl)}, got {d_up.shape} and {d_dn.shape}")
+        if not (np.all(np.isfinite(d_up)) and np.all(np.isfinite(d_dn))
+                and d_up.min(initial=0) >= 0 and d_dn.min(initial=0) >= 0):
+            raise ConfigError("channel delays must be finite and >= 0")
+    # Sample j reaches the controller in time for period c = ceil((j dt + d)/T).
+    eps = 1e-9
+    seen_at = np.ceil((t[None, :] + d_up) / ts - eps).astype(np.int64)
+    echo = latest_available(seen_at, n_ctrl)
+    arrival = np.ceil((t_ctrl[None, :] + d_dn) / dt - eps).astype(np.int64)
+    applied = latest_available(arrival, n_ticks)
+    rtt = np.where((echo >= 0) & (arrival < n_ticks), (arrival - echo) * dt, np.nan)
+
+    # -- plant and law --------------------------------------------------------------------------
+    if s.plant == "linear":
+        if linear_tf is None:
+            raise ConfigError("the linear plant needs its transfer function (linear_tf)")
+        plant: Any = LinearCylinder(*linear_tf, tick_s=dt, initial_position=x0,
+                                    n=None if runs == 1 else runs)
+        controller = controller.with_(overlap=0.0)  # the linear plant has no dead-zone
+    else:
+        plant = Cylinder(params, tick_s=dt, substeps=s.substeps, integrator=s.integrator,
+                         initial_position=x0, n=None if runs == 1 else runs, seed=s.seed)
+    law = TwoDofPid(controller)
+    law.reset(np.full(runs, ref_ctrl[0]), np.full(runs, x0))
+
+    position = np.empty((runs, n_ticks))
+    applied_u = np.empty((runs, n_ticks))
+    cmd_u = np.zeros((runs, n_ctrl))
+    cmd_v = np.zeros((runs, n_ctrl))
+    terms = {k: np.zeros((runs, n_ctrl)) for k in ("p_term", "i_term", "d_term",
+                                                  "reference_filtered")}
+    rows = np.arange(runs)
+    scalar = runs == 1
+    last_echo = np.full(runs, -2)
+    for i in range(n_ticks):
+        position[:, i] = plant.measure()
+        if i % ratio == 0:
+            c = i // ratio
+            j = echo[:, c]
+            y = np.where(j >= 0, position[rows, np.maximum(j, 0)], x0)
+            out = law.update(ref_ctrl[c], y, fresh=j != last_echo)
+            last_echo = j
+            cmd_u[:, c], cmd_v[:, c] = out.u, out.v
+            terms["p_term"][:, c], terms["i_term"][:, c] = out.p_term, out.i_term
+            terms["d_term"][:, c] = out.d_term
+            terms["reference_filtered"][:, c] = out.reference_filtered
+        a = applied[:, i]
+        u = np.where(a >= 0, cmd_u[rows, np.maximum(a, 0)], 0.0)
+        applied_u[:, i] = u
+        plant.step(float(u[0]) if scalar else u)
+    return SimResult(s, controller, t, reference, position, applied_u, t_ctrl, cmd_u, cmd_v,
+                     terms, echo, arrival, rtt, d_up, d_dn)

@@ -1,0 +1,174 @@
+"""`hil sim`: the closed loop offline, one run or a vectorised Monte Carlo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from hil.config import load_session
+from hil.errors import ConfigError
+from hil.hydraulics.params import HydraulicParams
+from hil.law import ControllerConfig
+from hil.sim import SimResult, SimSettings, simulate
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("sim", help="simulate the closed loop offline (no sockets, no sleeping)",
+                       description=__doc__)
+    p.add_argument("--config", help="session TOML")
+    p.add_argument("--design", help="controller configuration from `hil design --out`")
+    p.add_argument("--params", help="HydraulicParams TOML")
+    p.add_argument("--duration", type=float, help="simulated seconds (default 6)")
+    p.add_argument("--delay", help="round-trip delay model spec (docs/delay-models.md)")
+    p.add_argument("--delay-scale", type=float, default=1.0, help="multiply every delay")
+    p.add_argument("--uplink-fraction", type=float, help="share of the RTT on the uplink")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--period", type=float, help="controller period (s)")
+    p.add_argument("--b", type=float, help="set-point weight (overrides the design)")
+    p.add_argument("--no-fsp", action="store_true", help="no set-point filter")
+    p.add_argument("--no-antiwindup", action="store_true")
+    p.add_argument("--profile", help="reference profile spec")
+    p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs, vectorised")
+    p.add_argument("--plant", choices=["nonlinear", "linear"], default="nonlinear")
+    p.add_argument("--sweep-delay-scale", metavar="LIST",
+                   help="comma-separated delay scales: report the unstable fraction of --runs "
+                        "runs at each, and the boundary next to the design's delay margin")
+    p.add_argument("--json", action="store_true", help="print metrics as one JSON object")
+    p.add_argument("--plot", metavar="FILE", help="PNG in the style of the paper's Figs. 8-10")
+    p.set_defaults(func=run)
+
+
+def settings_from_args(args: argparse.Namespace) -> tuple[ControllerConfig, SimSettings,
+                                                          HydraulicParams]:
+    session = load_session(args.config, overrides={
+        "session.seed": args.seed, "netem.delay": args.delay,
+        "netem.uplink_fraction": args.uplink_fraction, "controller.period_s": args.period,
+        "controller.profile": args.profile, "controller.design": args.design,
+        "plant.params": args.params,
+    })
+    controller = ControllerConfig.load(
+        session.path("controller.design"), period_s=session["controller.period_s"],
+        b=args.b, setpoint_filter=False if args.no_fsp else session["controller.setpoint_filter"],
+        antiwindup=False if args.no_antiwindup else session["controller.antiwindup"])
+    params = HydraulicParams.load(session.path("plant.params"))
+    duration = args.duration if args.duration is not None else (
+        session["session.duration_s"] if args.config else 6.0)
+    settings = SimSettings(
+        duration_s=duration, tick_s=session["plant.tick_s"], delay=session["netem.delay"],
+        delay_scale=args.delay_scale, uplink_fraction=session["netem.uplink_fraction"],
+        seed=session["session.seed"], runs=args.runs, profile=session["controller.profile"],
+        plant=args.plant, integrator=session["plant.integrator"],
+        substeps=session["plant.substeps"])
+    return controller, settings, params
+
+
+def linear_tf(params: HydraulicParams) -> tuple[list[float], list[float]]:
+    """x/z of the linearised plant (paper eq. 10 without the delay: the channel adds it)."""
+    from hil.hydraulics.linearize import linearize
+
+    lin = linearize(params)
+    return lin.num, lin.den
+
+
+def run(args: argparse.Namespace) -> int:
+    controller, settings, params = settings_from_args(args)
+    tf = linear_tf(params) if settings.plant == "linear" else None
+    if args.sweep_delay_scale:
+        return _sweep(args, controller, settings, params, tf)
+    t0 = time.perf_counter()
+    result = simulate(controller, settings, params=params, linear_tf=tf)
+    elapsed = time.perf_counter() - t0
+    metrics = result.metrics()
+    metrics["wall_time_s"] = elapsed
+    metrics["real_time_factor"] = settings.duration_s * settings.runs / elapsed
+    if args.plot:
+        _plot(result, args.plot)
+    if args.json:
+        print(json.dumps(metrics, indent=2))
+    else:
+        _print_summary(metrics, settings)
+    return 0
+
+
+def _plot(result: SimResult, path: str) -> None:
+    from hil.plots import plot_response
+
+    rtt = result.rtt_s[0]
+    ok = np.isfinite(rtt)
+    arrival_t = result.arrival_tick[0][ok] * result.settings.tick_s
+    plot_response(path, result.t, result.reference, result.position[0], rtt_t=arrival_t,
+                  rtt_s=rtt[ok], u_t=result.command_t, u=result.command_u[0],
+                  filtered_reference=result.terms["reference_filtered"][0],
+                  title=f"hil sim: {result.settings.delay} ({result.settings.plant} plant)")
+
+
+def _print_summary(metrics: dict[str, Any], settings: SimSettings) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"hil sim: {settings.runs} run(s) of {settings.duration_s:g} s, "
+                        f"delay {settings.delay} ×{settings.delay_scale:g}, "
+                        f"{settings.plant} plant")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in metrics.items():
+        table.add_row(key, json.dumps(value) if isinstance(value, dict) else
+                      ("-" if value is None else f"{value:.6g}"))
+    Console().print(table)
+
+
+def _sweep(args: argparse.Namespace, controller: ControllerConfig, settings: SimSettings,
+           params: HydraulicParams, tf: Any) -> int:
+    from dataclasses import replace
+
+    try:
+        scales = [float(x) for x in args.sweep_delay_scale.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--sweep-delay-scale takes numbers, got "
+                          f"{args.sweep_delay_scale!r}") from None
+    rows = []
+    for scale in scales:
+        result = simulate(controller, replace(settings, delay_scale=scale), params=params,
+                          linear_tf=tf)
+        m = result.metrics()
+        finite = result.rtt_s[np.isfinite(result.rtt_s)]
+        unstable = m["unstable_fraction"] if settings.runs > 1 else float(m["unstable"])
+        rows.append({"delay_scale": scale, "rtt_mean_s": float(finite.mean()),
+                     "rtt_p99_s": float(np.percentile(finite, 99)),
+                     "unstable_fraction": unstable})
+    boundary = next((r for r in rows if r["unstable_fraction"] >= 0.5), None)
+    out: dict[str, Any] = {"sweep": rows, "boundary": boundary,
+                           "design_delay_margin": _design_margins(controller, params)}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for r in rows:
+            print(f"scale {r['delay_scale']:5.2f}  RTT mean {r['rtt_mean_s'] * 1e3:6.1f} ms  "
+                  f"p99 {r['rtt_p99_s'] * 1e3:6.1f} ms  unstable {r['unstable_fraction']:.0%}")
+        b = boundary
+        print("boundary (half of the runs unstable): "
+              + (f"scale {b['delay_scale']:g}, RTT mean {b['rtt_mean_s'] * 1e3:.1f} ms"
+                 if b else "not reached"))
+        print(f"design: {out['design_delay_margin']}")
+    return 0
+
+
+def _design_margins(controller: ControllerConfig, params: HydraulicParams) -> dict[str, Any]:
+    """The continuous design's delay margins for the same gains and filter, over the gain
+    range of the linearisation (for the sweep report)."""
+    from hil.design.loop import Loop
+    from hil.design.margins import compute_margins
+    from hil.design.plant import DelayedPlant
+    from hil.hydraulics.linearize import linearize
+
+    lin = linearize(params)
+    loop = Loop(DelayedPlant(tuple(lin.num), tuple(lin.den), 0.0), controller.kp,
+                controller.ki, controller.kd, filter_omega0=controller.omega0,
+                filter_n=int(controller.n))
+    m = compute_margins(loop, gain_range=(lin.k_ratio_min, lin.k_ratio_max))
+    return {"delay_margin_s": m.delay_margin_s,
+            "delay_margin_worst_gain_s": m.delay_margin_worst_gain_s, "worst_gain": m.worst_gain}
