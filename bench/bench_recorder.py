@@ -9,16 +9,22 @@ Measured side by side in one run (the machine is shared and noisy, so compare ra
   0.5 ms tick);
 - a synchronous mcap write (JSON encode + `Writer.add_message`, zstd chunks, to a file), what
   the caller would pay without the recorder;
-- throughput: messages per second the writer thread encodes, compresses and writes.
+- throughput: messages per second the writer thread encodes, compresses and writes;
+- data at risk: a writer process at 2 kHz killed with SIGKILL at a random moment, then
+  `recover`: how many seconds of ticks before the kill are missing (default flush 0.25 s).
 
-Run: .venv/bin/python bench/bench_recorder.py [--n 100000] [--paced-s 2]
+Run: .venv/bin/python bench/bench_recorder.py [--n 100000] [--paced-s 2] [--kills 4]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import random
+import signal
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections import deque
@@ -26,7 +32,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from hil.recording import Recorder
+from hil.recording import Recorder, recover
 from hil.recording.recorder import encode_message
 
 
@@ -88,30 +94,44 @@ def bench_recorder_tight(msgs: list[dict], path: Path) -> tuple[list[int], int, 
     return out, rec.stats.total_dropped, len(msgs) / elapsed
 
 
-def bench_recorder_paced(duration_s: float, path: Path) -> tuple[list[int], int, int]:
-    """4 writes per 0.5 ms tick (state, timing, rtt, events-ish), sleeping between ticks."""
-    pc, now = time.perf_counter_ns, time.time_ns
-    out = []
+def _paced_loop(write, duration_s: float) -> tuple[list[int], list[int], int]:
+    """4 writes per 0.5 ms tick, sleeping between ticks; per-write cost and tick lateness."""
+    pc, now, mono = time.perf_counter_ns, time.time_ns, time.monotonic_ns
+    cost, lateness = [], []
     tick_ns = 500_000
     topics = ("/plant/state", "/plant/timing", "/link/rtt", "/controller/command")
+    t_next = mono()
+    t_end = t_next + int(duration_s * 1e9)
+    i = 0
+    while t_next < t_end:
+        lateness.append(mono() - t_next)
+        stamp = now()
+        m = _message(i, stamp)
+        for topic in topics:
+            t0 = pc()
+            write(topic, m, publish_time_ns=stamp, sequence=i)
+            cost.append(pc() - t0)
+        i += 1
+        t_next += tick_ns
+        delay = t_next - mono()
+        if delay > 0:
+            time.sleep(delay * 1e-9)
+    return cost, lateness, i
+
+
+def bench_paced(duration_s: float, path: Path) -> dict[str, tuple[list[int], list[int], int]]:
+    """The paced loop with a bare deque, then with the recorder (its thread running)."""
+    q: deque = deque()
+
+    def bare(topic, message, *, publish_time_ns, sequence):
+        q.append((topic, time.time_ns(), publish_time_ns, sequence, message))
+        return True
+
+    out = {"deque": _paced_loop(bare, duration_s)}
     with Recorder(path, node="bench") as rec:
-        write = rec.write
-        t_next = time.monotonic_ns()
-        t_end = t_next + int(duration_s * 1e9)
-        i = 0
-        while t_next < t_end:
-            stamp = now()
-            m = _message(i, stamp)
-            for topic in topics:
-                t0 = pc()
-                write(topic, m, publish_time_ns=stamp, sequence=i)
-                out.append(pc() - t0)
-            i += 1
-            t_next += tick_ns
-            delay = t_next - time.monotonic_ns()
-            if delay > 0:
-                time.sleep(delay * 1e-9)
-    return out, rec.stats.total_dropped, i
+        out["recorder"] = _paced_loop(rec.write, duration_s)
+    out["dropped"] = rec.stats.total_dropped
+    return out
 
 
 def bench_sync_mcap(msgs: list[dict], path: Path) -> tuple[list[int], float]:
@@ -137,10 +157,55 @@ def bench_sync_mcap(msgs: list[dict], path: Path) -> tuple[list[int], float]:
     return out, len(msgs) / elapsed
 
 
+# A 2 kHz writer (one /plant/state per tick) that prints every tick count it has written.
+_KILLED_CHILD = r"""
+import sys, time
+from hil.recording import Recorder
+from hil.recording.topics import example_message
+rec = Recorder(sys.argv[1], node="bench").start()
+seq, t_next = 0, time.monotonic()
+while True:
+    stamp = time.time_ns()
+    rec.write("/plant/state", example_message("/plant/state", seq, stamp),
+              publish_time_ns=stamp, sequence=seq)
+    seq += 1
+    if seq % 20 == 0:
+        print(seq, flush=True)
+    t_next += 0.0005
+    delay = t_next - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+"""
+
+
+def bench_kill(trials: int, tmpdir: Path) -> list[float]:
+    """Seconds of 2 kHz ticks lost by a SIGKILL at a random moment (after 1 to 3 s)."""
+    rng = random.Random(7)
+    lost = []
+    for k in range(trials):
+        path = tmpdir / f"killed{k}.mcap"
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _KILLED_CHILD, str(path)], stdout=subprocess.PIPE, text=True
+        )
+        assert proc.stdout is not None
+        target = rng.randrange(2000, 6000)
+        written = 0
+        for line in proc.stdout:
+            written = int(line)
+            if written >= target:
+                break
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+        report = recover(path, tmpdir / f"fixed{k}.mcap")
+        lost.append((written - report.messages.get("/plant/state", 0)) * 0.0005)
+    return lost
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=100_000, help="messages per tight-loop case")
     parser.add_argument("--paced-s", type=float, default=2.0, help="duration of the paced case")
+    parser.add_argument("--kills", type=int, default=4, help="SIGKILL trials (0: skip)")
     args = parser.parse_args()
 
     stamp0 = time.time_ns()
@@ -151,8 +216,12 @@ def main() -> None:
         tmpdir = Path(tmp)
         base = bench_deque(msgs)
         tight, tight_drops, throughput = bench_recorder_tight(msgs, tmpdir / "tight.mcap")
-        paced, paced_drops, ticks = bench_recorder_paced(args.paced_s, tmpdir / "paced.mcap")
+        paced_runs = bench_paced(args.paced_s, tmpdir / "paced.mcap")
+        paced, lateness_rec, ticks = paced_runs["recorder"]
+        _, lateness_bare, _ = paced_runs["deque"]
+        paced_drops = paced_runs["dropped"]
         sync, sync_rate = bench_sync_mcap(msgs, tmpdir / "sync.mcap")
+        lost = bench_kill(args.kills, tmpdir) if args.kills > 0 else []
 
     def row(name: str, samples: list[int]) -> dict:
         med, p99, mx = _percentiles([max(0, s - overhead) for s in samples])
@@ -176,9 +245,21 @@ def main() -> None:
         f"(write + drain + finish); synchronous mcap {sync_rate:,.0f} messages/s"
     )
     print(f"paced: {ticks} ticks, {len(paced)} writes, {paced_drops} dropped")
+    for name, late in (("deque only", lateness_bare), ("recorder", lateness_rec)):
+        med, p99, mx = _percentiles(late)
+        print(
+            f"  tick lateness with {name:10s}: median {med:.0f} µs, p99 {p99:.0f} µs, "
+            f"max {mx:.0f} µs"
+        )
+    if lost:
+        print(
+            f"SIGKILL at 2 kHz, flush every 0.25 s: lost {', '.join(f'{x:.3f}' for x in lost)} s "
+            f"of ticks (max {max(lost):.3f} s; the limit is 0.5 s)"
+        )
     verdict = results["Recorder.write, tight loop"]["median_us"] <= 10.0
     print(f"median Recorder.write <= 10 µs: {'yes' if verdict else 'NO'}")
-    print(json.dumps({"results": results, "throughput_msgs_s": throughput}, indent=None))
+    summary = {"results": results, "throughput_msgs_s": throughput, "sigkill_lost_s": lost}
+    print(json.dumps(summary, indent=None))
 
 
 if __name__ == "__main__":

@@ -50,6 +50,11 @@ COMPRESSIONS = {
 }
 
 _UINT32 = 0xFFFFFFFF
+# The writer thread sleeps briefly every _YIELD_EVERY messages (about 0.4 ms of work) so that a
+# real-time thread waking up gets the GIL at once instead of after the interpreter's switch
+# interval (5 ms by default); it costs the writer about a tenth of its throughput.
+_YIELD_EVERY = 32
+_YIELD_S = 20e-6
 
 
 @dataclass(frozen=True)
@@ -538,6 +543,8 @@ class Recorder:
             )
             written[topic] += 1
             n += 1
+            if n % _YIELD_EVERY == 0:
+                time.sleep(_YIELD_S)
             # Check the time now and then so a backlog does not delay the periodic flush.
             if deadline is not None and n % 512 == 0 and time.monotonic() >= deadline:
                 return
