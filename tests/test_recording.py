@@ -327,3 +327,61 @@ def test_flush_makes_data_readable_before_close(tmp_path: Path) -> None:
         report = recover(path, tmp_path / "snapshot.mcap")
         assert report.messages["/link/rtt"] == 50
     assert not rec.flush()  # closed
+
+
+def test_read_tables_matches_iter_messages(tmp_path: Path) -> None:
+    import numpy as np
+
+    from hil.recording.read import read_tables
+
+    clock = FakeClock()
+    path = tmp_path / "tables.mcap"
+    with Recorder(path, node="n", clock=clock, flush_interval_s=60) as rec:
+        for i in range(600):
+            clock.advance(TICK_NS)
+            for topic in ("/plant/state", "/netem/delay", "/events"):
+                msg = example_message(topic, i, clock.wall_ns())
+                if topic == "/plant/state" and i == 7:
+                    msg["position_m"] = float("nan")  # recorded as null, read as NaN
+                rec.write(topic, msg, publish_time_ns=msg["stamp_ns"], sequence=i)
+            if i % 200 == 0:
+                assert rec.flush()  # several chunks
+    tables = read_tables(path)
+    assert set(tables) == set(TOPICS)
+    assert len(tables["/link/rtt"]) == 0
+    for topic in ("/plant/state", "/netem/delay", "/events", "/recorder/stats"):
+        msgs = list(iter_messages(path, topic))
+        table = tables[topic]
+        assert len(table) == len(msgs)
+        assert table.log_time_ns.tolist() == [m.log_time_ns for m in msgs]
+        assert table.publish_time_ns.tolist() == [m.publish_time_ns for m in msgs]
+        assert table.sequence.tolist() == [m.sequence for m in msgs]
+        for name, column in table.columns.items():
+            expected = [m.data[name] for m in msgs]
+            if column.dtype == np.float64:
+                expected = [np.nan if v is None else v for v in expected]
+                np.testing.assert_array_equal(column, np.array(expected, dtype=float))
+            else:
+                assert column.tolist() == expected, (topic, name)
+    state = tables["/plant/state"]
+    assert np.isnan(state["position_m"][7]) and state["seq"].dtype == np.int64
+    assert tables["/netem/delay"]["dropped"].dtype == bool
+    assert tables["/netem/delay"]["direction"][:2].tolist() == ["uplink", "downlink"]
+    only = read_tables(path, "/events")
+    assert list(only) == ["/events"]
+    with pytest.raises(KeyError, match="fields"):
+        state["nope"]
+
+
+def test_writer_failure_is_reported_at_close(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "fail.mcap", node="n", flush_interval_s=0.01).start()
+
+    def broken(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    rec._writer.add_message = broken  # what a full disk looks like to the writer thread
+    rec.write("/events", example_message("/events"), publish_time_ns=1, sequence=0)
+    assert rec.flush(timeout_s=30) is False  # returns as soon as the writer thread is gone
+    with pytest.raises(RecordingError, match="No space left"):
+        rec.close()
+    assert rec.write("/events", example_message("/events"), publish_time_ns=2, sequence=1) is False

@@ -8,16 +8,20 @@ the file first and raises `RecordingError` that says to run `hil recover`.
 from __future__ import annotations
 
 import json
+import operator
 import os
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
+import numpy as np
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import FOOTER_SIZE, McapReader, make_reader
+from mcap.records import Chunk
 from mcap.writer import MCAP0_MAGIC
 
 from hil.errors import RecordingError
@@ -182,3 +186,166 @@ def recording_info(path: str | os.PathLike[str]) -> RecordingInfo:
         metadata=[m.name for m in summary.metadata_indexes],
         library=header.library,
     )
+
+
+@dataclass(frozen=True)
+class TopicTable:
+    """All messages of one topic as columns, in log_time order.
+
+    Attributes
+    ----------
+    topic
+        The topic name.
+    log_time_ns, publish_time_ns
+        int64 arrays: when the recorder got each message, and the sender's stamp.
+    sequence
+        int64 array of the MCAP sequence (the sender's counter modulo 2**32; the full value
+        is the `seq` column).
+    columns
+        One array per message field: float64 for numbers (null becomes NaN), int64 for
+        integers, bool, or object (strings, nested values, mixed).
+    """
+
+    topic: str
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    sequence: np.ndarray
+    columns: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+    def __getitem__(self, field_name: str) -> np.ndarray:
+        try:
+            return self.columns[field_name]
+        except KeyError:
+            raise KeyError(
+                f"{self.topic} has no field {field_name!r}; fields: {sorted(self.columns)}"
+            ) from None
+
+
+def _column(values: Sequence[Any]) -> np.ndarray:
+    kinds = set(map(type, values))
+    if kinds <= {bool}:
+        return np.array(values, dtype=bool)
+    if kinds <= {int}:
+        try:
+            return np.array(values, dtype=np.int64)
+        except OverflowError:
+            pass
+    elif kinds <= {int, float}:
+        return np.array(values, dtype=np.float64)
+    elif kinds <= {int, float, type(None)}:
+        return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+    out = np.empty(len(values), dtype=object)
+    out[:] = values
+    return out
+
+
+def _columns(decoded: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Messages (dicts) to one array per field."""
+    fields: dict[str, None] = {}
+    for message in decoded[:1] + decoded[-1:]:
+        fields.update(dict.fromkeys(message))
+    names = list(fields)
+    if not names:
+        return {}
+    try:
+        # The common case, every message has every field: transpose at C speed.
+        getter = operator.itemgetter(*names)
+        rows = list(map(getter, decoded))
+        values = list(zip(*rows, strict=True)) if len(names) > 1 else [tuple(rows)]
+    except KeyError:
+        values = [tuple(m.get(name) for m in decoded) for name in names]
+    return {name: _column(col) for name, col in zip(names, values, strict=True)}
+
+
+def _chunk_records(f: IO[bytes], offset: int) -> bytes:
+    from hil.recording.recover import decompress_chunk
+
+    f.seek(offset + 9)  # past the chunk record's opcode and length
+    return decompress_chunk(Chunk.read(ReadDataStream(f)))
+
+
+def read_tables(
+    path: str | os.PathLike[str], topics: Iterable[str] | str | None = None
+) -> dict[str, TopicTable]:
+    """Read whole topics into columns (numpy arrays), fast: for analysis of long sessions.
+
+    The summary (channels, chunk index) comes from the official reader; the chunks' message
+    records are walked directly and each topic's JSON is decoded in one call, several times
+    faster than `iter_messages`.
+
+    Parameters
+    ----------
+    path
+        A finished recording.
+    topics
+        Only these topics (all if None). A topic with no messages gives an empty table.
+
+    Returns
+    -------
+    dict[str, TopicTable]
+        By topic.
+
+    Raises
+    ------
+    RecordingError
+        If the file is not a finished MCAP file (run `hil recover`), or is damaged.
+    """
+    if isinstance(topics, str):
+        topics = [topics]
+    wanted_topics = None if topics is None else set(topics)
+    f, reader = _open(path)
+    with f:
+        try:
+            summary = reader.get_summary()
+            if summary is None:
+                raise RecordingError(f"{path} has no summary; run `hil recover` on it")
+            wanted = {
+                cid: ch.topic
+                for cid, ch in summary.channels.items()
+                if wanted_topics is None or ch.topic in wanted_topics
+            }
+            rows: dict[int, tuple[list[tuple[int, int, int]], list[bytes]]] = {
+                cid: ([], []) for cid in wanted
+            }
+            # opcode, record length, channel id, sequence, log time, publish time
+            message_header = struct.Struct("<BQHIQQ").unpack_from
+            for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                if index.message_index_offsets and not (
+                    index.message_index_offsets.keys() & wanted.keys()
+                ):
+                    continue
+                records = _chunk_records(f, index.chunk_start_offset)
+                pos, end = 0, len(records)
+                while pos < end:
+                    if records[pos] != Opcode.MESSAGE:  # schema or channel: skip it
+                        pos += 9 + int.from_bytes(records[pos + 1 : pos + 9], "little")
+                        continue
+                    _, length, cid, seq, log_time, publish_time = message_header(records, pos)
+                    row = rows.get(cid)
+                    if row is not None:
+                        row[0].append((log_time, publish_time, seq))
+                        row[1].append(records[pos + 31 : pos + 9 + length])
+                    pos += 9 + length
+        except (McapError, struct.error, EOFError, ValueError) as exc:
+            raise RecordingError(f"cannot read recording {path}: {exc}") from exc
+
+    tables: dict[str, TopicTable] = {}
+    for cid, (stamps, datas) in rows.items():
+        topic = wanted[cid]
+        try:
+            decoded = json.loads(b"[" + b",".join(datas) + b"]")
+        except ValueError as exc:
+            raise RecordingError(f"{path}: a message on {topic} is not JSON: {exc}") from exc
+        times = np.array(stamps, dtype=np.int64).reshape(-1, 3)
+        order = np.argsort(times[:, 0], kind="stable")
+        tables[topic] = TopicTable(
+            topic=topic,
+            log_time_ns=times[order, 0],
+            publish_time_ns=times[order, 1],
+            sequence=times[order, 2],
+            columns={name: col[order] for name, col in _columns(decoded).items()},
+        )
+    return tables

@@ -368,7 +368,13 @@ class Recorder:
             return False
         done = threading.Event()
         self._queue.append(_Control("flush", done=done))
-        return done.wait(timeout_s)
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while not done.wait(0.05):
+            if not self._thread.is_alive():  # the writer failed: nothing will flush
+                return done.is_set()
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
+        return True
 
     @property
     def stats(self) -> RecorderStats:

@@ -193,7 +193,11 @@ def _chunk_records(records: bytes) -> Iterator[Schema | Channel | Message]:
 
 def _complete_chunk(body: bytes) -> bytes:
     """Decompress a complete chunk and check its CRC; raise ValueError if damaged."""
-    chunk = Chunk.read(_stream(body))
+    return decompress_chunk(Chunk.read(_stream(body)))
+
+
+def decompress_chunk(chunk: Chunk) -> bytes:
+    """The records of a chunk, decompressed and CRC-checked (ValueError if damaged)."""
     if chunk.compression == "zstd":
         data = zstandard.ZstdDecompressor().decompress(
             chunk.data, max_output_size=chunk.uncompressed_size
