@@ -192,7 +192,7 @@ def test_cli_recover_reports_kept_and_lost(tmp_path: Path, capsys) -> None:
     out = tmp_path / "fixed.mcap"
     assert _cli(["recover", str(tmp_path / "cut.mcap"), "-o", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "kept" in text and "lost: the last" in text
+    assert "kept" in text and "no footer" in text and "at its last flush" in text
     assert len(list(iter_messages(out))) > 0
     assert _cli(["recover", str(tmp_path / "cut.mcap"), "-o", str(out), "--force", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)

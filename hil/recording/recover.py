@@ -76,6 +76,8 @@ class RecoveryReport:
         Attachments kept.
     last_log_time_ns
         log_time of the newest message kept (0 if none).
+    last_recorder_stats
+        The newest `/recorder/stats` message kept (the recorder's counters), if any.
     """
 
     source: str
@@ -92,6 +94,7 @@ class RecoveryReport:
     metadata: list[str] = field(default_factory=list)
     attachments: int = 0
     last_log_time_ns: int = 0
+    last_recorder_stats: dict[str, Any] | None = None
 
     @property
     def messages_kept(self) -> int:
@@ -130,8 +133,19 @@ class RecoveryReport:
             lines.append("the source was a finished file: nothing lost")
         else:
             lines.append(
-                f"lost: the last {self.bytes_lost} of {self.bytes_in} bytes (an unfinished "
-                "record, the summary and footer), and whatever the writer had not flushed"
+                "the source had no footer (its writer was killed, or the file was cut short): "
+                "what the writer had not flushed yet is not in it"
+            )
+            if self.bytes_lost:
+                lines.append(
+                    f"lost: the last {self.bytes_lost} of {self.bytes_in} bytes, which do not "
+                    "form a complete record"
+                )
+        if self.last_recorder_stats:
+            st = self.last_recorder_stats
+            lines.append(
+                f"at its last flush the recorder of node {st.get('node')!r} had written "
+                f"{st.get('written')} and dropped {st.get('dropped')} messages"
             )
         if self.damaged_chunks or self.damaged_records or self.orphan_messages:
             lines.append(
@@ -257,6 +271,11 @@ class _Rebuilder:
         )
         topic = self.topics[message.channel_id]
         self.report.messages[topic] = self.report.messages.get(topic, 0) + 1
+        if topic == "/recorder/stats":
+            try:
+                self.report.last_recorder_stats = json.loads(message.data)
+            except ValueError:
+                pass
         self.report.last_log_time_ns = max(self.report.last_log_time_ns, message.log_time)
         return True
 
