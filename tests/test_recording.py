@@ -25,7 +25,9 @@ def _official(path: Path) -> list[tuple[str, int, int, int, dict, str, str, str]
     """Everything read back by the official reader, without our helpers."""
     out = []
     with open(path, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+        for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(
+            log_time_order=False
+        ):
             out.append(
                 (
                     channel.topic,

@@ -48,7 +48,7 @@ def _messages(path: Path) -> list[tuple]:
     with open(path, "rb") as f:
         return [
             (ch.topic, m.log_time, m.publish_time, m.sequence, m.data)
-            for _, ch, m in make_reader(f).iter_messages(log_time_order=False)
+            for _, ch, m in make_reader(f, validate_crcs=True).iter_messages(log_time_order=False)
         ]
 
 
@@ -206,3 +206,23 @@ def test_cli_recover_reports_kept_and_lost(tmp_path: Path, capsys) -> None:
 def test_recover_is_registered_as_a_hil_command() -> None:
     eps = {ep.name: ep.value for ep in entry_points(group="hil.commands")}
     assert eps.get("recover") == "hil.recording.cli:register"
+
+
+def test_random_corruption_never_crashes_recover(tmp_path: Path) -> None:
+    src = tmp_path / "src.mcap"
+    _record(src, "zstd", batches=4, per_batch=60)
+    data = src.read_bytes()
+    original = _messages(src)
+    rng = random.Random(99)
+    bad, out = tmp_path / "bad.mcap", tmp_path / "out.mcap"
+    for _ in range(60):
+        damaged = bytearray(data)
+        for _ in range(rng.randint(1, 4)):
+            damaged[rng.randrange(8, len(damaged))] = rng.randrange(256)
+        bad.write_bytes(bytes(damaged[: rng.randint(8, len(damaged))]))
+        report = recover(bad, out, overwrite=True)
+        got = _messages(out)  # always a readable, finished file
+        assert report.messages_kept == len(got)
+        if report.partial_chunk_messages == 0:
+            # Complete chunks are CRC-checked: nothing invented (a cut chunk has no CRC).
+            assert set(got) <= set(original)

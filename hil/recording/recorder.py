@@ -486,6 +486,8 @@ class Recorder:
         )
 
     def _run(self) -> None:
+        # The flush cadence is real time (it bounds what a crash loses on disk); the injected
+        # clock only stamps the messages.
         poll_s = min(0.02, self.flush_interval_s / 4)
         next_flush = time.monotonic() + self.flush_interval_s
         try:
