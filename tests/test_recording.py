@@ -47,7 +47,8 @@ def test_round_trip_of_every_topic(tmp_path: Path) -> None:
     clock = FakeClock()
     path = tmp_path / "all.mcap"
     sent = []
-    with Recorder(path, node="plant", clock=clock) as rec:
+    # No periodic flush during the test: the only /recorder/stats is the one at close.
+    with Recorder(path, node="plant", clock=clock, flush_interval_s=60) as rec:
         for seq in range(5):
             for topic in TOPICS:
                 clock.advance(TICK_NS)
@@ -55,13 +56,9 @@ def test_round_trip_of_every_topic(tmp_path: Path) -> None:
                 assert rec.write(topic, msg, publish_time_ns=msg["stamp_ns"], sequence=seq)
                 sent.append((topic, clock.wall_ns(), msg["stamp_ns"], seq, msg))
     got = _official(path)
-    # The recorder's own /recorder/stats (written at close) follows the caller's messages.
-    ours = [
-        g
-        for g in got
-        if not (g[0] == "/recorder/stats" and g[4]["node"] == "plant" and "queued" in g[4])
-    ]
-    assert [g[:5] for g in ours] == sent
+    # After the caller's messages comes the recorder's own /recorder/stats, written at close.
+    assert [g[:5] for g in got[:-1]] == sent
+    assert got[-1][0] == "/recorder/stats" and got[-1][4]["written"] == len(sent)
     for topic, _, _, _, data, encoding, schema_encoding, schema_text in got:
         assert encoding == "json" and schema_encoding == "jsonschema"
         assert json.loads(schema_text) == TOPICS[topic]
@@ -271,7 +268,7 @@ def test_compressions_and_bad_messages_are_counted_not_fatal(tmp_path, compressi
     import numpy as np
 
     path = tmp_path / f"{compression}.mcap"
-    with Recorder(path, node="n", compression=compression) as rec:
+    with Recorder(path, node="n", compression=compression, flush_interval_s=60) as rec:
         ok = example_message("/link/rtt", 1)
         rec.write("/link/rtt", {**ok, "rtt_s": float("nan")}, publish_time_ns=1, sequence=1)
         rec.write(
