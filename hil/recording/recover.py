@@ -334,7 +334,7 @@ def recover(
         if dst.resolve() == src.resolve():
             raise ConfigError(f"output {dst} is the source file; choose another name")
         if not overwrite:
-            raise RecordingError(f"{dst} exists; choose another name or overwrite it")
+            raise RecordingError(f"{dst} exists; choose another name, or overwrite it (--force)")
     if data[: len(MCAP0_MAGIC)] != MCAP0_MAGIC:
         raise RecordingError(
             f"{src} is not an MCAP file (its first bytes are not the MCAP magic); "
