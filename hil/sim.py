@@ -34,7 +34,7 @@ from hil.hydraulics.model import Cylinder
 from hil.hydraulics.params import HydraulicParams
 from hil.law import ControllerConfig, TwoDofPid
 from hil.metrics import METRIC_NAMES, distribution, tracking_metrics
-from hil.profiles import DEFAULT_PROFILE_SPEC, parse_profile
+from hil.profiles import DEFAULT_PROFILE_SPEC, Profile, parse_profile
 
 PlantKind = Literal["nonlinear", "linear"]
 
@@ -79,6 +79,7 @@ class SimResult:
     position: np.ndarray          # measured position (runs, ticks)
     applied_u: np.ndarray         # valve command applied at each tick (runs, ticks)
     command_t: np.ndarray         # controller period times (s)
+    command_reference: np.ndarray  # raw reference at each period (m)
     command_u: np.ndarray         # commands sent (runs, periods)
     command_v: np.ndarray
     terms: dict[str, np.ndarray]  # p_term, i_term, d_term, reference_filtered (runs, periods)
@@ -130,7 +131,8 @@ def latest_available(bins: np.ndarray, n_bins: int) -> np.ndarray:
 def simulate(controller: ControllerConfig, settings: SimSettings | None = None, *,
              params: HydraulicParams | None = None,
              linear_tf: tuple[list[float], list[float]] | None = None,
-             channel: tuple[np.ndarray, np.ndarray] | None = None) -> SimResult:
+             channel: tuple[np.ndarray, np.ndarray] | None = None,
+             profile: Profile | None = None) -> SimResult:
     """Run the closed loop.
 
     Parameters
@@ -138,6 +140,8 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
     linear_tf : (num, den) of z → x, required for the linear plant.
     channel : (uplink, downlink) delays in s, shapes (runs, ticks) and (runs, periods), to
         replay a given delay sequence (e.g. a recording's) instead of drawing one.
+    profile : a reference profile object to use instead of `settings.profile` (e.g. one
+        rebuilt from a recording).
     """
     s = settings or SimSettings()
     params = params or HydraulicParams.default()
@@ -149,7 +153,7 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
     n_ticks = int(round(s.duration_s / dt))
     n_ctrl = (n_ticks + ratio - 1) // ratio
     runs = s.runs
-    profile = parse_profile(s.profile)
+    profile = profile if profile is not None else parse_profile(s.profile)
     t = np.arange(n_ticks) * dt
     t_ctrl = np.arange(n_ctrl) * ts
     reference = np.asarray(profile(t), dtype=float)
@@ -197,7 +201,7 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
     cmd_u = np.zeros((runs, n_ctrl))
     cmd_v = np.zeros((runs, n_ctrl))
     terms = {k: np.zeros((runs, n_ctrl)) for k in ("p_term", "i_term", "d_term",
-                                                  "reference_filtered")}
+                                                  "reference_filtered", "saturated")}
     rows = np.arange(runs)
     scalar = runs == 1
     last_echo = np.full(runs, -2)
@@ -213,9 +217,10 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
             terms["p_term"][:, c], terms["i_term"][:, c] = out.p_term, out.i_term
             terms["d_term"][:, c] = out.d_term
             terms["reference_filtered"][:, c] = out.reference_filtered
+            terms["saturated"][:, c] = out.saturated
         a = applied[:, i]
         u = np.where(a >= 0, cmd_u[rows, np.maximum(a, 0)], 0.0)
         applied_u[:, i] = u
         plant.step(float(u[0]) if scalar else u)
-    return SimResult(s, controller, t, reference, position, applied_u, t_ctrl, cmd_u, cmd_v,
-                     terms, echo, arrival, rtt, d_up, d_dn)
+    return SimResult(s, controller, t, reference, position, applied_u, t_ctrl, ref_ctrl, cmd_u,
+                     cmd_v, terms, echo, arrival, rtt, d_up, d_dn)

@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "runs at each, and the boundary next to the design's delay margin")
     p.add_argument("--json", action="store_true", help="print metrics as one JSON object")
     p.add_argument("--plot", metavar="FILE", help="PNG in the style of the paper's Figs. 8-10")
+    p.add_argument("--record", metavar="FILE",
+                   help="MCAP recording with the topics the real nodes write (run 0)")
     p.set_defaults(func=run)
 
 
@@ -87,6 +89,13 @@ def run(args: argparse.Namespace) -> int:
     metrics["real_time_factor"] = settings.duration_s * settings.runs / elapsed
     if args.plot:
         _plot(result, args.plot)
+    if args.record:
+        from hil.sim_record import record_sim
+
+        record_sim(result, args.record, metadata={
+            "session": {"source": "hil sim", "settings": vars(settings),
+                        "profile": settings.profile, "delay": settings.delay},
+            "design": controller.to_dict()})
     if args.json:
         print(json.dumps(metrics, indent=2))
     else:
