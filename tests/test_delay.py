@@ -380,6 +380,31 @@ def test_ar1_marginal_is_the_target() -> None:
     assert ks(wrong, model.cdf) > 3 * threshold
 
 
+@pytest.mark.parametrize(
+    "spec",
+    [
+        DEFAULT_DELAY_SPEC,
+        "gamma:shape=0.5,scale=0.02,factor=2",
+        "uniform:low=0.01,high=0.05",
+        "normal:mean=0.01,std=0.01",
+        "lognormal:mu=-4,sigma=1,loc=0.005",
+    ],
+)
+def test_ar1_tabulated_inverse_cdf_matches_the_exact_one(spec: str) -> None:
+    model = parse_delay(spec)
+    proc = make_process(model, "ar1", correlation_time_s=0.01, seed=0)
+    assert isinstance(proc, AR1Process)
+    # From x = -8 to 6.5 (tail probabilities 1e-15 and 4e-11; scipy's truncnorm.isf, the
+    # reference, gets noisy beyond 6.5).
+    x = np.linspace(-8.0, 6.5, 100_003)
+    ref = model.scipy_dist
+    exact = np.where(x < 0, ref.ppf(special.ndtr(x)), ref.isf(special.ndtr(-x)))
+    np.testing.assert_allclose(proc.to_delay(x), exact, rtol=1e-5, atol=1e-12)
+    quant = make_process(spec + ",quantum=0.01", "ar1", correlation_time_s=0.01, seed=0)
+    step = quant.to_delay(x) / 0.01
+    np.testing.assert_allclose(step, np.round(step), atol=1e-9)
+
+
 def test_ar1_lag_correlation_is_rho() -> None:
     model = parse_delay(DEFAULT_DELAY_SPEC)
     n, tau = 200_000, 0.002

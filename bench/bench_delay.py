@@ -1,0 +1,100 @@
+"""Delay sampling throughput and what each order mode does on a FIFO (TCP) link.
+
+Run: ``.venv/bin/python bench/bench_delay.py``. Bounded (about half a minute on 2 busy cores).
+
+Part 1 times (1000, 1000) draws of the default gamma: `DelayModel.sample` against the
+baseline ``scipy.stats.gamma(...).rvs`` in the same run, and the correlated processes'
+``sample_path`` for 1000 runs x 1000 messages. Medians of repeated runs.
+
+Part 2 replays 100 s of messages at 2 kHz (the uplink) and 100 Hz (the downlink) through each
+order mode and reports: the fraction of messages that would not overtake their predecessor,
+and, after FIFO release (`ordered_release`), the KS distance of the released delays from the
+target and their mean and p99. These are the numbers quoted in docs/delay-models.md.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+from scipy import stats
+
+from hil.delay import DEFAULT_DELAY_SPEC, make_process, ordered_release, parse_delay, parse_loss
+
+SHAPE = (1000, 1000)
+
+
+def median_time(fn: Callable[[], object], repeats: int = 7) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def part1() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    rng = np.random.default_rng(0)
+    frozen = model.scipy_dist
+    base = median_time(lambda: frozen.rvs(size=SHAPE, random_state=rng))
+    print(f"(1000, 1000) draws of {model.spec}, median of 7")
+    print(f"  scipy.stats.gamma(...).rvs (baseline)   {base * 1e3:8.1f} ms   1.00x")
+    rows = [
+        ("DelayModel.sample", lambda: model.sample(rng, SHAPE)),
+        ("  + quantum=0.01", lambda: parse_delay(model.spec + ",quantum=0.01").sample(rng, SHAPE)),
+    ]
+    times = np.arange(SHAPE[1]) * 0.0005
+    for mode, tau, kw in (
+        ("independent", None, {}),
+        ("ar1", 0.1, {}),
+        ("hold", 0.1, {}),
+        ("fifo", None, {"interval_s": 0.0005}),
+    ):
+        proc = make_process(model, mode, tau, seed=1, **kw)
+        rows.append(
+            (f"{mode}.sample_path (runs=1000)", lambda p=proc: p.sample_path(times, runs=1000))
+        )
+    loss = parse_loss("gilbert:p=0.01,r=0.3")
+    rows.append(("gilbert loss sample (1000, 1000)", lambda: loss.sample(rng, SHAPE)))
+    for name, fn in rows:
+        t = median_time(fn, repeats=5)
+        print(f"  {name:38s} {t * 1e3:8.1f} ms   {base / t:5.2f}x")
+    proc = make_process(model, "ar1", 0.1, seed=2)
+    n = 20_000
+    t0 = time.perf_counter()
+    for k in range(n):
+        proc.next(k * 0.0005)
+    per = (time.perf_counter() - t0) / n
+    print(f"  ar1 next() per message                 {per * 1e6:8.1f} us")
+
+
+def part2() -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    cases = [("independent", None), ("ar1", 0.01), ("ar1", 0.1), ("ar1", 1.0), ("ar1", 5.0)]
+    cases += [("hold", 0.01), ("hold", 0.1), ("hold", 1.0), ("fifo", None)]
+    for interval in (0.0005, 0.01):
+        n = int(100.0 / interval)
+        times = np.arange(n) * interval
+        print(f"\n100 s of messages every {interval * 1e3:g} ms ({n} messages), {model.spec}")
+        print(
+            "  mode         tau_s  in_order  KS(released)  mean_ms  p99_ms   (target "
+            f"{model.mean() * 1e3:.1f} / {model.ppf(0.99) * 1e3:.1f})"
+        )
+        for mode, tau in cases:
+            kw = {"interval_s": interval} if mode == "fifo" else {}
+            delays = make_process(model, mode, tau, seed=7, **kw).sample_path(times)
+            in_order = float(np.mean(np.diff(times + delays) >= -1e-15))
+            released = ordered_release(times, delays) - times
+            ks = stats.kstest(released, model.cdf).statistic
+            print(
+                f"  {mode:11s} {tau if tau is not None else '-':>6} {in_order:9.4f} {ks:13.4f}"
+                f" {released.mean() * 1e3:8.2f} {np.quantile(released, 0.99) * 1e3:7.1f}"
+            )
+
+
+if __name__ == "__main__":
+    part1()
+    part2()
