@@ -927,8 +927,8 @@ class AR1Process(DelayProcess):
 
     For parametric models ``F^-1(Phi(x))`` is tabulated once on ``|x| <= 8.5`` in steps of
     0.001 (the upper half through the inverse survival function, so the tail keeps its
-    precision) and interpolated linearly: about 20x faster than the special functions, with
-    a relative error below 1e-5 (``|x| > 8.5`` has probability 1e-17). The quantum is
+    precision) and interpolated linearly: several times faster than the special functions,
+    with a relative error below 1e-5 (``|x| > 8.5`` has probability 1e-17). The quantum is
     applied after the table. Traces use their exact empirical quantiles.
     """
 
@@ -970,7 +970,11 @@ class AR1Process(DelayProcess):
         if self._table is None:
             return np.asarray(self.model.ppf(_u_from_latent(x)), dtype=float)
         grid, values = self._table
-        return self.model._quantise(np.interp(x, grid, values))
+        # Uniform grid: the cell index is arithmetic, no search (np.interp bisects).
+        pos = (np.clip(x, grid[0], grid[-1]) - grid[0]) / self._X_STEP
+        i = np.minimum(pos.astype(np.intp), values.size - 2)
+        frac = pos - i
+        return self.model._quantise(values[i] + frac * (values[i + 1] - values[i]))
 
     def latent_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
         """The standard-normal latent AR(1) path behind `sample_path`."""
