@@ -705,7 +705,9 @@ def _read_trace(spec: str, path: str) -> np.ndarray:
         values.append(value)
     if not values:
         raise ConfigError(f"spec {spec!r}: trace file {path!r} holds no delays")
-    return np.asarray(values, dtype=float)
+    out = np.asarray(values, dtype=float)
+    out.setflags(write=False)  # models are immutable
+    return out
 
 
 _MODELS = ("const", "gamma", "uniform", "normal", "lognormal", "trace")
@@ -878,10 +880,17 @@ class DelayProcess(ABC):
     def next(self, arrival_time_s: float) -> float:
         """The delay in seconds for the next message, arriving at ``arrival_time_s``."""
 
-    @abstractmethod
     def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
         """Delays for messages at ``times_s``: shape (n,), (runs, n) when ``runs`` is given,
-        or the shape of a 2-D ``times_s`` (one row per run)."""
+        or the shape of a 2-D ``times_s`` (one row per run, each an independent path)."""
+        t = _as_times(times_s, runs)
+        if t.size == 0:
+            return np.empty(t.shape)
+        return self._path(t.reshape(-1, t.shape[-1])).reshape(t.shape)
+
+    @abstractmethod
+    def _path(self, rows: np.ndarray) -> np.ndarray:
+        """Delays for a non-empty (runs, n) array of non-decreasing message times."""
 
 
 class IndependentProcess(DelayProcess):
@@ -912,9 +921,8 @@ class IndependentProcess(DelayProcess):
         self._pos += 1
         return float(value)
 
-    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
-        t = _as_times(times_s, runs)
-        return self.model.sample(self.rng, t.shape)
+    def _path(self, rows: np.ndarray) -> np.ndarray:
+        return self.model.sample(self.rng, rows.shape)
 
 
 class AR1Process(DelayProcess):
@@ -979,10 +987,14 @@ class AR1Process(DelayProcess):
     def latent_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
         """The standard-normal latent AR(1) path behind `sample_path`."""
         t = _as_times(times_s, runs)
-        rows = t.reshape(-1, t.shape[-1])
+        if t.size == 0:
+            return np.empty(t.shape)
+        return self._latent(t.reshape(-1, t.shape[-1])).reshape(t.shape)
+
+    def _latent(self, rows: np.ndarray) -> np.ndarray:
         eps = self.rng.standard_normal(rows.shape)
-        if rows.shape[1] <= 1:
-            return eps.reshape(t.shape)
+        if rows.shape[1] == 1:
+            return eps
         dt = np.diff(rows, axis=1)
         rho = np.exp(-dt / self.correlation_time_s)
         if np.allclose(rho, rho[0, 0], rtol=0.0, atol=1e-12):
@@ -999,11 +1011,10 @@ class AR1Process(DelayProcess):
             x[:, 0] = eps[:, 0]
             for k in range(1, rows.shape[1]):
                 x[:, k] = rho[:, k - 1] * x[:, k - 1] + gain[:, k - 1] * eps[:, k]
-        return x.reshape(t.shape)
+        return x
 
-    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
-        x = self.latent_path(times_s, runs)
-        return self.to_delay(x).reshape(x.shape)
+    def _path(self, rows: np.ndarray) -> np.ndarray:
+        return self.to_delay(self._latent(rows))
 
 
 class HoldProcess(DelayProcess):
@@ -1028,15 +1039,13 @@ class HoldProcess(DelayProcess):
             self._value = self._inner.next(arrival_time_s)
         return self._value
 
-    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
-        t = _as_times(times_s, runs)
-        rows = t.reshape(-1, t.shape[-1])
+    def _path(self, rows: np.ndarray) -> np.ndarray:
         stay = np.exp(-np.diff(rows, axis=1) / self.correlation_time_s)
         redraw = np.ones(rows.shape, dtype=bool)
         redraw[:, 1:] = self.rng.random(stay.shape) >= stay
         segment = np.cumsum(redraw, axis=1) - 1
         draws = self.model.sample(self.rng, rows.shape)
-        return np.take_along_axis(draws, segment, axis=1).reshape(t.shape)
+        return np.take_along_axis(draws, segment, axis=1)
 
 
 class FifoProcess(DelayProcess):
@@ -1057,9 +1066,13 @@ class FifoProcess(DelayProcess):
     """
 
     mode = "fifo"
-    #: Grid points per nominal interval when tabulating F (its scale is dt near the minimum).
+    # F is tabulated on a fine uniform grid (20 points per interval) over the first 400
+    # intervals above the minimum, where F rises from 0 on the scale of dt, joined with 20,001
+    # quantiles of G and 200 log-spaced tail quantiles down to 1e-12, which resolve the rest
+    # on the distribution's own scale.
     _PER_INTERVAL = 20
-    _MAX_POINTS = 400_001
+    _FINE_INTERVALS = 400
+    _QUANTILES = 20_001
 
     def __init__(self, model: DelayModel, interval_s: float, seed: Any = None) -> None:
         super().__init__(model, seed)
@@ -1071,14 +1084,22 @@ class FifoProcess(DelayProcess):
         self.interval_s = float(interval_s)
         self._e: float | None = None
         lo = float(model.ppf(0.0))
-        hi = float(model.ppf(1.0 - 1e-12))
+        hi = float(model._isf_base(np.asarray(1e-12))) * model.factor
         if hi <= lo:  # a constant: the draws are the constant
             self._x = np.array([lo, lo])
             self._f = np.array([0.0, 1.0])
             return
-        step = min(self.interval_s / self._PER_INTERVAL, (hi - lo) / 2000)
-        points = min(int((hi - lo) / step) + 1, self._MAX_POINTS)
-        x = np.linspace(lo, hi, points)
+        dt = self.interval_s
+        fine = lo + np.arange(self._PER_INTERVAL * self._FINE_INTERVALS + 1) * (
+            dt / self._PER_INTERVAL
+        )
+        u = np.linspace(0.0, 1.0, self._QUANTILES)[1:-1]
+        tail = np.logspace(-12, math.log10(u[0]), 200)  # upper tail probabilities
+        upper = np.concatenate([1.0 - u[u > 0.5], tail])
+        coarse = np.concatenate(
+            [model.ppf(u[u <= 0.5]), model._isf_base(upper) * model.factor, [hi]]
+        )
+        x = np.unique(np.concatenate([fine[fine < hi], coarse, [lo]]))
         g = np.asarray(model.cdf(x))
         g_next = np.asarray(model.cdf(x + self.interval_s))
         f = np.divide(g, g_next, out=np.zeros_like(g), where=g_next > 0)
@@ -1097,15 +1118,11 @@ class FifoProcess(DelayProcess):
             self._e = max(float(self.draw_f(())), self._e - dt)
         return self._e
 
-    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
-        t = _as_times(times_s, runs)
-        rows = t.reshape(-1, t.shape[-1])
-        if rows.shape[1] == 0:
-            return np.empty(t.shape)
+    def _path(self, rows: np.ndarray) -> np.ndarray:
         d = self.draw_f(rows.shape)
         d[:, 0] = self.model.sample(self.rng, rows.shape[0])
         release = np.maximum.accumulate(rows + d, axis=1)
-        return (release - rows).reshape(t.shape)
+        return release - rows
 
 
 _MODES = ("independent", "ar1", "hold", "fifo")
@@ -1294,6 +1311,8 @@ class GilbertLoss(LossModel):
 
     def states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """One chain of ``n`` states (True = bad), from the stationary distribution."""
+        if n == 0:
+            return np.zeros(0, dtype=bool)
         if self.p == 0.0:
             return np.zeros(n, dtype=bool)
         if self.r == 0.0:

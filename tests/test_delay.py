@@ -301,6 +301,7 @@ def test_trace_cycles_in_order_from_a_random_offset(trace_file: Path) -> None:
     model = parse_delay(f"trace:{trace_file}")
     assert isinstance(model, TraceDelay)
     assert model.spec == f"trace:{trace_file}"
+    assert not model.values.flags.writeable
     values = np.array([0.01, 0.02, 0.03, 0.05, 0.04])
     np.testing.assert_array_equal(model.values, values)
     rows = model.sample(np.random.default_rng(0), (6, 12))
@@ -492,9 +493,18 @@ def test_correlated_modes_keep_order_far_more_often() -> None:
     assert (1 - ar1) < (1 - independent) / 4
 
 
-@pytest.mark.parametrize("interval", [0.0005, 0.01])
-def test_fifo_mode_keeps_order_and_the_exact_marginal(interval: float) -> None:
-    model = parse_delay(DEFAULT_DELAY_SPEC)
+@pytest.mark.parametrize(
+    ("spec", "interval"),
+    [
+        (DEFAULT_DELAY_SPEC, 0.0005),
+        (DEFAULT_DELAY_SPEC, 0.01),
+        ("lognormal:mu=-4,sigma=1,loc=0.005", 0.0005),  # long tail: 1e-12 quantile at 25 s
+        ("uniform:low=0.01,high=0.05,factor=2", 0.002),
+        ("gamma:shape=0.6,scale=0.02", 0.0005),  # no shift, density infinite at 0
+    ],
+)
+def test_fifo_mode_keeps_order_and_the_exact_marginal(spec: str, interval: float) -> None:
+    model = parse_delay(spec)
     rows, n = 20_000, 100
     times = np.arange(n) * interval
     proc = make_process(model, "fifo", seed=17, interval_s=interval)
@@ -559,6 +569,24 @@ def test_parse_process() -> None:
     ]:
         with pytest.raises(ConfigError, match=match):
             parse_process(bad, model)
+
+
+@pytest.mark.parametrize("mode", ["independent", "ar1", "hold", "fifo"])
+def test_sample_path_shapes_including_empty_ones(mode: str) -> None:
+    tau = 0.1 if mode in ("ar1", "hold") else None
+    kw = {"interval_s": 0.001} if mode == "fifo" else {}
+    proc = make_process(DEFAULT_DELAY_SPEC, mode, tau, seed=0, **kw)
+    times = np.arange(7) * 0.001
+    assert proc.sample_path(times).shape == (7,)
+    assert proc.sample_path(times, runs=3).shape == (3, 7)
+    assert proc.sample_path(np.tile(times, (4, 1))).shape == (4, 7)
+    assert proc.sample_path(times[:1]).shape == (1,)
+    assert proc.sample_path(times[:0]).shape == (0,)
+    assert proc.sample_path(times, runs=0).shape == (0, 7)
+    assert proc.sample_path(np.zeros((3, 0))).shape == (3, 0)
+    with pytest.raises(ValueError, match="runs=2 does not match"):
+        proc.sample_path(np.tile(times, (4, 1)), runs=2)
+    assert np.all(proc.sample_path(times, runs=3) >= 0.01)
 
 
 def test_ordered_release_is_fifo() -> None:
@@ -654,6 +682,8 @@ def test_gilbert_elliott_with_partial_loss_in_each_state() -> None:
     lost = model.sample(np.random.default_rng(6), 1_000_000)
     assert lost.mean() == pytest.approx(expected, abs=0.004)
     assert parse_loss("gilbert:p=0,r=0.5").sample(np.random.default_rng(0), 100).sum() == 0
+    assert model.sample(np.random.default_rng(0), (3, 0)).shape == (3, 0)
+    assert model.sample(np.random.default_rng(0), (0, 5)).shape == (0, 5)
     assert parse_loss("gilbert:p=0.5,r=0").sample(np.random.default_rng(0), 100).all()
 
 
