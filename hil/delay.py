@@ -397,10 +397,11 @@ class DelayModel(ABC):
         q = self.quantum
         top = self._support_max_base() * self.factor
         if not math.isfinite(top):
-            top = float(self._ppf_base(np.asarray(1.0 - 1e-15))) * self.factor
+            top = float(self._isf_base(np.asarray(1e-15))) * self.factor
         n_max = int(math.ceil(top / q)) + 2
         if n_max > _MAX_GRID:
-            # Far more quanta than the spread: Sheppard's correction is exact to well below q.
+            # Far more quanta than the spread: the rounding error is then uniform on one
+            # quantum and independent of the delay (Sheppard), to far below q.
             m, s = self._mean_base() * self.factor, self._std_base() * self.factor
             shift = q / 2 if self.rounding == "up" else 0.0
             return m + shift, math.sqrt(s * s + q * q / 12)

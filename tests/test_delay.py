@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import special, stats
 
 from hil.delay import (
@@ -75,6 +77,46 @@ def test_canonical_spec_parses_back_to_an_equal_model(spec: str, canonical: str)
     again = parse_delay(model.spec)
     assert again == model and hash(again) == hash(model)
     assert str(model) == canonical
+
+
+positive = st.floats(min_value=1e-6, max_value=10.0, allow_nan=False, allow_infinity=False)
+nonneg = st.one_of(st.just(0.0), positive)
+
+
+@st.composite
+def delay_specs(draw: st.DrawFn) -> str:
+    kind = draw(st.sampled_from(["const", "gamma", "uniform", "normal", "lognormal"]))
+    if kind == "const":
+        spec = f"const:{draw(nonneg)!r}"
+    elif kind == "gamma":
+        spec = f"gamma:shape={draw(positive)!r},scale={draw(positive)!r},loc={draw(nonneg)!r}"
+    elif kind == "uniform":
+        low = draw(nonneg)
+        spec = f"uniform:low={low!r},high={low + draw(positive)!r}"
+    elif kind == "normal":
+        spec = f"normal:mean={draw(nonneg)!r},std={draw(positive)!r}"
+    else:
+        mu = draw(st.floats(min_value=-10, max_value=1, allow_nan=False))
+        spec = f"lognormal:mu={mu!r},sigma={draw(positive.filter(lambda s: s < 3))!r}"
+    if draw(st.booleans()):
+        spec += f",factor={draw(positive)!r}"
+    if draw(st.booleans()):
+        spec += f",quantum={draw(positive)!r}"
+        if draw(st.booleans()):
+            spec += ",round=nearest"
+    return spec
+
+
+@settings(max_examples=150, deadline=None)
+@given(delay_specs())
+def test_any_valid_spec_round_trips_and_samples_reproducibly(spec: str) -> None:
+    model = parse_delay(spec)
+    again = parse_delay(model.spec)
+    assert again == model and again.spec == model.spec
+    a = model.sample(np.random.default_rng(1), 20)
+    b = again.sample(np.random.default_rng(1), 20)
+    np.testing.assert_array_equal(a, b)
+    assert np.all(a >= 0) and np.all(np.isfinite(a))
 
 
 def test_default_is_the_papers_gamma() -> None:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hil.errors import ConfigError
 from hil.profiles import (
@@ -56,6 +58,43 @@ def test_canonical_spec_parses_back_to_an_equal_profile(spec: str) -> None:
     assert again == ref and hash(again) == hash(ref) and again.spec == ref.spec
     t = np.linspace(-1, 20, 2001)
     np.testing.assert_array_equal(again(t), ref(t))
+
+
+finite = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False)
+duration = st.floats(min_value=1e-3, max_value=10.0, allow_nan=False)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    kind=st.sampled_from(["square", "step", "trapezoid", "sine", "const"]),
+    a=finite,
+    o=finite,
+    start=st.floats(min_value=0.0, max_value=5.0, allow_nan=False),
+    d1=duration,
+    d2=duration,
+    periodic=st.booleans(),
+)
+def test_any_valid_profile_round_trips(
+    kind: str, a: float, o: float, start: float, d1: float, d2: float, periodic: bool
+) -> None:
+    if kind == "square":
+        spec = f"square:amplitude={a!r},offset={o!r},start={start!r},width={d1!r}"
+        spec += f",period={d1 + d2!r}" if periodic else ""
+    elif kind == "step":
+        spec = f"step:amplitude={a!r},offset={o!r},start={start!r}"
+    elif kind == "trapezoid":
+        spec = f"trapezoid:amplitude={a!r},offset={o!r},start={start!r},ramp={d1!r},hold={d2!r}"
+        spec += f",period={2 * d1 + d2 + 1!r}" if periodic else ""
+    elif kind == "sine":
+        spec = f"sine:amplitude={a!r},offset={o!r},frequency={d1!r},start={start!r}"
+    else:
+        spec = f"const:{o!r}"
+    ref = parse_profile(spec)
+    assert parse_profile(ref.spec) == ref
+    t = np.linspace(-1.0, 25.0, 2601)
+    values = ref(t)
+    lo, hi = ref.bounds()
+    assert np.all(values >= lo - 1e-12) and np.all(values <= hi + 1e-12)
 
 
 def test_single_square_pulse_without_period() -> None:
