@@ -88,8 +88,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import special, stats
-from scipy.signal import lfilter
+from scipy import special
 
 from hil.errors import ConfigError
 
@@ -145,6 +144,14 @@ _MAX_GRID = 2_000_000
 # --------------------------------------------------------------------------------------------
 # Spec parsing helpers
 # --------------------------------------------------------------------------------------------
+
+
+def _stats() -> Any:
+    # scipy.stats and scipy.signal take about a second to import; the netem shim and most
+    # models never need them, so they are imported on first use.
+    from scipy import stats
+
+    return stats
 
 
 def _split(spec: str, what: str) -> tuple[str, list[str], dict[str, str]]:
@@ -470,7 +477,7 @@ class GammaDelay(DelayModel):
     @property
     def scipy_dist(self) -> Any:
         f = self.factor
-        return stats.gamma(self.shape, loc=self.loc * f, scale=self.scale * f)
+        return _stats().gamma(self.shape, loc=self.loc * f, scale=self.scale * f)
 
     def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
         return self.loc + rng.gamma(self.shape, self.scale, size)
@@ -511,7 +518,7 @@ class UniformDelay(DelayModel):
     @property
     def scipy_dist(self) -> Any:
         f = self.factor
-        return stats.uniform(loc=self.low * f, scale=(self.high - self.low) * f)
+        return _stats().uniform(loc=self.low * f, scale=(self.high - self.low) * f)
 
     def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
         return rng.uniform(self.low, self.high, size)
@@ -544,12 +551,12 @@ class NormalDelay(DelayModel):
 
     @cached_property
     def _frozen(self) -> Any:
-        return stats.truncnorm(-self.mu / self.sd, np.inf, loc=self.mu, scale=self.sd)
+        return _stats().truncnorm(-self.mu / self.sd, np.inf, loc=self.mu, scale=self.sd)
 
     @property
     def scipy_dist(self) -> Any:
         f = self.factor
-        return stats.truncnorm(-self.mu / self.sd, np.inf, loc=self.mu * f, scale=self.sd * f)
+        return _stats().truncnorm(-self.mu / self.sd, np.inf, loc=self.mu * f, scale=self.sd * f)
 
     def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
         out = rng.normal(self.mu, self.sd, size)
@@ -590,7 +597,7 @@ class LognormalDelay(DelayModel):
     @property
     def scipy_dist(self) -> Any:
         f = self.factor
-        return stats.lognorm(self.sigma, loc=self.loc * f, scale=math.exp(self.mu) * f)
+        return _stats().lognorm(self.sigma, loc=self.loc * f, scale=math.exp(self.mu) * f)
 
     def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
         return self.loc + rng.lognormal(self.mu, self.sigma, size)
@@ -1003,6 +1010,8 @@ class AR1Process(DelayProcess):
             r = float(rho[0, 0])
             x = np.empty_like(eps)
             x[:, 0] = eps[:, 0]
+            from scipy.signal import lfilter  # lazily, see _stats
+
             x[:, 1:] = lfilter(
                 [math.sqrt(1.0 - r * r)], [1.0, -r], eps[:, 1:], axis=1, zi=r * eps[:, :1]
             )[0]
