@@ -88,8 +88,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import special, stats
-from scipy.signal import lfilter
+from scipy import special
 
 from hil.errors import ConfigError
 
@@ -145,6 +144,14 @@ _MAX_GRID = 2_000_000
 # --------------------------------------------------------------------------------------------
 # Spec parsing helpers
 # --------------------------------------------------------------------------------------------
+
+
+def _stats() -> Any:
+    # scipy.stats and scipy.signal take about a second to import; the netem shim and most
+    # models never need them, so they are imported on first use.
+    from scipy import stats
+
+    return stats
 
 
 def _split(spec: str, what: str) -> tuple[str, list[str], dict[str, str]]:
@@ -264,6 +271,10 @@ class DelayModel(ABC):
 
     @abstractmethod
     def _std_base(self) -> float: ...
+
+    def _isf_base(self, p: np.ndarray) -> np.ndarray:
+        """Inverse survival function; models override it where 1 - p loses the tail."""
+        return self._ppf_base(1.0 - p)
 
     def _support_max_base(self) -> float:
         return math.inf
@@ -393,10 +404,11 @@ class DelayModel(ABC):
         q = self.quantum
         top = self._support_max_base() * self.factor
         if not math.isfinite(top):
-            top = float(self._ppf_base(np.asarray(1.0 - 1e-15))) * self.factor
+            top = float(self._isf_base(np.asarray(1e-15))) * self.factor
         n_max = int(math.ceil(top / q)) + 2
         if n_max > _MAX_GRID:
-            # Far more quanta than the spread: Sheppard's correction is exact to well below q.
+            # Far more quanta than the spread: the rounding error is then uniform on one
+            # quantum and independent of the delay (Sheppard), to far below q.
             m, s = self._mean_base() * self.factor, self._std_base() * self.factor
             shift = q / 2 if self.rounding == "up" else 0.0
             return m + shift, math.sqrt(s * s + q * q / 12)
@@ -465,13 +477,16 @@ class GammaDelay(DelayModel):
     @property
     def scipy_dist(self) -> Any:
         f = self.factor
-        return stats.gamma(self.shape, loc=self.loc * f, scale=self.scale * f)
+        return _stats().gamma(self.shape, loc=self.loc * f, scale=self.scale * f)
 
     def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
         return self.loc + rng.gamma(self.shape, self.scale, size)
 
     def _ppf_base(self, q: np.ndarray) -> np.ndarray:
         return self.loc + self.scale * special.gammaincinv(self.shape, q)
+
+    def _isf_base(self, p: np.ndarray) -> np.ndarray:
+        return self.loc + self.scale * special.gammainccinv(self.shape, p)
 
     def _cdf_base(self, x: np.ndarray) -> np.ndarray:
         return special.gammainc(self.shape, np.maximum((x - self.loc) / self.scale, 0.0))
@@ -503,7 +518,7 @@ class UniformDelay(DelayModel):
     @property
     def scipy_dist(self) -> Any:
         f = self.factor
-        return stats.uniform(loc=self.low * f, scale=(self.high - self.low) * f)
+        return _stats().uniform(loc=self.low * f, scale=(self.high - self.low) * f)
 
     def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
         return rng.uniform(self.low, self.high, size)
@@ -536,12 +551,12 @@ class NormalDelay(DelayModel):
 
     @cached_property
     def _frozen(self) -> Any:
-        return stats.truncnorm(-self.mu / self.sd, np.inf, loc=self.mu, scale=self.sd)
+        return _stats().truncnorm(-self.mu / self.sd, np.inf, loc=self.mu, scale=self.sd)
 
     @property
     def scipy_dist(self) -> Any:
         f = self.factor
-        return stats.truncnorm(-self.mu / self.sd, np.inf, loc=self.mu * f, scale=self.sd * f)
+        return _stats().truncnorm(-self.mu / self.sd, np.inf, loc=self.mu * f, scale=self.sd * f)
 
     def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
         out = rng.normal(self.mu, self.sd, size)
@@ -554,6 +569,9 @@ class NormalDelay(DelayModel):
 
     def _ppf_base(self, q: np.ndarray) -> np.ndarray:
         return np.asarray(self._frozen.ppf(q), dtype=float)
+
+    def _isf_base(self, p: np.ndarray) -> np.ndarray:
+        return np.asarray(self._frozen.isf(p), dtype=float)
 
     def _cdf_base(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(self._frozen.cdf(x), dtype=float)
@@ -579,13 +597,16 @@ class LognormalDelay(DelayModel):
     @property
     def scipy_dist(self) -> Any:
         f = self.factor
-        return stats.lognorm(self.sigma, loc=self.loc * f, scale=math.exp(self.mu) * f)
+        return _stats().lognorm(self.sigma, loc=self.loc * f, scale=math.exp(self.mu) * f)
 
     def _sample_base(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
         return self.loc + rng.lognormal(self.mu, self.sigma, size)
 
     def _ppf_base(self, q: np.ndarray) -> np.ndarray:
         return self.loc + np.exp(self.mu + self.sigma * special.ndtri(q))
+
+    def _isf_base(self, p: np.ndarray) -> np.ndarray:
+        return self.loc + np.exp(self.mu - self.sigma * special.ndtri(p))
 
     def _cdf_base(self, x: np.ndarray) -> np.ndarray:
         above = np.maximum(x - self.loc, 0.0)
@@ -692,7 +713,9 @@ def _read_trace(spec: str, path: str) -> np.ndarray:
         values.append(value)
     if not values:
         raise ConfigError(f"spec {spec!r}: trace file {path!r} holds no delays")
-    return np.asarray(values, dtype=float)
+    out = np.asarray(values, dtype=float)
+    out.setflags(write=False)  # models are immutable
+    return out
 
 
 _MODELS = ("const", "gamma", "uniform", "normal", "lognormal", "trace")
@@ -865,10 +888,17 @@ class DelayProcess(ABC):
     def next(self, arrival_time_s: float) -> float:
         """The delay in seconds for the next message, arriving at ``arrival_time_s``."""
 
-    @abstractmethod
     def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
         """Delays for messages at ``times_s``: shape (n,), (runs, n) when ``runs`` is given,
-        or the shape of a 2-D ``times_s`` (one row per run)."""
+        or the shape of a 2-D ``times_s`` (one row per run, each an independent path)."""
+        t = _as_times(times_s, runs)
+        if t.size == 0:
+            return np.empty(t.shape)
+        return self._path(t.reshape(-1, t.shape[-1])).reshape(t.shape)
+
+    @abstractmethod
+    def _path(self, rows: np.ndarray) -> np.ndarray:
+        """Delays for a non-empty (runs, n) array of non-decreasing message times."""
 
 
 class IndependentProcess(DelayProcess):
@@ -899,9 +929,8 @@ class IndependentProcess(DelayProcess):
         self._pos += 1
         return float(value)
 
-    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
-        t = _as_times(times_s, runs)
-        return self.model.sample(self.rng, t.shape)
+    def _path(self, rows: np.ndarray) -> np.ndarray:
+        return self.model.sample(self.rng, rows.shape)
 
 
 class AR1Process(DelayProcess):
@@ -911,9 +940,17 @@ class AR1Process(DelayProcess):
     latent starts stationary (``x_0 ~ N(0, 1)``), and ``delay_k = F^-1(Phi(x_k))`` with ``F``
     the model's CDF: every delay has exactly the model's distribution, and consecutive delays
     have the rank correlation ``(6/pi) asin(rho/2)`` of a Gaussian copula.
+
+    For parametric models ``F^-1(Phi(x))`` is tabulated once on ``|x| <= 8.5`` in steps of
+    0.001 (the upper half through the inverse survival function, so the tail keeps its
+    precision) and interpolated linearly: several times faster than the special functions,
+    with a relative error below 1e-5 (``|x| > 8.5`` has probability 1e-17). The quantum is
+    applied after the table. Traces use their exact empirical quantiles.
     """
 
     mode = "ar1"
+    _X_MAX = 8.5
+    _X_STEP = 0.001
 
     def __init__(self, model: DelayModel, correlation_time_s: float, seed: Any = None) -> None:
         super().__init__(model, seed)
@@ -932,15 +969,40 @@ class AR1Process(DelayProcess):
         else:
             r = self.rho(dt)
             self._x = r * self._x + math.sqrt(1.0 - r * r) * eps
-        return float(self.model.ppf(_u_from_latent(np.asarray(self._x))))
+        return float(self.to_delay(np.asarray(self._x)))
+
+    @cached_property
+    def _table(self) -> tuple[np.ndarray, np.ndarray] | None:
+        m = self.model
+        if isinstance(m, TraceDelay):
+            return None
+        x = np.linspace(-self._X_MAX, self._X_MAX, int(round(2 * self._X_MAX / self._X_STEP)) + 1)
+        lower = m._ppf_base(special.ndtr(np.minimum(x, 0.0)))
+        upper = m._isf_base(special.ndtr(-np.maximum(x, 0.0)))  # keeps the tail's precision
+        return x, np.where(x < 0, lower, upper) * m.factor
+
+    def to_delay(self, x: np.ndarray) -> np.ndarray:
+        """Map latent standard-normal values to delays with the model's distribution."""
+        if self._table is None:
+            return np.asarray(self.model.ppf(_u_from_latent(x)), dtype=float)
+        grid, values = self._table
+        # Uniform grid: the cell index is arithmetic, no search (np.interp bisects).
+        pos = (np.clip(x, grid[0], grid[-1]) - grid[0]) / self._X_STEP
+        i = np.minimum(pos.astype(np.intp), values.size - 2)
+        frac = pos - i
+        return self.model._quantise(values[i] + frac * (values[i + 1] - values[i]))
 
     def latent_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
         """The standard-normal latent AR(1) path behind `sample_path`."""
         t = _as_times(times_s, runs)
-        rows = t.reshape(-1, t.shape[-1])
+        if t.size == 0:
+            return np.empty(t.shape)
+        return self._latent(t.reshape(-1, t.shape[-1])).reshape(t.shape)
+
+    def _latent(self, rows: np.ndarray) -> np.ndarray:
         eps = self.rng.standard_normal(rows.shape)
-        if rows.shape[1] <= 1:
-            return eps.reshape(t.shape)
+        if rows.shape[1] == 1:
+            return eps
         dt = np.diff(rows, axis=1)
         rho = np.exp(-dt / self.correlation_time_s)
         if np.allclose(rho, rho[0, 0], rtol=0.0, atol=1e-12):
@@ -948,6 +1010,8 @@ class AR1Process(DelayProcess):
             r = float(rho[0, 0])
             x = np.empty_like(eps)
             x[:, 0] = eps[:, 0]
+            from scipy.signal import lfilter  # lazily, see _stats
+
             x[:, 1:] = lfilter(
                 [math.sqrt(1.0 - r * r)], [1.0, -r], eps[:, 1:], axis=1, zi=r * eps[:, :1]
             )[0]
@@ -957,11 +1021,10 @@ class AR1Process(DelayProcess):
             x[:, 0] = eps[:, 0]
             for k in range(1, rows.shape[1]):
                 x[:, k] = rho[:, k - 1] * x[:, k - 1] + gain[:, k - 1] * eps[:, k]
-        return x.reshape(t.shape)
+        return x
 
-    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
-        x = self.latent_path(times_s, runs)
-        return np.asarray(self.model.ppf(_u_from_latent(x)), dtype=float).reshape(x.shape)
+    def _path(self, rows: np.ndarray) -> np.ndarray:
+        return self.to_delay(self._latent(rows))
 
 
 class HoldProcess(DelayProcess):
@@ -986,15 +1049,13 @@ class HoldProcess(DelayProcess):
             self._value = self._inner.next(arrival_time_s)
         return self._value
 
-    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
-        t = _as_times(times_s, runs)
-        rows = t.reshape(-1, t.shape[-1])
+    def _path(self, rows: np.ndarray) -> np.ndarray:
         stay = np.exp(-np.diff(rows, axis=1) / self.correlation_time_s)
         redraw = np.ones(rows.shape, dtype=bool)
         redraw[:, 1:] = self.rng.random(stay.shape) >= stay
         segment = np.cumsum(redraw, axis=1) - 1
         draws = self.model.sample(self.rng, rows.shape)
-        return np.take_along_axis(draws, segment, axis=1).reshape(t.shape)
+        return np.take_along_axis(draws, segment, axis=1)
 
 
 class FifoProcess(DelayProcess):
@@ -1015,9 +1076,13 @@ class FifoProcess(DelayProcess):
     """
 
     mode = "fifo"
-    #: Grid points per nominal interval when tabulating F (its scale is dt near the minimum).
+    # F is tabulated on a fine uniform grid (20 points per interval) over the first 400
+    # intervals above the minimum, where F rises from 0 on the scale of dt, joined with 20,001
+    # quantiles of G and 200 log-spaced tail quantiles down to 1e-12, which resolve the rest
+    # on the distribution's own scale.
     _PER_INTERVAL = 20
-    _MAX_POINTS = 400_001
+    _FINE_INTERVALS = 400
+    _QUANTILES = 20_001
 
     def __init__(self, model: DelayModel, interval_s: float, seed: Any = None) -> None:
         super().__init__(model, seed)
@@ -1029,14 +1094,22 @@ class FifoProcess(DelayProcess):
         self.interval_s = float(interval_s)
         self._e: float | None = None
         lo = float(model.ppf(0.0))
-        hi = float(model.ppf(1.0 - 1e-12))
+        hi = float(model._isf_base(np.asarray(1e-12))) * model.factor
         if hi <= lo:  # a constant: the draws are the constant
             self._x = np.array([lo, lo])
             self._f = np.array([0.0, 1.0])
             return
-        step = min(self.interval_s / self._PER_INTERVAL, (hi - lo) / 2000)
-        points = min(int((hi - lo) / step) + 1, self._MAX_POINTS)
-        x = np.linspace(lo, hi, points)
+        dt = self.interval_s
+        fine = lo + np.arange(self._PER_INTERVAL * self._FINE_INTERVALS + 1) * (
+            dt / self._PER_INTERVAL
+        )
+        u = np.linspace(0.0, 1.0, self._QUANTILES)[1:-1]
+        tail = np.logspace(-12, math.log10(u[0]), 200)  # upper tail probabilities
+        upper = np.concatenate([1.0 - u[u > 0.5], tail])
+        coarse = np.concatenate(
+            [model.ppf(u[u <= 0.5]), model._isf_base(upper) * model.factor, [hi]]
+        )
+        x = np.unique(np.concatenate([fine[fine < hi], coarse, [lo]]))
         g = np.asarray(model.cdf(x))
         g_next = np.asarray(model.cdf(x + self.interval_s))
         f = np.divide(g, g_next, out=np.zeros_like(g), where=g_next > 0)
@@ -1055,15 +1128,11 @@ class FifoProcess(DelayProcess):
             self._e = max(float(self.draw_f(())), self._e - dt)
         return self._e
 
-    def sample_path(self, times_s: ArrayLike, runs: int | None = None) -> np.ndarray:
-        t = _as_times(times_s, runs)
-        rows = t.reshape(-1, t.shape[-1])
-        if rows.shape[1] == 0:
-            return np.empty(t.shape)
+    def _path(self, rows: np.ndarray) -> np.ndarray:
         d = self.draw_f(rows.shape)
         d[:, 0] = self.model.sample(self.rng, rows.shape[0])
         release = np.maximum.accumulate(rows + d, axis=1)
-        return (release - rows).reshape(t.shape)
+        return release - rows
 
 
 _MODES = ("independent", "ar1", "hold", "fifo")
@@ -1252,6 +1321,8 @@ class GilbertLoss(LossModel):
 
     def states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """One chain of ``n`` states (True = bad), from the stationary distribution."""
+        if n == 0:
+            return np.zeros(0, dtype=bool)
         if self.p == 0.0:
             return np.zeros(n, dtype=bool)
         if self.r == 0.0:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import special, stats
 
 from hil.delay import (
@@ -75,6 +77,46 @@ def test_canonical_spec_parses_back_to_an_equal_model(spec: str, canonical: str)
     again = parse_delay(model.spec)
     assert again == model and hash(again) == hash(model)
     assert str(model) == canonical
+
+
+positive = st.floats(min_value=1e-6, max_value=10.0, allow_nan=False, allow_infinity=False)
+nonneg = st.one_of(st.just(0.0), positive)
+
+
+@st.composite
+def delay_specs(draw: st.DrawFn) -> str:
+    kind = draw(st.sampled_from(["const", "gamma", "uniform", "normal", "lognormal"]))
+    if kind == "const":
+        spec = f"const:{draw(nonneg)!r}"
+    elif kind == "gamma":
+        spec = f"gamma:shape={draw(positive)!r},scale={draw(positive)!r},loc={draw(nonneg)!r}"
+    elif kind == "uniform":
+        low = draw(nonneg)
+        spec = f"uniform:low={low!r},high={low + draw(positive)!r}"
+    elif kind == "normal":
+        spec = f"normal:mean={draw(nonneg)!r},std={draw(positive)!r}"
+    else:
+        mu = draw(st.floats(min_value=-10, max_value=1, allow_nan=False))
+        spec = f"lognormal:mu={mu!r},sigma={draw(positive.filter(lambda s: s < 3))!r}"
+    if draw(st.booleans()):
+        spec += f",factor={draw(positive)!r}"
+    if draw(st.booleans()):
+        spec += f",quantum={draw(positive)!r}"
+        if draw(st.booleans()):
+            spec += ",round=nearest"
+    return spec
+
+
+@settings(max_examples=150, deadline=None)
+@given(delay_specs())
+def test_any_valid_spec_round_trips_and_samples_reproducibly(spec: str) -> None:
+    model = parse_delay(spec)
+    again = parse_delay(model.spec)
+    assert again == model and again.spec == model.spec
+    a = model.sample(np.random.default_rng(1), 20)
+    b = again.sample(np.random.default_rng(1), 20)
+    np.testing.assert_array_equal(a, b)
+    assert np.all(a >= 0) and np.all(np.isfinite(a))
 
 
 def test_default_is_the_papers_gamma() -> None:
@@ -301,6 +343,7 @@ def test_trace_cycles_in_order_from_a_random_offset(trace_file: Path) -> None:
     model = parse_delay(f"trace:{trace_file}")
     assert isinstance(model, TraceDelay)
     assert model.spec == f"trace:{trace_file}"
+    assert not model.values.flags.writeable
     values = np.array([0.01, 0.02, 0.03, 0.05, 0.04])
     np.testing.assert_array_equal(model.values, values)
     rows = model.sample(np.random.default_rng(0), (6, 12))
@@ -378,6 +421,31 @@ def test_ar1_marginal_is_the_target() -> None:
     latent = proc.latent_path(times) * math.sqrt(1.6)
     wrong = model.ppf(special.ndtr(latent))
     assert ks(wrong, model.cdf) > 3 * threshold
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        DEFAULT_DELAY_SPEC,
+        "gamma:shape=0.5,scale=0.02,factor=2",
+        "uniform:low=0.01,high=0.05",
+        "normal:mean=0.01,std=0.01",
+        "lognormal:mu=-4,sigma=1,loc=0.005",
+    ],
+)
+def test_ar1_tabulated_inverse_cdf_matches_the_exact_one(spec: str) -> None:
+    model = parse_delay(spec)
+    proc = make_process(model, "ar1", correlation_time_s=0.01, seed=0)
+    assert isinstance(proc, AR1Process)
+    # From x = -8 to 6.5 (tail probabilities 1e-15 and 4e-11; scipy's truncnorm.isf, the
+    # reference, gets noisy beyond 6.5).
+    x = np.linspace(-8.0, 6.5, 100_003)
+    ref = model.scipy_dist
+    exact = np.where(x < 0, ref.ppf(special.ndtr(x)), ref.isf(special.ndtr(-x)))
+    np.testing.assert_allclose(proc.to_delay(x), exact, rtol=1e-5, atol=1e-12)
+    quant = make_process(spec + ",quantum=0.01", "ar1", correlation_time_s=0.01, seed=0)
+    step = quant.to_delay(x) / 0.01
+    np.testing.assert_allclose(step, np.round(step), atol=1e-9)
 
 
 def test_ar1_lag_correlation_is_rho() -> None:
@@ -467,9 +535,18 @@ def test_correlated_modes_keep_order_far_more_often() -> None:
     assert (1 - ar1) < (1 - independent) / 4
 
 
-@pytest.mark.parametrize("interval", [0.0005, 0.01])
-def test_fifo_mode_keeps_order_and_the_exact_marginal(interval: float) -> None:
-    model = parse_delay(DEFAULT_DELAY_SPEC)
+@pytest.mark.parametrize(
+    ("spec", "interval"),
+    [
+        (DEFAULT_DELAY_SPEC, 0.0005),
+        (DEFAULT_DELAY_SPEC, 0.01),
+        ("lognormal:mu=-4,sigma=1,loc=0.005", 0.0005),  # long tail: 1e-12 quantile at 25 s
+        ("uniform:low=0.01,high=0.05,factor=2", 0.002),
+        ("gamma:shape=0.6,scale=0.02", 0.0005),  # no shift, density infinite at 0
+    ],
+)
+def test_fifo_mode_keeps_order_and_the_exact_marginal(spec: str, interval: float) -> None:
+    model = parse_delay(spec)
     rows, n = 20_000, 100
     times = np.arange(n) * interval
     proc = make_process(model, "fifo", seed=17, interval_s=interval)
@@ -534,6 +611,24 @@ def test_parse_process() -> None:
     ]:
         with pytest.raises(ConfigError, match=match):
             parse_process(bad, model)
+
+
+@pytest.mark.parametrize("mode", ["independent", "ar1", "hold", "fifo"])
+def test_sample_path_shapes_including_empty_ones(mode: str) -> None:
+    tau = 0.1 if mode in ("ar1", "hold") else None
+    kw = {"interval_s": 0.001} if mode == "fifo" else {}
+    proc = make_process(DEFAULT_DELAY_SPEC, mode, tau, seed=0, **kw)
+    times = np.arange(7) * 0.001
+    assert proc.sample_path(times).shape == (7,)
+    assert proc.sample_path(times, runs=3).shape == (3, 7)
+    assert proc.sample_path(np.tile(times, (4, 1))).shape == (4, 7)
+    assert proc.sample_path(times[:1]).shape == (1,)
+    assert proc.sample_path(times[:0]).shape == (0,)
+    assert proc.sample_path(times, runs=0).shape == (0, 7)
+    assert proc.sample_path(np.zeros((3, 0))).shape == (3, 0)
+    with pytest.raises(ValueError, match="runs=2 does not match"):
+        proc.sample_path(np.tile(times, (4, 1)), runs=2)
+    assert np.all(proc.sample_path(times, runs=3) >= 0.01)
 
 
 def test_ordered_release_is_fifo() -> None:
@@ -629,6 +724,8 @@ def test_gilbert_elliott_with_partial_loss_in_each_state() -> None:
     lost = model.sample(np.random.default_rng(6), 1_000_000)
     assert lost.mean() == pytest.approx(expected, abs=0.004)
     assert parse_loss("gilbert:p=0,r=0.5").sample(np.random.default_rng(0), 100).sum() == 0
+    assert model.sample(np.random.default_rng(0), (3, 0)).shape == (3, 0)
+    assert model.sample(np.random.default_rng(0), (0, 5)).shape == (0, 5)
     assert parse_loss("gilbert:p=0.5,r=0").sample(np.random.default_rng(0), 100).all()
 
 
