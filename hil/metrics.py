@@ -9,6 +9,8 @@ each segment the response is normalised, e = (y − r_before)/(r_after − r_bef
   (None if the response is not inside the band at the end of the segment);
 - steady_state_error_m: mean of y − r_after over the last 10 % of the segment.
 
+A last segment cut short by the end of the record is left out (`find_steps`).
+
 Over all steps: the worst overshoot, the mean rise time, the worst settling times and the
 largest |steady-state error|. IAE = ∫|r − y| dt over the whole record; u_peak and u_rms of the
 valve command. A run counts as unstable when a step never settles into the 5 % band.
@@ -37,13 +39,20 @@ class StepSegment:
 
 
 def find_steps(reference: np.ndarray, step_threshold: float = 1e-3) -> list[StepSegment]:
-    """Segments of a (1-D) reference that start with a jump larger than the threshold."""
+    """Segments of a (1-D) reference that start with a jump larger than the threshold.
+
+    A last segment cut short by the end of the record (shorter than every segment before it)
+    is left out: it had no time to settle, which says nothing about the loop."""
     r = np.asarray(reference, dtype=float)
     jumps = np.flatnonzero(np.abs(np.diff(r)) > step_threshold) + 1
     segments = []
     for k, start in enumerate(jumps):
         stop = int(jumps[k + 1]) if k + 1 < len(jumps) else len(r)
         segments.append(StepSegment(int(start), stop, float(r[start - 1]), float(r[start])))
+    if len(segments) >= 2:
+        last = segments[-1]
+        if last.stop - last.start < min(g.stop - g.start for g in segments[:-1]):
+            segments.pop()
     return segments
 
 

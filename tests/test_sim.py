@@ -135,3 +135,10 @@ def test_cli_bad_delay_spec_is_a_clean_error() -> None:
                        capture_output=True, text=True)
     assert p.returncode == 2
     assert "warp" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_pulse_cut_short_by_the_end_of_the_run_is_not_instability() -> None:
+    # 10 s of the 6 s-period pulse: the third step (at 6.5 s) ends with the record at 9.5 s +
+    # 0.5 s; a stable loop must not be called unstable for it.
+    m = simulate(DESIGN, SimSettings(duration_s=10.0, delay="const:0.03")).metrics()
+    assert not m["unstable"]
