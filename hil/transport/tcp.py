@@ -1,0 +1,410 @@
+"""Raw TCP transport: one frame per `sendall`, frames cut back out of the byte stream.
+
+The plant listens and the controller connects (by default; either role can take either side,
+e.g. for a target that can only be a TCP client). No threads: every call services the sockets
+with one `poll`, in the caller's thread, so a frame reaches the caller with no thread hand-off
+(the round trip stays close to a bare blocking ping-pong, bench/bench_transport.py).
+
+- Framing: the stream is cut into frames by their header (magic and length field,
+  `hil.wire.frame_length`), whatever the read boundaries. Bytes that do not start a frame are
+  skipped up to the next magic and counted once per garbage run in `rejected`.
+- Server: one client at a time. A second one is accepted and closed at once (`refused`, and a
+  warning in the log); when the client goes away the next one is accepted.
+- Client: a non-blocking connect; on failure or loss it retries with exponential backoff
+  (`backoff_initial_s` doubling up to `backoff_max_s`), counted in `reconnects`.
+- TCP_NODELAY on both ends; a send that cannot complete within `send_timeout_s` (the peer
+  stopped reading) drops the connection rather than stall the loop.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import select
+import socket
+import time
+from collections import deque
+from typing import Any, ClassVar
+
+from hil import wire
+from hil.errors import ConfigError, FrameError, TransportError
+from hil.transport.base import Link, parse_host_port
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT = "127.0.0.1:7600"
+_READ_SIZE = 65536
+_POLL_IN = select.POLLIN | select.POLLPRI
+_POLL_BAD = select.POLLERR | select.POLLHUP | select.POLLNVAL
+
+
+def _resolve(endpoint: str, *, passive: bool) -> tuple[int, tuple]:
+    host, port = parse_host_port(endpoint, what="tcp endpoint")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
+                                   flags=socket.AI_PASSIVE if passive else 0)
+    except socket.gaierror as e:
+        raise ConfigError(f"tcp endpoint {endpoint!r}: cannot resolve {host!r} ({e})") from None
+    family, _, _, _, addr = infos[0]
+    return family, addr
+
+
+def _tune(sock: socket.socket) -> None:
+    sock.setblocking(False)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
+class TcpLink(Link):
+    """A frame link over one TCP connection.
+
+    Parameters
+    ----------
+    role : {"plant", "controller"}
+    listen : str, optional
+        ``HOST:PORT`` to listen on (port 0: any free port, see `local_endpoint`).
+    connect : str, optional
+        ``HOST:PORT`` to connect to. Give at most one of `listen` / `connect`; with neither,
+        the plant listens on and the controller connects to 127.0.0.1:7600.
+    backoff_initial_s, backoff_max_s : float
+        Client reconnection backoff (default 0.05 s doubling to 2 s).
+    connect_timeout_s : float
+        Give up a connection attempt after this long (default 1 s).
+    send_timeout_s : float
+        Longest a send may wait for socket buffer space before the connection is dropped
+        (default 0.05 s).
+    max_pending : int
+        Received frames kept for the caller; beyond it the oldest are discarded (default
+        65536).
+    """
+
+    name: ClassVar[str] = "tcp"
+
+    def __init__(self, role: str, *, listen: str | None = None, connect: str | None = None,
+                 backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
+                 connect_timeout_s: float = 1.0, send_timeout_s: float = 0.05,
+                 max_pending: int = 65536, **options: Any):
+        if options:
+            raise ConfigError(f"tcp link: unknown option(s) {sorted(options)}")
+        super().__init__(role)
+        for name, value in (("listen", listen), ("connect", connect)):
+            if isinstance(value, list | tuple):
+                if len(value) != 1:
+                    raise ConfigError(f"tcp link takes one {name} endpoint, got {value!r}")
+        listen = listen[0] if isinstance(listen, list | tuple) else listen
+        connect = connect[0] if isinstance(connect, list | tuple) else connect
+        if listen and connect:
+            raise ConfigError("tcp link: give listen or connect, not both "
+                              f"(listen={listen!r}, connect={connect!r})")
+        if not listen and not connect:
+            if role == "plant":
+                listen = DEFAULT_ENDPOINT
+            else:
+                connect = DEFAULT_ENDPOINT
+        if not 0 < backoff_initial_s <= backoff_max_s:
+            raise ConfigError(f"tcp link: need 0 < backoff_initial_s ({backoff_initial_s}) <= "
+                              f"backoff_max_s ({backoff_max_s})")
+        if connect_timeout_s <= 0 or send_timeout_s <= 0:
+            raise ConfigError("tcp link: connect_timeout_s and send_timeout_s must be > 0")
+        self._backoff_initial = backoff_initial_s
+        self._backoff_max = backoff_max_s
+        self._backoff = backoff_initial_s
+        self._connect_timeout = connect_timeout_s
+        self._send_timeout = send_timeout_s
+        if max_pending < 1:
+            raise ConfigError(f"tcp link: max_pending={max_pending} must be >= 1")
+        self._max_pending = max_pending
+
+        self._sock: socket.socket | None = None  # the data connection
+        self._pending: socket.socket | None = None  # client: connect in progress
+        self._pending_deadline = 0.0
+        self._next_attempt = 0.0
+        self._ever_connected = False
+        self._buf = bytearray()
+        self._pos = 0
+        self._ready: deque[bytes] = deque()
+        self._in_garbage = False
+        self.rejected_bytes = 0
+        self._poll = select.poll()
+        self._polled: dict[int, socket.socket] = {}
+
+        self._listener: socket.socket | None = None
+        self.endpoint = listen or connect
+        if listen:
+            family, addr = _resolve(listen, passive=True)
+            sock = socket.socket(family, socket.SOCK_STREAM)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                sock.bind(addr)
+                sock.listen(4)
+            except OSError as e:
+                sock.close()
+                raise TransportError(f"tcp link cannot listen on {listen}: {e}") from e
+            sock.setblocking(False)
+            self._listener = sock
+            self._watch(sock, _POLL_IN)
+        else:
+            self._family, self._addr = _resolve(connect, passive=False)
+            self._start_connect()
+
+    # --- public ---------------------------------------------------------------------------
+
+    @property
+    def is_server(self) -> bool:
+        return self._listener is not None
+
+    @property
+    def local_endpoint(self) -> str:
+        """``HOST:PORT`` this end is bound to (the real port when listening on port 0)."""
+        sock = self._listener or self._sock or self._pending
+        if sock is None:
+            return ""
+        host, port = sock.getsockname()[:2]
+        return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+    @property
+    def connected(self) -> bool:
+        return self._sock is not None
+
+    def send(self, frame: bytes) -> None:
+        self._check_outgoing(frame)
+        if self._sock is None:
+            self._service(0.0)
+            if self._sock is None:
+                self.counters.dropped += 1
+                return
+        sock = self._sock
+        try:
+            n = sock.send(frame)
+        except BlockingIOError:
+            n = 0
+        except OSError as e:
+            self._lost(f"send failed: {e}")
+            self.counters.dropped += 1
+            return
+        if n < len(frame) and not self._send_rest(sock, memoryview(frame)[n:]):
+            self.counters.dropped += 1
+            return
+        self.counters.sent += 1
+
+    # --- receive --------------------------------------------------------------------------
+
+    def _recv(self, timeout_s: float | None) -> bytes | None:
+        frame = self._pop_frame()
+        if frame is not None:
+            return frame
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            self._service(wait)
+            frame = self._pop_frame()
+            if frame is not None or self._closed:
+                return frame
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    def _pop_frame(self) -> bytes | None:
+        return self._ready.popleft() if self._ready else None
+
+    def _cut_frames(self) -> None:
+        """Move every complete frame out of the stream buffer into `_ready`, skip garbage."""
+        buf = self._buf
+        ready = self._ready
+        while True:
+            p = self._pos
+            avail = len(buf) - p
+            if avail < wire.PREFIX_SIZE:
+                break
+            try:
+                n = wire.frame_length(buf[p:p + wire.PREFIX_SIZE])
+            except FrameError:
+                self._skip_garbage()
+                continue
+            if avail < n:
+                break
+            self._pos = p + n
+            self._in_garbage = False
+            self.counters.received += 1
+            if len(ready) >= self._max_pending:  # the caller stopped reading: keep the newest
+                ready.popleft()
+                self.counters.discarded += 1
+            ready.append(bytes(buf[p:p + n]))
+        if self._pos:
+            del buf[:self._pos]
+            self._pos = 0
+
+    def _skip_garbage(self) -> None:
+        buf, p = self._buf, self._pos
+        j = buf.find(wire.MAGIC, p + 1)
+        if j < 0:  # keep a trailing first magic byte: the next read may complete it
+            j = len(buf) - 1 if buf[-1:] == wire.MAGIC[:1] else len(buf)
+        self.rejected_bytes += j - p
+        if not self._in_garbage:
+            self._in_garbage = True
+            self.counters.rejected += 1
+        self._pos = j
+
+    # --- socket servicing -------------------------------------------------------------------
+
+    def _watch(self, sock: socket.socket, events: int) -> None:
+        self._poll.register(sock.fileno(), events)
+        self._polled[sock.fileno()] = sock
+
+    def _unwatch(self, sock: socket.socket) -> None:
+        fd = sock.fileno()
+        if fd >= 0 and fd in self._polled:
+            self._poll.unregister(fd)
+            del self._polled[fd]
+
+    def _service(self, wait_s: float | None) -> None:
+        """Wait up to `wait_s` (None: forever) for socket events, then handle all of them."""
+        if self._listener is None and self._sock is None and self._pending is None:
+            now = time.monotonic()
+            if now >= self._next_attempt:
+                self._start_connect()
+            if self._pending is None:  # attempt failed at once: sleep out the backoff
+                pause = self._next_attempt - time.monotonic()
+                if wait_s is not None:
+                    pause = min(pause, wait_s)
+                if pause > 0:
+                    time.sleep(pause)
+                return
+        if self._pending is not None:
+            left = self._pending_deadline - time.monotonic()
+            wait_s = left if wait_s is None else min(wait_s, left)
+        timeout_ms = None if wait_s is None else max(0, int(wait_s * 1000 + 0.999))
+        try:
+            events = self._poll.poll(timeout_ms)
+        except InterruptedError:
+            return
+        for fd, ev in events:
+            sock = self._polled.get(fd)
+            if sock is None:
+                continue
+            if sock is self._listener:
+                self._accept()
+            elif sock is self._pending:
+                self._finish_connect(ev)
+            elif sock is self._sock:
+                self._read(ev)
+        if self._pending is not None and time.monotonic() >= self._pending_deadline:
+            self._connect_failed(f"timed out after {self._connect_timeout} s")
+
+    def _read(self, ev: int) -> None:
+        sock = self._sock
+        lost = ""
+        while True:
+            try:
+                data = sock.recv(_READ_SIZE)
+            except BlockingIOError:
+                break
+            except OSError as e:
+                lost = f"receive failed: {e}"
+                break
+            if not data:
+                lost = "peer closed the connection"
+                break
+            self._buf += data
+            if len(data) < _READ_SIZE:
+                break
+        self._cut_frames()  # before a loss too: complete frames that arrived are good
+        if lost:
+            self._lost(lost)
+
+    def _adopt(self, sock: socket.socket, peer: Any) -> None:
+        _tune(sock)
+        self._sock = sock
+        self._buf.clear()
+        self._pos = 0
+        self._in_garbage = False
+        self._watch(sock, _POLL_IN)
+        if self._ever_connected:
+            self.counters.reconnects += 1
+        self._ever_connected = True
+        self._backoff = self._backoff_initial
+        log.info("tcp %s link connected to %s", self.role, peer)
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                sock, peer = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:  # e.g. EMFILE: keep serving the current client
+                log.warning("tcp %s link: accept failed: %s", self.role, e)
+                return
+            if self._sock is None:
+                self._adopt(sock, peer)
+            else:
+                self.counters.refused += 1
+                log.warning("tcp %s link: refused %s, a client is already connected",
+                            self.role, peer)
+                sock.close()
+
+    def _start_connect(self) -> None:
+        sock = socket.socket(self._family, socket.SOCK_STREAM)
+        _tune(sock)
+        err = sock.connect_ex(self._addr)
+        if err in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EAGAIN):
+            self._pending = sock
+            self._pending_deadline = time.monotonic() + self._connect_timeout
+            self._watch(sock, select.POLLOUT)
+        else:
+            sock.close()
+            self._schedule_retry(f"connect to {self.endpoint} failed: {errno.errorcode.get(err)}")
+
+    def _finish_connect(self, ev: int) -> None:
+        sock = self._pending
+        err = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+        if err == 0 and not ev & _POLL_BAD:
+            self._unwatch(sock)
+            self._pending = None
+            self._adopt(sock, self.endpoint)
+        else:
+            self._connect_failed(errno.errorcode.get(err, str(err)))
+
+    def _connect_failed(self, why: str) -> None:
+        sock, self._pending = self._pending, None
+        self._unwatch(sock)
+        sock.close()
+        self._schedule_retry(f"connect to {self.endpoint} failed: {why}")
+
+    def _schedule_retry(self, why: str) -> None:
+        log.debug("tcp %s link: %s; retry in %.3f s", self.role, why, self._backoff)
+        self._next_attempt = time.monotonic() + self._backoff
+        self._backoff = min(2 * self._backoff, self._backoff_max)
+
+    def _lost(self, why: str) -> None:
+        sock, self._sock = self._sock, None
+        if sock is None:
+            return
+        log.info("tcp %s link: %s", self.role, why)
+        self._unwatch(sock)
+        sock.close()
+        # Frames that arrived complete before the loss stay in `_ready`; a partial one is lost.
+        self._buf.clear()
+        self._pos = 0
+        if self._listener is None:
+            self._next_attempt = time.monotonic() + self._backoff
+
+    def _send_rest(self, sock: socket.socket, rest: memoryview) -> bool:
+        deadline = time.monotonic() + self._send_timeout
+        while rest:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([], [sock], [], left)[1]:
+                self._lost(f"peer stopped reading (send blocked > {self._send_timeout} s)")
+                return False
+            try:
+                rest = rest[sock.send(rest):]
+            except BlockingIOError:
+                continue
+            except OSError as e:
+                self._lost(f"send failed: {e}")
+                return False
+        return True
+
+    def _close(self) -> None:
+        for sock in (self._sock, self._pending, self._listener):
+            if sock is not None:
+                self._unwatch(sock)
+                sock.close()
+        self._sock = self._pending = self._listener = None
