@@ -45,7 +45,14 @@ from hil.errors import (
     FrameValueError,
     FrameVersionError,
 )
-from hil.hydraulics.model import STATUS_END_STOP_HIGH, STATUS_END_STOP_LOW, STATUS_PRESSURE_LIMIT
+from hil.status import (
+    STATUS_ALL,
+    STATUS_DRIVER_FAULT,
+    STATUS_END_STOP_HIGH,
+    STATUS_END_STOP_LOW,
+    STATUS_PRESSURE_LIMIT,
+    STATUS_WATCHDOG,
+)
 
 __all__ = [
     "MAGIC", "VERSION", "HEADER_SIZE", "TRAILER_SIZE", "TAG_SIZE", "PREFIX_SIZE",
@@ -67,12 +74,6 @@ FLAGS_ALL = FLAG_AUTH
 KEY_MIN_BYTES = 16
 U_MAX = 1.0  # valve command and spool are normalised to [-1, 1]
 SEQ_MODULUS = 1 << 32
-
-# STATE status bits. End stop / pressure values are the plant model's (hil.hydraulics.model).
-STATUS_WATCHDOG = 1 << 0
-STATUS_DRIVER_FAULT = 1 << 4
-STATUS_ALL = (STATUS_WATCHDOG | STATUS_END_STOP_LOW | STATUS_END_STOP_HIGH
-              | STATUS_PRESSURE_LIMIT | STATUS_DRIVER_FAULT)
 
 # STATE channel bits: which optional channels carry a value (absent ones are NaN on the wire).
 CHANNEL_VELOCITY = 1 << 0

@@ -50,7 +50,8 @@ def test_controller_process_never_loads_the_plant_model() -> None:
     code = (
         "import sys, pkgutil, importlib, controller_node\n"
         "for m in pkgutil.walk_packages(controller_node.__path__, 'controller_node.'):\n"
-        "    importlib.import_module(m.name)\n"
+        "    if not m.name.endswith('__main__'):  # that one runs the node\n"
+        "        importlib.import_module(m.name)\n"
         "bad = sorted(n for n in sys.modules if n.startswith('hil.hydraulics'))\n"
         "print(','.join(bad))\n"
     )

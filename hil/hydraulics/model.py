@@ -35,14 +35,11 @@ import numpy as np
 
 from hil.errors import ConfigError
 from hil.hydraulics.params import HydraulicParams
+from hil.status import STATUS_END_STOP_HIGH, STATUS_END_STOP_LOW, STATUS_PRESSURE_LIMIT
 
 Integrator = Literal["semi-implicit", "rk4"]
 INTEGRATORS: tuple[str, ...] = ("semi-implicit", "rk4")
 
-# Status bits a plant reports (also the wire's status field, hil.wire).
-STATUS_END_STOP_LOW = 1 << 1
-STATUS_END_STOP_HIGH = 1 << 2
-STATUS_PRESSURE_LIMIT = 1 << 3
 
 
 class _ScalarOps:

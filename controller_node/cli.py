@@ -1,0 +1,84 @@
+"""`hil controller` / `python -m controller_node`: run the remote 2DOF PID."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+
+from controller_node.node import ControllerNode
+from hil.clock import SystemClock
+from hil.config import add_node_arguments, link_options, load_session, node_overrides, session_key
+from hil.law import ControllerConfig
+from hil.transport import open_link
+
+log = logging.getLogger("controller_node")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_node_arguments(p)
+    p.add_argument("--design", help="controller configuration from `hil design --out`")
+    p.add_argument("--period", type=float, help="controller period in s (default 0.01)")
+    p.add_argument("--mode", choices=["periodic", "every-sample"])
+    p.add_argument("--profile", help="reference profile spec (docs/delay-models.md)")
+    p.add_argument("--stats-json", help="write the run's statistics to this file")
+    p.add_argument("--status", action="store_true",
+                   help="print a JSON status line to stdout every 0.25 s (for `hil lab`)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("controller", help="run the controller node (remote 2DOF PID)",
+                       description=__doc__)
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = node_overrides(args, listen_key="link.plant_listen",
+                               connect_key="link.controller_connect")
+    overrides.pop("link.plant_listen")
+    overrides.update({"controller.design": args.design, "controller.period_s": args.period,
+                      "controller.mode": args.mode, "controller.profile": args.profile})
+    session = load_session(args.config, overrides=overrides)
+    # Every-sample mode runs the law at the plant's publish interval: discretise for that.
+    period = session["controller.period_s"] if session["controller.mode"] == "periodic" else \
+        session["plant.tick_s"] * session["plant.publish_every"]
+    config = ControllerConfig.load(session.path("controller.design"), period_s=period,
+                                   setpoint_filter=session["controller.setpoint_filter"],
+                                   antiwindup=session["controller.antiwindup"])
+    clock = SystemClock()
+    recorder = None
+    if args.record:
+        from hil.recording.recorder import Recorder
+
+        recorder = Recorder(args.record, node="controller", clock=clock).start()
+        recorder.add_metadata("session", session.to_dict())
+        recorder.add_metadata("design", config.to_dict())
+    link = open_link(session["link.transport"], "controller",
+                     connect=session["link.controller_connect"] or None, **link_options(session))
+    node = ControllerNode(session, link, config, clock, recorder=recorder,
+                          key=session_key(session))
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: node.stop())
+    try:
+        stats = node.run(session["session.duration_s"], on_status=(
+            (lambda st: print(json.dumps(st), flush=True)) if args.status else None))
+    finally:
+        link.close()
+        if recorder is not None:
+            recorder.close()
+    text = json.dumps({"node": "controller",
+                       "final": stats.summary() | {"link": link.counters.as_dict()}})
+    if args.stats_json:
+        with open(args.stats_json, "w") as f:
+            f.write(text)
+    print(text)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hil.cli import main as hil_main
+
+    return hil_main(["controller", *(sys.argv[1:] if argv is None else argv)])

@@ -1,0 +1,189 @@
+"""The controller node's loop: the remote PC of the paper.
+
+Periodic mode (default): every `controller.period_s` take the newest sample that arrived, run
+the 2DOF law on it and send a command that echoes the sample. Every-sample mode: run on each
+sample as it arrives (the law then runs at the plant's publish interval).
+
+No sample for `controller.stale_s` (plant gone, link partitioned): the integrator holds and no
+command is sent; the plant's watchdog then closes the valve. When samples return, the law goes
+on from where it held. The first sample (and the first after a plant restart, seen as a new
+session id) starts the law bumplessly from the valve opening the plant reports.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hil import wire
+from hil.clock import Clock
+from hil.config import SessionConfig
+from hil.law import ControllerConfig, TwoDofPid
+from hil.profiles import parse_profile
+from hil.rt import Ticker
+from hil.transport import Link
+
+log = logging.getLogger("controller_node")
+
+
+@dataclass
+class ControllerStats:
+    periods: int = 0
+    commands: int = 0
+    held: int = 0
+    samples: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    restarts: int = 0
+    lateness_ns: list[int] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        lat = np.asarray(self.lateness_ns, dtype=float) / 1e3
+        return {"periods": self.periods, "commands": self.commands, "held": self.held,
+                "samples": self.samples, "rejected": self.rejected,
+                "plant_sessions": self.restarts,
+                "lateness_us_p99": float(np.percentile(lat, 99)) if lat.size else None}
+
+
+class ControllerNode:
+    def __init__(self, session: SessionConfig, link: Link, config: ControllerConfig,
+                 clock: Clock, *, recorder: Any | None = None, key: bytes | None = None) -> None:
+        self.session, self.link, self.clock, self.recorder = session, link, clock, recorder
+        self.config = config
+        self.key = key
+        self.mode = session["controller.mode"]
+        self.profile = parse_profile(session["controller.profile"])
+        self.stale_ns = int(session["controller.stale_s"] * 1e9)
+        self.decoder = wire.Decoder(key)
+        self.law = TwoDofPid(config)
+        self.stats = ControllerStats()
+        self._plant_session: int | None = None
+        self._sample: wire.State | None = None
+        self._sample_ns = 0          # monotonic time the newest sample arrived
+        self._used_seq = 0           # seq of the sample the last update used
+        self._seq = 0
+        self._start_ns: int | None = None
+        self._stop = False
+
+    def stop(self) -> None:
+        self._stop = True
+
+    def _record(self, topic: str, message: dict[str, Any], stamp: int, seq: int) -> None:
+        if self.recorder is not None:
+            self.recorder.write(topic, message, publish_time_ns=stamp, sequence=seq)
+
+    # -- receiving ----------------------------------------------------------------------------
+    def _take(self, data: bytes | None) -> bool:
+        """Decode one arrival; True when it is a new sample."""
+        if data is None:
+            return False
+        frame = self.decoder.try_decode(data)
+        if frame is None:
+            reason = self.decoder.last_error.reason if self.decoder.last_error else "decode"
+            self.stats.rejected[reason] = self.stats.rejected.get(reason, 0) + 1
+            return False
+        if not isinstance(frame, wire.State):
+            return False
+        self.stats.samples += 1
+        if self._sample is not None and frame.session == self._plant_session and \
+                not wire.seq_newer(frame.seq, self._sample.seq):
+            return False  # older than what we have (a reordering link)
+        if frame.session != self._plant_session:
+            self._plant_session = frame.session
+            self.stats.restarts += 1
+            self._restart(frame)
+        self._sample = frame
+        self._sample_ns = self.clock.monotonic_ns()
+        return True
+
+    def _restart(self, first: wire.State) -> None:
+        """Bumpless (re)start on a plant session's first sample: the law's output starts at
+        the opening the valve is at now."""
+        u = first.valve_applied or 0.0
+        delta = self.config.overlap
+        opening = float(np.sign(u) * max(abs(u) - delta, 0.0)) if delta else u
+        if self._start_ns is None:
+            self._start_ns = self.clock.monotonic_ns()
+        self.law.reset(self.reference_now(), first.position_m, u0=opening)
+        log.warning("controller: plant session %08x, starting at x = %.4f m",
+                    first.session, first.position_m)
+
+    def reference_now(self) -> float:
+        start = self._start_ns if self._start_ns is not None else self.clock.monotonic_ns()
+        return float(self.profile((self.clock.monotonic_ns() - start) / 1e9))
+
+    # -- one period ---------------------------------------------------------------------------
+    def step(self, lateness_ns: int = 0) -> None:
+        """Run the law once on the newest sample (if there is a usable one) and send."""
+        self.stats.periods += 1
+        self.stats.lateness_ns.append(lateness_ns)
+        sample = self._sample
+        now = self.clock.monotonic_ns()
+        if sample is None or now - self._sample_ns > self.stale_ns:
+            self.stats.held += 1
+            return
+        fresh = sample.seq != self._used_seq
+        r = self.reference_now()
+        out = self.law.update(r, sample.position_m, fresh=fresh)
+        self._used_seq = sample.seq
+        self._seq = wire.next_seq(self._seq)
+        stamp = self.clock.wall_ns()
+        u = float(out.u)
+        cmd = wire.Command(seq=self._seq, stamp_ns=stamp, u=u, echo_seq=sample.seq,
+                           echo_stamp_ns=sample.stamp_ns, session=sample.session)
+        self.link.send(cmd.encode(self.key))
+        self.stats.commands += 1
+        self._record("/controller/command", {
+            "seq": self._seq, "stamp_ns": stamp, "echo_seq": sample.seq,
+            "echo_stamp_ns": sample.stamp_ns, "u": u, "v": float(out.v),
+            "p_term": float(out.p_term), "i_term": float(out.i_term),
+            "d_term": float(out.d_term), "reference_m": r, "measured_m": sample.position_m,
+            "saturated": bool(out.saturated)}, stamp, self._seq)
+        self._record("/controller/reference", {
+            "seq": self._seq, "stamp_ns": stamp, "reference_m": r,
+            "filtered_reference_m": float(out.reference_filtered)}, stamp, self._seq)
+
+    def status(self) -> dict[str, Any]:
+        s = self._sample
+        return {"node": "controller", "periods": self.stats.periods,
+                "commands": self.stats.commands, "held": self.stats.held,
+                "reference_m": self.reference_now() if self._start_ns is not None else None,
+                "position_m": s.position_m if s is not None else None,
+                "plant_session": self._plant_session,
+                "recorder_dropped": self.recorder.stats.total_dropped if self.recorder else 0}
+
+    def run(self, duration_s: float, *, on_status: Any = None,
+            status_every_s: float = 0.25) -> ControllerStats:
+        try:
+            return self._run(duration_s, on_status, int(status_every_s * 1e9))
+        finally:
+            if self.recorder is not None:
+                stamp = self.clock.wall_ns()
+                self.recorder.write("/events", {
+                    "seq": 1, "stamp_ns": stamp, "source": "controller", "kind": "stats",
+                    "detail": json.dumps(self.stats.summary()
+                                         | {"link": self.link.counters.as_dict()}),
+                    "count": 1}, publish_time_ns=stamp, sequence=1)
+
+    def _run(self, duration_s: float, on_status: Any, status_ns: int) -> ControllerStats:
+        clock = self.clock
+        end = None if duration_s <= 0 else clock.monotonic_ns() + int(duration_s * 1e9)
+        next_status = clock.monotonic_ns() + status_ns
+        ticker = Ticker(int(round(self.config.period_s * 1e9)), clock) \
+            if self.mode == "periodic" else None
+        while not self._stop and (end is None or clock.monotonic_ns() < end):
+            if ticker is not None:
+                tick = ticker.wait()
+                self._take(self.link.recv_latest())
+                self.step(tick.lateness_ns)
+            elif self._take(self.link.recv(0.05)):  # every sample: wait for one, newest only
+                while self._take(self.link.recv(0)):
+                    pass
+                self.step()
+            if on_status is not None and clock.monotonic_ns() >= next_status:
+                next_status += status_ns
+                on_status(self.status())
+        return self.stats

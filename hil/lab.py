@@ -1,0 +1,237 @@
+"""`hil lab`: a two-node lab session in one command.
+
+Starts plant_node, netem and controller_node as separate OS processes over real sockets (zenoh
+peers by default, or TCP), each recording to its own MCAP file in `--out DIR`, shows a live
+view of their status lines, and at the end writes `summary.json` (what `hil replay --json`
+prints for the session's files) and the plots of `hil replay --plot` into the same directory.
+
+Stopping: after `--duration` (or on Ctrl-C / SIGTERM) the plant stops first, so its
+recording ends while it is still under control, then netem, then the controller. A child that
+dies on its own is reported and the session is stopped the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hil.config import load_session
+from hil.errors import ConfigError
+
+NODES = ("plant", "netem", "controller")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen[str] | None = None
+    status: dict[str, Any] = field(default_factory=dict)
+    final: dict[str, Any] | None = None
+    log: Path | None = None
+
+    def start(self, out: Path, env: dict[str, str]) -> None:
+        self.log = out / f"{self.name}.log"
+        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE,
+                                     stderr=self.log.open("w"), text=True, env=env,
+                                     start_new_session=True)
+        threading.Thread(target=self._read, daemon=True, name=f"lab-{self.name}").start()
+
+    def _read(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if "final" in msg:
+                self.final = msg["final"]
+            else:
+                self.status = msg
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def build_children(session: Any, out: Path, args: argparse.Namespace) -> list[Child]:
+    py = [sys.executable, "-m"]
+    transport = session["link.transport"]
+    p_plant, p_netem = free_port(), free_port()
+    if transport == "tcp":
+        plant_ep, netem_ep = f"127.0.0.1:{p_plant}", f"127.0.0.1:{p_netem}"
+    else:
+        plant_ep, netem_ep = f"tcp/127.0.0.1:{p_plant}", f"tcp/127.0.0.1:{p_netem}"
+    common = ["--transport", transport, "--duration", "0", "--seed", str(session["session.seed"])]
+    if args.config:
+        common += ["--config", args.config]
+    prefix = session["link.prefix"]
+    plant = ["plant_node", *common, "--listen", plant_ep, "--record", str(out / "plant.mcap"),
+             "--status", "--prefix", f"{prefix}/plant"]
+    netem = ["netem", *common, "--listen", netem_ep, "--connect", plant_ep,
+             "--record", str(out / "netem.mcap"), "--status", "--delay", session["netem.delay"],
+             "--plant-prefix", f"{prefix}/plant", "--controller-prefix", f"{prefix}/controller"]
+    controller = ["controller_node", *common, "--connect", netem_ep,
+                  "--record", str(out / "controller.mcap"), "--status",
+                  "--profile", session["controller.profile"], "--prefix",
+                  f"{prefix}/controller"]
+    if session["controller.design"]:
+        controller += ["--design", session["controller.design"]]
+    return [Child("plant", py + plant), Child("netem", py + netem),
+            Child("controller", py + controller)]
+
+
+def _wait_listening(child: Child, endpoint: str, transport: str, timeout_s: float = 15.0) -> None:
+    """TCP: until the port accepts. zenoh: until the node's first status line."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not child.alive:
+            raise ConfigError(f"{child.name} exited during start-up (see {child.log})")
+        if transport == "tcp":
+            host, port = endpoint.rsplit(":", 1)
+            with socket.socket() as s:
+                s.settimeout(0.2)
+                if s.connect_ex((host, int(port))) == 0:
+                    return
+        elif child.status:
+            return
+        time.sleep(0.05)
+    raise ConfigError(f"{child.name} did not come up within {timeout_s:.0f} s (see {child.log})")
+
+
+def _view(children: list[Child], elapsed: float, duration: float) -> Any:
+    from rich.table import Table
+
+    plant = next(c for c in children if c.name == "plant").status
+    ctrl = next(c for c in children if c.name == "controller").status
+    netem = next(c for c in children if c.name == "netem").status
+
+    def f(v: Any, scale: float = 1.0, unit: str = "", digits: int = 4) -> str:
+        return "-" if v is None else f"{v * scale:.{digits}g}{unit}"
+
+    t = Table(title=f"hil lab  {elapsed:5.1f} s / " + (f"{duration:g} s" if duration else "∞"))
+    t.add_column("what")
+    t.add_column("value", justify="right")
+    t.add_row("reference", f(ctrl.get("reference_m"), 1e3, " mm"))
+    t.add_row("position", f(plant.get("position_m"), 1e3, " mm"))
+    t.add_row("RTT now / p99", f"{f(plant.get('rtt_s'), 1e3, ' ms', 3)} / "
+                               f"{f(plant.get('rtt_p99_s'), 1e3, ' ms', 3)}")
+    t.add_row("plant lateness p99", f(plant.get("lateness_p99_us"), 1, " µs", 3))
+    t.add_row("overruns", str(plant.get("overruns", "-")))
+    t.add_row("watchdog", "TRIPPED" if plant.get("watchdog") else "ok")
+    t.add_row("frames rejected", str(plant.get("rejected", "-")))
+    t.add_row("netem forwarded / dropped",
+              f"{netem.get('forwarded', '-')} / {netem.get('dropped', '-')}")
+    t.add_row("recorder drops", str(sum(c.status.get("recorder_dropped", 0) for c in children)))
+    for c in children:
+        t.add_row(c.name, "running" if c.alive else f"exited {c.proc.returncode}"
+                  if c.proc else "not started")
+    return t
+
+
+def run_lab(args: argparse.Namespace) -> int:
+    session = load_session(args.config, overrides={
+        "link.transport": args.transport, "session.duration_s": args.duration,
+        "controller.profile": args.profile, "netem.delay": args.delay,
+        "session.seed": args.seed, "controller.design": args.design})
+    duration = session["session.duration_s"]
+    out = Path(args.out or Path(session["session.out"]) / time.strftime("lab-%Y%m%d-%H%M%S"))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "session.json").write_text(json.dumps(session.to_dict(), indent=2))
+    children = build_children(session, out, args)
+    env = dict(os.environ)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    failure = None
+    try:
+        plant, netem, controller = children
+        plant.start(out, env)
+        _wait_listening(plant, plant.argv[plant.argv.index("--listen") + 1],
+                        session["link.transport"])
+        netem.start(out, env)
+        _wait_listening(netem, netem.argv[netem.argv.index("--listen") + 1],
+                        session["link.transport"])
+        controller.start(out, env)
+        t0 = time.monotonic()
+        live = None
+        if not args.no_live:
+            from rich.live import Live
+
+            live = Live(_view(children, 0.0, duration), refresh_per_second=4)
+            live.start()
+        try:
+            while not stop.is_set():
+                elapsed = time.monotonic() - t0
+                if duration and elapsed >= duration:
+                    break
+                dead = [c for c in children if not c.alive]
+                if dead:
+                    failure = f"{dead[0].name} exited with {dead[0].proc.returncode} " \
+                              f"(see {dead[0].log})"
+                    break
+                if live is not None:
+                    live.update(_view(children, elapsed, duration))
+                time.sleep(0.25)
+        finally:
+            if live is not None:
+                live.update(_view(children, time.monotonic() - t0, duration))
+                live.stop()
+    finally:
+        codes = {c.name: c.stop() for c in children}  # plant first: see the module docstring
+    if failure:
+        print(f"hil lab: {failure}; the session was stopped", file=sys.stderr)
+    print(f"hil lab: exit codes {codes}; recordings in {out}")
+    recordings = [str(out / f"{n}.mcap") for n in NODES if (out / f"{n}.mcap").exists()]
+    summary = subprocess.run([sys.executable, "-m", "hil.cli", "replay", *recordings, "--json",
+                              "--plot", str(out)], capture_output=True, text=True)
+    if summary.returncode == 0:
+        (out / "summary.json").write_text(summary.stdout)
+        print(summary.stdout)
+    else:
+        print(f"hil lab: replay failed: {summary.stderr.strip()}", file=sys.stderr)
+    bad = failure or summary.returncode or any(v not in (0, None) for v in codes.values())
+    return 1 if bad else 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("lab", help="run a two-node lab session (plant, netem, controller)",
+                       description=__doc__)
+    p.add_argument("--config", help="session TOML")
+    p.add_argument("--transport", choices=["zenoh", "tcp"])
+    p.add_argument("--duration", type=float, help="seconds (0: until Ctrl-C); default 30")
+    p.add_argument("--profile", help="reference profile spec")
+    p.add_argument("--delay", help="round-trip delay model spec for netem")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--design", help="controller configuration from `hil design --out`")
+    p.add_argument("--out", help="directory for recordings, summary.json and plots")
+    p.add_argument("--no-live", action="store_true", help="no live view (logs only)")
+    p.set_defaults(func=run_lab)

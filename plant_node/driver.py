@@ -1,0 +1,92 @@
+"""The plant driver interface: what stands behind the plant node's I/O.
+
+Modelled on ros2_control's hardware_interface: once per tick the node calls `read(time,
+period)` for the measured state and `write(time, period, u)` with the valve command to apply
+until the next tick. The simulated cylinder (`sim`) is the default; a real target is another
+driver, loaded by name from the entry-point group ``hil.plant_drivers`` or as
+``package.module:Class``, so a user's package adds one without touching this repository::
+
+    [project.entry-points."hil.plant_drivers"]
+    my-rig = "my_package.rig:RigDriver"
+
+`hil plant --driver my-rig` then runs it. docs/drivers.md has a complete example.
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any, ClassVar
+
+from hil.config import SessionConfig
+from hil.errors import ConfigError
+
+ENTRY_POINT_GROUP = "hil.plant_drivers"
+BUILTIN = {"sim": "plant_node.sim_driver:SimulatedCylinder"}
+
+
+@dataclass
+class Reading:
+    """One tick's measurement. Channels a target cannot measure stay None."""
+
+    position_m: float
+    status: int = 0                     # hil.wire STATUS_* bits the driver knows of
+    velocity_m_s: float | None = None
+    load_pressure_pa: float | None = None
+    spool: float | None = None
+
+
+class PlantDriver(ABC):
+    """Base class of plant drivers. Construct with the session configuration."""
+
+    name: ClassVar[str] = "abstract"
+
+    def __init__(self, session: SessionConfig) -> None:
+        self.session = session
+
+    @abstractmethod
+    def read(self, time_ns: int, period_ns: int) -> Reading:
+        """The state at the start of this tick."""
+
+    @abstractmethod
+    def write(self, time_ns: int, period_ns: int, u: float) -> None:
+        """Apply valve command `u` (already checked: finite, |u| <= 1) until the next tick."""
+
+    def safe_state(self) -> None:
+        """Put the actuator in its safe state (valve closed). Called on stop and on faults."""
+        self.write(0, 0, 0.0)
+
+    def close(self) -> None:  # noqa: B027 - optional hook: most drivers have nothing to release
+        """Release the hardware."""
+
+
+def load_driver(name: str) -> type[PlantDriver]:
+    """A driver class by built-in name, entry-point name, or ``module:Class``."""
+    target: Any
+    if name in BUILTIN:
+        target = BUILTIN[name]
+    else:
+        plugins = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+        if name in plugins:
+            try:
+                target = plugins[name].load()
+            except Exception as exc:  # a broken plug-in must be reported, not crash the node
+                raise ConfigError(f"plant driver {name!r} failed to load: {exc}") from exc
+        elif ":" in name:
+            target = name
+        else:
+            known = sorted(set(BUILTIN) | set(plugins))
+            raise ConfigError(f"unknown plant driver {name!r}; known: {', '.join(known)} "
+                              f"(or give module:Class)")
+    if isinstance(target, str):
+        module, _, attr = target.partition(":")
+        try:
+            target = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError) as exc:
+            raise ConfigError(f"plant driver {name!r}: cannot load {module}:{attr}: {exc}") \
+                from exc
+    if not (isinstance(target, type) and issubclass(target, PlantDriver)):
+        raise ConfigError(f"plant driver {name!r} is {target!r}, not a PlantDriver subclass")
+    return target

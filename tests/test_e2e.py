@@ -1,0 +1,66 @@
+"""The two nodes as two OS processes over real sockets (TCP and zenoh), 5 s of the square
+pulse; the position tracks the reference, asserted on the recorded files."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.recording.read import read_tables
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_pair(tmp: Path, transport: str, extra_plant: list[str] | None = None,
+             extra_ctrl: list[str] | None = None) -> tuple[dict, dict]:
+    port = free_port()
+    ep = f"127.0.0.1:{port}" if transport == "tcp" else f"tcp/127.0.0.1:{port}"
+    prefix = ["--prefix", f"test/e2e{port}"] if transport == "zenoh" else []
+    plant = subprocess.Popen(
+        [sys.executable, "-m", "plant_node", "--transport", transport, "--listen", ep,
+         "--duration", "7", "--record", str(tmp / "plant.mcap"), "--rt-priority", "0",
+         *prefix, *(extra_plant or [])],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    ctrl = subprocess.run(
+        [sys.executable, "-m", "controller_node", "--transport", transport, "--connect", ep,
+         "--duration", "5", "--record", str(tmp / "controller.mcap"), *prefix,
+         *(extra_ctrl or [])], capture_output=True, text=True, timeout=60)
+    out, err = plant.communicate(timeout=60)
+    assert plant.returncode == 0, err
+    assert ctrl.returncode == 0, ctrl.stderr
+    return json.loads(out.strip().splitlines()[-1]), json.loads(ctrl.stdout.strip()
+                                                                 .splitlines()[-1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", ["tcp", "zenoh"])
+def test_two_processes_track_the_square_pulse(tmp_path: Path, transport: str) -> None:
+    plant, ctrl = run_pair(tmp_path, transport)
+    assert plant["final"]["commands"] > 300
+    assert ctrl["final"]["plant_sessions"] == 1
+    state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
+    cmd = read_tables(tmp_path / "controller.mcap")["/controller/command"]
+    rtt = read_tables(tmp_path / "plant.mcap")["/link/rtt"]
+    # the reference the controller ran, zero-order held onto the plant's sample stamps
+    order = np.searchsorted(cmd["stamp_ns"], state["stamp_ns"], side="right") - 1
+    active = order >= 0
+    ref = np.where(active, cmd["reference_m"][np.maximum(order, 0)], np.nan)
+    x = state["position_m"]
+    t_up = cmd["stamp_ns"][np.argmax(cmd["reference_m"] > 0.1)]
+    after = (state["stamp_ns"] > t_up + 2.5e9) & active & (ref > 0.1)
+    assert after.sum() > 200
+    assert np.all(np.abs(x[after] - 0.15) < 5e-3)       # it followed the pulse up
+    assert x[active].max() < 0.15 * 1.005 + 1e-3         # without overshoot
+    assert len(rtt) > 300 and np.median(rtt["rtt_s"]) < 0.02  # no injected delay here

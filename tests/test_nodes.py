@@ -1,0 +1,153 @@
+"""plant_node and controller_node on a fake clock over the in-memory loopback twin: the loop
+logic without sockets or sleeping (the real processes are in tests/test_e2e.py)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from controller_node.node import ControllerNode
+from hil import wire
+from hil.clock import FakeClock
+from hil.config import load_session
+from hil.errors import ConfigError
+from hil.law import ControllerConfig
+from hil.transport import open_link
+from plant_node.driver import PlantDriver, Reading, load_driver
+from plant_node.node import PlantNode
+from plant_node.sim_driver import SimulatedCylinder
+
+_channels = itertools.count()
+
+
+def make_pair(**overrides: object):
+    session = load_session(None, env={}, overrides={"link.transport": "loopback", **overrides})
+    channel = f"nodes-{next(_channels)}"
+    clock = FakeClock()
+    plant_link = open_link("loopback", "plant", listen=channel)
+    ctrl_link = open_link("loopback", "controller", connect=channel)
+    plant = PlantNode(session, plant_link, SimulatedCylinder(session), clock)
+    ctrl = ControllerNode(session, ctrl_link, ControllerConfig.load(None), clock)
+    return session, clock, plant, ctrl, plant_link, ctrl_link
+
+
+def run(plant: PlantNode, ctrl: ControllerNode | None, ticks: int, every: int = 20) -> None:
+    for i in range(ticks):
+        plant.tick()
+        if ctrl is not None and i % every == 0:
+            ctrl._take(ctrl.link.recv_latest())
+            ctrl.step()
+
+
+def test_the_loop_tracks_the_reference_and_every_command_gives_an_rtt() -> None:
+    session, clock, plant, ctrl, *_ = make_pair()
+    run(plant, ctrl, 2 * 2000 * 3)  # 6 s: one pulse up and down
+    x = plant.driver.cylinder.state.position
+    assert x == pytest.approx(0.05, abs=2e-3)  # back at the low level after the pulse
+    assert plant.stats.commands == ctrl.stats.commands
+    assert len(plant.stats.rtt_s) == ctrl.stats.commands
+    # no network delay: the command sent after tick i is seen at tick i + 1, one tick later
+    np.testing.assert_allclose(plant.stats.rtt_s, 5e-4, atol=1e-12)
+    assert plant.stats.watchdog_trips == 0 and not plant._tripped
+    assert plant.stats.overruns == 0
+
+
+def test_watchdog_closes_the_valve_and_reopens_when_commands_return() -> None:
+    session, clock, plant, ctrl, *_ = make_pair()
+    run(plant, ctrl, 2000)  # 1 s: the pulse has started, the valve is open
+    assert plant._u != 0.0
+    run(plant, None, int(0.1 / 5e-4) + 2)  # controller silent for > 100 ms
+    assert plant._tripped and plant._u == 0.0 and plant.stats.watchdog_trips == 1
+    run(plant, ctrl, 40)
+    assert not plant._tripped and plant._u != 0.0
+
+
+def _inject(link, frame_bytes: bytes) -> None:
+    link.send(frame_bytes)
+
+
+def test_malformed_stale_and_foreign_commands_never_reach_the_valve() -> None:
+    session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
+    run(plant, ctrl, 2000)
+    u_before = plant._u
+    seq = plant._seq
+    good_echo = dict(echo_seq=seq, echo_stamp_ns=int(plant._stamps[seq % len(plant._stamps)]))
+    bad = [
+        wire.Command(seq=10_000, stamp_ns=1, u=1.0, echo_seq=seq, echo_stamp_ns=123),  # forged
+        wire.Command(seq=10_001, stamp_ns=1, u=-1.0, session=plant.session_id ^ 1,
+                     **good_echo),  # another session
+        wire.Command(seq=1, stamp_ns=1, u=-1.0, session=plant.session_id,
+                     **good_echo),  # older than the applied command
+    ]
+    for frame in bad:
+        ctrl_link.send(frame.encode())
+    corrupt = bytearray(wire.Command(seq=20_000, stamp_ns=1, u=1.0, **good_echo).encode())
+    corrupt[20] ^= 0xFF
+    ctrl_link.send(bytes(corrupt))
+    plant.tick()
+    assert plant._u == u_before
+    assert plant.stats.rejected["stale"] == 1
+    assert plant.stats.rejected["session"] == 1
+    assert plant.stats.rejected["out_of_order"] == 1
+    assert plant.stats.rejected["crc"] == 1
+
+
+def test_controller_holds_when_samples_stop_and_restarts_bumplessly_on_a_new_plant() -> None:
+    session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
+    run(plant, ctrl, 2000)
+    i_before = float(ctrl.law.state.integral)
+    # no samples for longer than stale_s (0.1 s): periods are held, no commands go out
+    clock.advance(150_000_000)
+    sent = ctrl.stats.commands
+    for _ in range(20):
+        clock.advance(10_000_000)
+        ctrl.step()
+    assert ctrl.stats.commands == sent and ctrl.stats.held == 20
+    assert float(ctrl.law.state.integral) == i_before
+    # a new plant session (a restarted plant): the law restarts from the reported valve state
+    plant.session_id ^= 0x5A5A
+    run(plant, ctrl, 200)
+    assert ctrl.stats.restarts == 2
+
+
+def test_driver_loading_by_name_and_path_and_clear_errors() -> None:
+    assert load_driver("sim") is SimulatedCylinder
+    assert load_driver("plant_node.sim_driver:SimulatedCylinder") is SimulatedCylinder
+    with pytest.raises(ConfigError, match="unknown plant driver"):
+        load_driver("nope")
+    with pytest.raises(ConfigError, match="cannot load"):
+        load_driver("no.such.module:Driver")
+    with pytest.raises(ConfigError, match="not a PlantDriver"):
+        load_driver("hil.law:TwoDofPid")
+
+
+class _Integrator(PlantDriver):
+    """A minimal custom driver: x' = 0.2 u (a stand-in for a user's rig)."""
+
+    name = "integrator"
+
+    def __init__(self, session):
+        super().__init__(session)
+        self.x = 0.05
+
+    def read(self, time_ns: int, period_ns: int) -> Reading:
+        return Reading(self.x)
+
+    def write(self, time_ns: int, period_ns: int, u: float) -> None:
+        self.x += 0.2 * u * period_ns * 1e-9
+
+
+def test_a_custom_driver_runs_the_loop_and_absent_channels_travel_as_absent() -> None:
+    session = load_session(None, env={}, overrides={"link.transport": "loopback"})
+    clock = FakeClock()
+    channel = f"nodes-{next(_channels)}"
+    p_link = open_link("loopback", "plant", listen=channel)
+    c_link = open_link("loopback", "controller", connect=channel)
+    plant = PlantNode(session, p_link, _Integrator(session), clock)
+    ctrl = ControllerNode(session, c_link, ControllerConfig.load(None, overlap=0.0), clock)
+    run(plant, ctrl, 2000 * 3)
+    assert plant.driver.x > 0.1  # it followed the pulse up
+    assert ctrl._sample.velocity_m_s is None and ctrl._sample.load_pressure_pa is None
+    assert np.isfinite(ctrl._sample.position_m)
