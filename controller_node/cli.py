@@ -10,7 +10,14 @@ import sys
 
 from controller_node.node import ControllerNode
 from hil.clock import SystemClock
-from hil.config import add_node_arguments, link_options, load_session, node_overrides, session_key
+from hil.config import (
+    add_node_arguments,
+    link_options,
+    load_session,
+    node_overrides,
+    session_key,
+    status_sink,
+)
 from hil.law import ControllerConfig
 from hil.transport import open_link
 
@@ -24,8 +31,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=["periodic", "every-sample"])
     p.add_argument("--profile", help="reference profile spec (docs/delay-models.md)")
     p.add_argument("--stats-json", help="write the run's statistics to this file")
-    p.add_argument("--status", action="store_true",
-                   help="print a JSON status line to stdout every 0.25 s (for `hil lab`)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -63,8 +68,7 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: node.stop())
     try:
-        stats = node.run(session["session.duration_s"], on_status=(
-            (lambda st: print(json.dumps(st), flush=True)) if args.status else None))
+        stats = node.run(session["session.duration_s"], on_status=status_sink(args))
     finally:
         link.close()
         if recorder is not None:

@@ -192,6 +192,10 @@ def add_node_arguments(parser: Any) -> None:
     parser.add_argument("--record", help="MCAP file to record to")
     parser.add_argument("--prefix", help="zenoh key prefix of the session")
     parser.add_argument("--seed", type=int)
+    parser.add_argument("--status", action="store_true",
+                        help="print a JSON status line to stdout every 0.25 s (`hil lab`)")
+    parser.add_argument("--health-file", help="touch this file with every status (for "
+                                              "container healthchecks)")
 
 
 def node_overrides(args: Any, *, listen_key: str, connect_key: str) -> dict[str, Any]:
@@ -217,3 +221,21 @@ def session_key(session: SessionConfig) -> bytes | None:
     if len(key) < 16:
         raise ConfigError(f"session.key must be at least 16 bytes, got {len(key)}")
     return key
+
+
+def status_sink(args: Any) -> Any:
+    """The node's `on_status` callback from `--status` / `--health-file`, or None."""
+    import json
+    from pathlib import Path
+
+    if not (args.status or args.health_file):
+        return None
+    health = Path(args.health_file) if args.health_file else None
+
+    def sink(status: dict[str, Any]) -> None:
+        if args.status:
+            print(json.dumps(status), flush=True)
+        if health is not None:
+            health.write_text(json.dumps(status))
+
+    return sink

@@ -10,7 +10,14 @@ import sys
 from typing import Any
 
 from hil.clock import SystemClock
-from hil.config import add_node_arguments, link_options, load_session, node_overrides, session_key
+from hil.config import (
+    add_node_arguments,
+    link_options,
+    load_session,
+    node_overrides,
+    session_key,
+    status_sink,
+)
 from hil.rt import configure_realtime
 from hil.transport import open_link
 from plant_node.driver import load_driver
@@ -34,8 +41,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spin-us", type=float, default=100.0,
                    help="busy-wait this long before each deadline instead of sleeping")
     p.add_argument("--stats-json", help="write the run's statistics to this file")
-    p.add_argument("--status", action="store_true",
-                   help="print a JSON status line to stdout every 0.25 s (for `hil lab`)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -77,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
                 node.session_id)
     try:
         stats = node.run(session["session.duration_s"],
-                         on_status=_print_status if args.status else None)
+                         on_status=status_sink(args))
     finally:
         link.close()
         driver.close()
@@ -90,10 +95,6 @@ def run(args: argparse.Namespace) -> int:
             f.write(text)
     print(text)
     return 0
-
-
-def _print_status(status: dict[str, Any]) -> None:
-    print(json.dumps(status), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

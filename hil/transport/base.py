@@ -298,9 +298,13 @@ def open_link(name: str, role: str, *, listen: str | list[str] | None = None,
 
 
 def parse_host_port(endpoint: str, *, what: str = "endpoint") -> tuple[str, int]:
-    """Split ``HOST:PORT`` (``[v6addr]:PORT`` for IPv6) with a clear error."""
+    """Split ``HOST:PORT`` (``[v6addr]:PORT`` for IPv6) with a clear error.
+
+    The zenoh form ``tcp/HOST:PORT`` is accepted too, so one endpoint setting (compose,
+    a session file) serves both transports."""
     if not isinstance(endpoint, str) or ":" not in endpoint:
         raise ConfigError(f"{what} {endpoint!r} is not HOST:PORT")
+    endpoint = endpoint.removeprefix("tcp/")
     host, _, port_s = endpoint.rpartition(":")
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]

@@ -1,0 +1,74 @@
+# A two-node lab: plant and controller share no network, they reach each other only
+# through netem. Works with `docker compose` (v2) and Debian's `docker-compose` 1.29.
+#
+#   HIL_TRANSPORT=tcp HIL_DURATION=20 docker-compose up --build     # ends by itself
+#   HIL_DURATION=0 docker-compose up -d; ...; docker-compose down  # runs until stopped
+#
+# Recordings: ./recordings/$HIL_SESSION/{plant,netem,controller}.mcap (finished files also
+# after `docker-compose down`: SIGTERM makes every node close its recording).
+x-node: &node
+  build: .
+  image: hydraulic-hil:latest
+  environment:
+    HIL_TRANSPORT: ${HIL_TRANSPORT:-zenoh}
+    HIL_DURATION: ${HIL_DURATION:-30}
+    HIL_DELAY: ${HIL_DELAY:-gamma:shape=2,scale=0.01,loc=0.01}
+    HIL_SEED: ${HIL_SEED:-0}
+    HIL_KEY: ${HIL_KEY:-}
+  volumes:
+    - ${HIL_RECORDINGS:-./recordings}:/recordings
+  stop_grace_period: 15s
+
+services:
+  plant:
+    <<: *node
+    command: [plant, --listen, "tcp/0.0.0.0:7400", --prefix, hil/plant,
+              --record, "/recordings/${HIL_SESSION:-compose}/plant.mcap",
+              --health-file, /tmp/health]
+    networks: [plantnet]
+    cap_add: [SYS_NICE]          # SCHED_FIFO for the 2 kHz loop (logged fallback without)
+    ulimits:
+      rtprio: 99
+    healthcheck:
+      test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
+      interval: 2s
+      timeout: 3s
+      retries: 30
+      start_period: 60s
+
+  netem:
+    <<: *node
+    command: [netem, --listen, "tcp/0.0.0.0:7401", --connect, "tcp/plant:7400",
+              --plant-prefix, hil/plant, --controller-prefix, hil/controller,
+              --record, "/recordings/${HIL_SESSION:-compose}/netem.mcap",
+              --health-file, /tmp/health]
+    networks: [plantnet, ctrlnet]
+    depends_on:
+      plant:
+        condition: service_healthy
+    healthcheck:
+      test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
+      interval: 2s
+      timeout: 3s
+      retries: 30
+      start_period: 60s
+
+  controller:
+    <<: *node
+    command: [controller, --connect, "tcp/netem:7401", --prefix, hil/controller,
+              --record, "/recordings/${HIL_SESSION:-compose}/controller.mcap",
+              --health-file, /tmp/health]
+    networks: [ctrlnet]
+    depends_on:
+      netem:
+        condition: service_healthy
+    healthcheck:
+      test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
+      interval: 2s
+      timeout: 3s
+      retries: 30
+      start_period: 60s
+
+networks:
+  plantnet: {}
+  ctrlnet: {}
