@@ -56,6 +56,28 @@ def refine_minimum(f: Callable[[float], float], omega: np.ndarray, i: int) -> tu
     return best_w, best_f
 
 
+def winding_counts(g: np.ndarray, n_integrators: int, n_unstable_open: int) -> np.ndarray:
+    """Closed-loop RHP pole counts for rows of 1 + L(iω) on one grid (no refinement).
+
+    The fast form of `unstable_closed_loop_poles` for the search: it trusts the grid.
+    """
+    arg = np.unwrap(np.angle(g), axis=1)
+    return np.rint(n_unstable_open - _winding(arg[:, 0], arg[:, -1], n_integrators)
+                   / (2.0 * math.pi)).astype(int)
+
+
+def _winding(start: np.ndarray | float, end: np.ndarray | float, n_integrators: int):
+    """Winding of 1 + L round the origin along the whole contour, from the unwrapped phase at
+    the first (ε) and last grid points.
+
+    The negative half mirrors the positive one (conjugate symmetry), and the indentation turns
+    the phase from −start to start, by 2·start + 2πk with k the integer that makes it ≈ −nπ
+    (L ~ c/s^n there); so the total is 2·end + 2πk, whichever branch `start` landed on.
+    """
+    k = np.round((-n_integrators * math.pi - 2.0 * np.asarray(start)) / (2.0 * math.pi))
+    return 2.0 * np.asarray(end) + 2.0 * math.pi * k
+
+
 def unstable_closed_loop_poles(loop: Callable[[np.ndarray], np.ndarray], n_integrators: int,
                                n_unstable_open: int, omega: np.ndarray) -> int:
     """Closed-loop poles in the open right half-plane of 1 + L(s) = 0, by the Nyquist criterion.
@@ -64,7 +86,7 @@ def unstable_closed_loop_poles(loop: Callable[[np.ndarray], np.ndarray], n_integ
     right-hand indentation (where L ~ c/s^n turns by −nπ), and closes through a large right
     half-circle where L → 0 (the loop must be strictly proper; a delay keeps |e^{−sτ}| <= 1
     there). By conjugate symmetry the winding is 2·Δarg(1 + L(iω)) over ω ∈ (ε, ∞) − nπ, and
-    Z = P − winding / 2π.
+    Z = P − winding / 2π (see `_winding` for the branch of the phase at ε).
 
     Parameters
     ----------
@@ -94,8 +116,7 @@ def unstable_closed_loop_poles(loop: Callable[[np.ndarray], np.ndarray], n_integ
     tail = np.abs(loop(w[-len(w) // 50:]))
     if tail.max() >= 0.5:
         raise DesignError("the loop gain does not roll off within the frequency grid")
-    winding = 2.0 * (arg[-1] - arg[0]) - n_integrators * math.pi
-    z = n_unstable_open - winding / (2.0 * math.pi)
+    z = n_unstable_open - float(_winding(arg[0], arg[-1], n_integrators)) / (2.0 * math.pi)
     z_int = int(round(z))
     if abs(z - z_int) > 0.05:
         raise DesignError(f"the Nyquist count did not come out an integer ({z:.3f})")

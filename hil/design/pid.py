@@ -5,18 +5,22 @@ PID controllers based on constrained optimisation* (IEE Proc. 2002); paper eq. 1
 
 For fixed (kp, kd), with C(iω) = kp + i(kd ω − ki/ω), A = 1 + (kp + i kd ω) P and B = −iP/ω,
 
-    |1 + C P|² = |B|² ki² + 2 Re(A B̄) ki + |A|² − r²  >=  0,      r = 1/Ms,
+    |1 + C P|² − r² = |B|² ki² + 2 Re(A B̄) ki + |A|² − r²  >=  0,      r = 1/Ms,
 
-is a convex quadratic in ki at each ω. If |A| >= r at every ω (the PD loop alone meets the
-constraint), the admissible ki >= 0 that are connected to ki = 0 form [0, ki_max(kp, kd)] with
-ki_max = min over ω of the smaller positive root (+∞ where there is none). Along that segment the
-loop never crosses the r-circle, so it never passes through −1 and closed-loop stability cannot
-change; the Nyquist count at the end confirms it.
+is a convex quadratic in ki at each ω, so each frequency forbids one open interval of ki
+(between the roots, when they are real). The admissible ki >= 0 are what the union of these
+intervals over ω leaves: a few bounded gaps and an unbounded tail. Inside one gap the loop never
+crosses the r-circle, so it never passes through −1 and closed-loop stability is the same for
+every ki of the gap: one Nyquist count (exact delay) at its midpoint classifies it. (The circle
+alone is not enough: a loop can go round the whole circle, unstable; and the classical reading
+"ki from 0 up to the first root" misses gaps above an infeasible stretch, where the optimum of
+e.g. 1/(s+1)³ lies.) ki_max(kp, kd) is the top of the highest stable bounded gap.
 
 ki_max(kp, kd) is maximised over (kp, kd): a coarse log grid over all candidates at once, then
-Nelder–Mead from the best grid points, each evaluation taking the minimum over a fine grid with
-parabolic interpolation at its local minima; the final gains are evaluated with the touching
-frequencies refined by a bounded scalar minimisation, so they are not grid-limited.
+Nelder–Mead from the best grid points, each evaluation on a fine grid with parabolic
+interpolation at the binding minima; the final gains are evaluated with the touching frequencies
+refined by a bounded scalar minimisation, so they are not grid-limited, and then checked: the
+constraint on a dense grid, and stability by the Nyquist criterion.
 """
 
 from __future__ import annotations
@@ -27,14 +31,24 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
-from hil.design.freq import frequency_grid, local_minima, refine_minimum, unstable_closed_loop_poles
+from hil.design.freq import (
+    frequency_grid,
+    local_minima,
+    refine_minimum,
+    unstable_closed_loop_poles,
+    winding_counts,
+)
 from hil.design.plant import DelayedPlant
 from hil.errors import DesignError, InfeasibleDesignError
 
 #: Points per decade of the grids of the coarse search, the local search and the final check.
 COARSE_PER_DECADE = 150
-FINE_PER_DECADE = 1000
+FINE_PER_DECADE = 500
 CHECK_PER_DECADE = 4000
+#: The search grids reach this factor beyond the plant's frequency scales (the check: 1000).
+SEARCH_SPAN = 100.0
+#: Relative slack of the final constraint check for grid-limited, ki-independent touch points.
+GRID_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -75,41 +89,96 @@ def controller_response(kp: float, ki: float, kd: float, omega: np.ndarray) -> n
     return kp + 1j * (kd * w - ki / w)
 
 
-def ki_limit(p: np.ndarray, omega: np.ndarray, kp: np.ndarray, kd: np.ndarray, r: float,
-             refine: bool = False) -> np.ndarray:
-    """ki_max(kp, kd) for arrays of candidates on the frequency grid (vectorised).
+def _roots(p: np.ndarray, omega: np.ndarray, kp: np.ndarray, kd: np.ndarray,
+           r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Forbidden ki intervals (lo, hi) per candidate (rows) and frequency (columns).
 
-    Returns −1 where the PD loop alone violates the constraint (|A| < r at some ω) and +inf
-    where no frequency limits ki. With `refine`, the minimum over ω is improved by parabolic
-    interpolation (in log ω) through each grid minimum and its neighbours.
+    No interval: lo = +inf, hi = −inf. lo is clipped at 0 (ki < 0 is not searched). Also
+    returns |A|² − r², the constraint at ki = 0 (the PD part alone).
     """
-    kp = np.atleast_1d(np.asarray(kp, dtype=float))[:, None]
-    kd = np.atleast_1d(np.asarray(kd, dtype=float))[:, None]
     w = omega[None, :]
-    a = 1.0 + (kp + 1j * kd * w) * p[None, :]
+    a = 1.0 + (kp[:, None] + 1j * kd[:, None] * w) * p[None, :]
     b = -1j * p[None, :] / w
     bb = np.abs(b) ** 2
     ab = (a * np.conj(b)).real
     aa = np.abs(a) ** 2 - r * r
     disc = ab * ab - bb * aa
-    ok = (disc >= 0.0) & (ab < 0.0)
+    real = disc >= 0.0
+    sq = np.sqrt(np.where(real, disc, 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
-        # Smaller root written as aa / (larger root · bb): no cancellation when aa → 0.
-        root = np.where(ok, aa / (-ab + np.sqrt(np.where(ok, disc, 0.0))), np.inf)
-    ki = root.min(axis=1)
+        hi = (-ab + sq) / bb
+        # The smaller root as aa / (bb · larger root): no cancellation when aa → 0.
+        lo = np.where(-ab + sq > 0, aa / (-ab + sq), (-ab - sq) / bb)
+    has = real & (hi > 0.0)
+    return np.where(has, np.maximum(lo, 0.0), np.inf), np.where(has, hi, -np.inf), aa
+
+
+def _gaps(lo: np.ndarray, hi: np.ndarray, n_gaps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (up to n_gaps highest) bounded admissible gaps [bottom, top] per row; NaN = none."""
+    order = np.argsort(lo, axis=1)
+    los = np.take_along_axis(lo, order, axis=1)
+    his = np.take_along_axis(hi, order, axis=1)
+    reach = np.maximum.accumulate(his, axis=1)
+    prev = np.concatenate([np.zeros((lo.shape[0], 1)), np.maximum(reach[:, :-1], 0.0)], axis=1)
+    is_gap = np.isfinite(los) & (los > prev)
+    tops = np.where(is_gap, los, -np.inf)
+    pick = np.argsort(-tops, axis=1)[:, :n_gaps]
+    top = np.take_along_axis(tops, pick, axis=1)
+    bottom = np.take_along_axis(prev, pick, axis=1)
+    none = ~np.isfinite(top)
+    return np.where(none, np.nan, bottom), np.where(none, np.nan, top)
+
+
+def ki_max(plant: DelayedPlant, p: np.ndarray, omega: np.ndarray, kp: np.ndarray,
+           kd: np.ndarray, r: float, refine: bool = False, n_gaps: int = 3) -> np.ndarray:
+    """ki_max(kp, kd) for arrays of candidates on a frequency grid (vectorised).
+
+    The top of the highest bounded gap of admissible ki whose loop is stable; −1 where there is
+    none. With `refine`, the top is improved by parabolic interpolation (in log ω) through the
+    binding grid minimum and its neighbours.
+    """
+    kp = np.atleast_1d(np.asarray(kp, dtype=float))
+    kd = np.atleast_1d(np.asarray(kd, dtype=float))
+    lo, hi, aa = _roots(p, omega, kp, kd, r)
+    bottom, top = _gaps(lo, hi, n_gaps)
+    m, g = top.shape
+    mid = np.nan_to_num(0.5 * (bottom + top), nan=0.0)
+    # One Nyquist count per gap, all at once.
+    kpm, kdm = np.repeat(kp, g), np.repeat(kd, g)
+    c = kpm[:, None] + 1j * (kdm[:, None] * omega[None, :] - mid.reshape(-1)[:, None]
+                             / omega[None, :])
+    z = winding_counts(1.0 + c * p[None, :], plant.n_integrators + 1, plant.n_unstable)
+    stable = (z == 0).reshape(m, g) & np.isfinite(top)
     if refine:
-        ki = np.array([_parabolic_min(np.log(omega), row, k) for row, k in zip(root, ki,
-                                                                               strict=True)])
-    infeasible = np.any(aa < 0.0, axis=1)
-    return np.where(infeasible, -1.0, ki)
+        # A gap from ki = 0 needs the PD part alone outside the circle at every frequency, also
+        # between grid points (a ki-independent touch, e.g. at a resonance).
+        x = np.log(omega)
+        for row in range(m):
+            if np.any(stable[row] & (bottom[row] == 0.0)):
+                if _parabolic_min(x, aa[row], float(aa[row].min()), rel=None) < 0.0:
+                    stable[row] &= bottom[row] > 0.0
+    best = np.where(stable, top, -1.0)
+    idx = np.argmax(best, axis=1)
+    ki = best[np.arange(m), idx]
+    if refine:
+        x = np.log(omega)
+        for row in range(m):
+            if ki[row] > 0:
+                masked = np.where(lo[row] >= bottom[row, idx[row]], lo[row], np.inf)
+                ki[row] = _parabolic_min(x, masked, ki[row])
+    return ki
 
 
-def _parabolic_min(x: np.ndarray, y: np.ndarray, ymin: float) -> float:
-    if not math.isfinite(ymin):
-        return ymin
+def _parabolic_min(x: np.ndarray, y: np.ndarray, ymin: float,
+                   rel: float | None = 1.01) -> float:
+    """min(ymin, vertices of parabolas through local minima of y within `rel`·ymin).
+
+    rel=None: the local minima below the smallest positive tenth of |y| (for y near 0).
+    """
     best = ymin
+    cut = ymin * rel if rel is not None else 0.1 * float(np.min(np.abs(y))) + abs(ymin)
     for i in local_minima(y):
-        if y[i] > ymin * 1.01:
+        if y[i] > cut:
             continue
         y0, y1, y2 = y[i - 1], y[i], y[i + 1]
         if not (math.isfinite(y0) and math.isfinite(y2)):
@@ -121,16 +190,11 @@ def _parabolic_min(x: np.ndarray, y: np.ndarray, ymin: float) -> float:
     return best
 
 
-def root_at(p_of_w, kp: float, kd: float, r: float, w: float) -> float:
-    """The smaller positive root in ki at one frequency (+inf where there is none)."""
-    p = complex(p_of_w(np.array([w]))[0])
-    a = 1.0 + (kp + 1j * kd * w) * p
-    b = -1j * p / w
-    bb, ab, aa = abs(b) ** 2, (a * b.conjugate()).real, abs(a) ** 2 - r * r
-    disc = ab * ab - bb * aa
-    if disc < 0 or ab >= 0:
-        return math.inf
-    return aa / (-ab + math.sqrt(disc))
+def lower_root(plant: DelayedPlant, kp: float, kd: float, r: float, w: float) -> float:
+    """The lower end of the ki interval frequency w forbids (+inf if it forbids none)."""
+    lo, _, _ = _roots(plant.freqresp(np.array([w])), np.array([w]), np.array([kp]),
+                      np.array([kd]), r)
+    return float(lo[0, 0])
 
 
 def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
@@ -175,8 +239,8 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
     kp_scale = 1.0 / abs(complex(plant.freqresp(np.array([w_ref]))[0]))
     kd_scale = kp_scale / w_ref
 
-    coarse = frequency_grid(plant, COARSE_PER_DECADE, extra=w_ref)
-    fine = frequency_grid(plant, FINE_PER_DECADE, extra=w_ref)
+    coarse = frequency_grid(plant, COARSE_PER_DECADE, extra=w_ref, span=SEARCH_SPAN)
+    fine = frequency_grid(plant, FINE_PER_DECADE, extra=w_ref, span=SEARCH_SPAN)
     p_coarse, p_fine = plant.freqresp(coarse), plant.freqresp(fine)
 
     kp_grid = kp_scale * np.logspace(-4, 1, 61)
@@ -188,8 +252,8 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
             kd_grid = np.unique(np.append(kd_grid[kd_grid <= kd_max], kd_max))
     kp_mesh, kd_mesh = (m.ravel() for m in np.meshgrid(kp_grid, kd_grid, indexing="ij"))
     ki_mesh = np.concatenate([
-        ki_limit(p_coarse, coarse, kp_mesh[i:i + 256], kd_mesh[i:i + 256], r)
-        for i in range(0, kp_mesh.size, 256)])
+        ki_max(plant, p_coarse, coarse, kp_mesh[i:i + 128], kd_mesh[i:i + 128], r)
+        for i in range(0, kp_mesh.size, 128)])
     usable = np.isfinite(ki_mesh) & (ki_mesh > 0)
     if not usable.any():
         raise InfeasibleDesignError(
@@ -205,7 +269,8 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
         kp, kd = float(x[0]) * kp_scale, float(x[1]) * kd_scale if not pi_only else 0.0
         if kp <= 0 or kd < 0 or kd > kd_hi:
             return 1.0
-        ki = float(ki_limit(p_fine, fine, np.array([kp]), np.array([kd]), r, refine=True)[0])
+        ki = float(ki_max(plant, p_fine, fine, np.array([kp]), np.array([kd]), r,
+                          refine=True)[0])
         return -ki / kp_scale if math.isfinite(ki) and ki > 0 else 1.0
 
     order = np.argsort(np.where(usable, -ki_mesh, np.inf))
@@ -241,13 +306,13 @@ def _nelder_mead(objective, x0: np.ndarray) -> tuple[np.ndarray, float]:
     x = x0.astype(float)
     step = 0.2
     f = objective(x)
-    for _ in range(4):
+    for _ in range(3):
         simplex = np.array([x, x * [1 + step, 1.0], x * [1.0, 1 + step]])
         if x[1] == 0:
             simplex[2, 1] = step * max(x[0], 1e-3)
         res = minimize(objective, x, method="Nelder-Mead",
-                       options={"initial_simplex": simplex, "xatol": 1e-9, "fatol": 1e-12,
-                                "maxiter": 4000, "maxfev": 4000})
+                       options={"initial_simplex": simplex, "xatol": 1e-8, "fatol": 1e-11,
+                                "maxiter": 2000, "maxfev": 2000})
         improved = res.fun < f - 1e-12 * abs(f)
         if res.fun <= f:
             x, f = res.x, float(res.fun)
@@ -262,21 +327,23 @@ def _finish(plant: DelayedPlant, kp: float, kd: float, ms: float,
     r = 1.0 / ms
     w = frequency_grid(plant, CHECK_PER_DECADE)
     p = plant.freqresp(w)
-    # ki from the exact per-frequency roots, minimised locally: not limited by the grid.
-    a = 1.0 + (kp + 1j * kd * w) * p
-    b = -1j * p / w
-    bb, ab, aa = np.abs(b) ** 2, (a * np.conj(b)).real, np.abs(a) ** 2 - r * r
-    disc = ab * ab - bb * aa
-    ok = (disc >= 0) & (ab < 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        roots = np.where(ok, aa / (-ab + np.sqrt(np.where(ok, disc, 0.0))), np.inf)
-    ki = float(roots.min())
-    for i in local_minima(roots):
-        if roots[i] <= 1.01 * ki:
-            ki = min(ki, refine_minimum(lambda v: root_at(plant.freqresp, kp, kd, r, v), w,
-                                        int(i))[1])
-    if not (math.isfinite(ki) and ki > 0):
-        raise InfeasibleDesignError(f"no admissible ki > 0 at kp = {kp:.6g}, kd = {kd:.6g}")
+    # The search ran on a coarser grid: a ki-independent touching point (the PD part alone on
+    # the circle, e.g. at a resonance) may dip below r between its points by ~1e-5 relative.
+    r_check = r * (1.0 - GRID_TOLERANCE)
+    ki0 = float(ki_max(plant, p, w, np.array([kp]), np.array([kd]), r_check)[0])
+    if not ki0 > 0:
+        raise InfeasibleDesignError(f"no admissible, stabilising ki > 0 at kp = {kp:.6g}, "
+                                    f"kd = {kd:.6g} for Ms = {ms}")
+    # The binding frequencies, each refined by a scalar minimisation of the lower root: the
+    # gains are not limited by the grid.
+    lo, hi, _ = _roots(p, w, np.array([kp]), np.array([kd]), r_check)
+    bottom, top = _gaps(lo, hi, 3)
+    gap = int(np.nanargmin(np.abs(top[0] - ki0)))
+    masked = np.where(lo[0] >= bottom[0, gap], lo[0], np.inf)
+    ki = ki0
+    for i in local_minima(masked):
+        if masked[i] <= 1.01 * ki0:
+            ki = min(ki, refine_minimum(lambda v: lower_root(plant, kp, kd, r, v), w, int(i))[1])
 
     def dist(v: float) -> float:
         return abs(1.0 + complex(controller_response(kp, ki, kd, np.array([v]))[0]
@@ -291,10 +358,13 @@ def _finish(plant: DelayedPlant, kp: float, kd: float, ms: float,
                 touch_w.append(wi)
                 touch_d.append(di)
     dmin = min([float(d.min()), *touch_d])
-    n_int = plant.n_integrators + 1
+    if dmin < r_check:
+        raise InfeasibleDesignError(
+            f"the gains kp = {kp:.6g}, ki = {ki:.6g}, kd = {kd:.6g} violate the constraint "
+            f"(min |1 + CP| = {dmin:.6g} < r = {r:.6g})")
     z = unstable_closed_loop_poles(
-        lambda v: controller_response(kp, ki, kd, v) * plant.freqresp(v), n_int,
-        plant.n_unstable, w)
+        lambda v: controller_response(kp, ki, kd, v) * plant.freqresp(v),
+        plant.n_integrators + 1, plant.n_unstable, w)
     if z:
         raise InfeasibleDesignError(
             f"the ki-maximising gains (kp = {kp:.6g}, ki = {ki:.6g}, kd = {kd:.6g}) leave {z} "

@@ -26,7 +26,8 @@ class DelayedPlant:
     ------
     DesignError
         Empty, non-finite or all-zero coefficients, an improper plant, a negative delay,
-        poles on the imaginary axis other than at the origin, or a negative gain.
+        poles on the imaginary axis other than at the origin, or a reversed sign (negative at
+        both low and high frequency).
     """
 
     num: tuple[float, ...]
@@ -60,11 +61,12 @@ class DelayedPlant:
             raise DesignError(
                 f"the plant has pole(s) on the imaginary axis at {np.round(on_axis, 6).tolist()}"
                 " (other than integrators at s = 0): not supported")
-        # Sign of the gain: of the lowest-order terms, num(0) / (den / s^n)(0).
-        if num[-1] / rest[-1] < 0:
+        # Sign: the design searches positive gains. Negative both at low frequency (num(0) over
+        # den/s^n at 0) and at high frequency (leading coefficients) is a reversed plant.
+        if num[-1] / rest[-1] < 0 and num[0] / den[0] < 0:
             raise DesignError(
-                "the plant has a negative gain (num(0)/den(0) < 0): flip the sign of the input "
-                "so that a positive control action moves the output up")
+                "the plant has a negative gain: flip the sign of the input so that a positive "
+                "control action moves the output up")
         object.__setattr__(self, "num", tuple(float(c) for c in num))
         object.__setattr__(self, "den", tuple(float(c) for c in den))
         object.__setattr__(self, "delay", float(self.delay))
