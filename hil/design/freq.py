@@ -33,7 +33,11 @@ def frequency_grid(plant: DelayedPlant, per_decade: int = 1000, extra: float | N
         scales = [1.0]
     lo = math.log10(min(scales) / span)
     hi = math.log10(max(scales) * span)
-    return np.logspace(lo, hi, int(math.ceil((hi - lo) * per_decade)) + 1)
+    w = np.logspace(lo, hi, int(math.ceil((hi - lo) * per_decade)) + 1)
+    # Ten times denser within a factor 1.5 of lightly damped poles and zeros.
+    dense = [np.geomspace(f / 1.5, f * 1.5, int(math.log10(2.25) * per_decade * 10) + 1)
+             for f in plant.resonances()]
+    return np.unique(np.concatenate([w, *dense])) if dense else w
 
 
 def local_minima(values: np.ndarray) -> np.ndarray:

@@ -130,12 +130,14 @@ def _gaps(lo: np.ndarray, hi: np.ndarray, n_gaps: int) -> tuple[np.ndarray, np.n
 
 
 def ki_max(plant: DelayedPlant, p: np.ndarray, omega: np.ndarray, kp: np.ndarray,
-           kd: np.ndarray, r: float, refine: bool = False, n_gaps: int = 3) -> np.ndarray:
+           kd: np.ndarray, r: float, refine: bool = False, n_gaps: int = 3,
+           nyquist: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """ki_max(kp, kd) for arrays of candidates on a frequency grid (vectorised).
 
     The top of the highest bounded gap of admissible ki whose loop is stable; −1 where there is
     none. With `refine`, the top is improved by parabolic interpolation (in log ω) through the
-    binding grid minimum and its neighbours.
+    binding grid minimum and its neighbours. `nyquist` = (P(iω), ω) on a coarser grid for the
+    stability counts (default: the same grid).
     """
     kp = np.atleast_1d(np.asarray(kp, dtype=float))
     kd = np.atleast_1d(np.asarray(kd, dtype=float))
@@ -144,10 +146,11 @@ def ki_max(plant: DelayedPlant, p: np.ndarray, omega: np.ndarray, kp: np.ndarray
     m, g = top.shape
     mid = np.nan_to_num(0.5 * (bottom + top), nan=0.0)
     # One Nyquist count per gap, all at once.
+    pn, wn = (p, omega) if nyquist is None else nyquist
     kpm, kdm = np.repeat(kp, g), np.repeat(kd, g)
-    c = kpm[:, None] + 1j * (kdm[:, None] * omega[None, :] - mid.reshape(-1)[:, None]
-                             / omega[None, :])
-    z = winding_counts(1.0 + c * p[None, :], plant.n_integrators + 1, plant.n_unstable)
+    c = kpm[:, None] + 1j * (kdm[:, None] * wn[None, :] - mid.reshape(-1)[:, None]
+                             / wn[None, :])
+    z = winding_counts(1.0 + c * pn[None, :], plant.n_integrators + 1, plant.n_unstable)
     stable = (z == 0).reshape(m, g) & np.isfinite(top)
     if refine:
         # A gap from ki = 0 needs the PD part alone outside the circle at every frequency, also
@@ -183,10 +186,14 @@ def _parabolic_min(x: np.ndarray, y: np.ndarray, ymin: float,
         y0, y1, y2 = y[i - 1], y[i], y[i + 1]
         if not (math.isfinite(y0) and math.isfinite(y2)):
             continue
-        c2, c1, c0 = np.polyfit(x[i - 1:i + 2] - x[i], [y0, y1, y2], 2)
+        # Parabola through (−h0, y0), (0, y1), (h1, y2): vertex value y1 − c1²/(4 c2).
+        h0, h1 = x[i] - x[i - 1], x[i + 1] - x[i]
+        d0, d1 = (y1 - y0) / h0, (y2 - y1) / h1
+        c2 = (d1 - d0) / (h0 + h1)
         if c2 <= 0:
             continue
-        best = min(best, c0 - c1 * c1 / (4.0 * c2))
+        c1 = d0 + c2 * h0
+        best = min(best, y1 - c1 * c1 / (4.0 * c2))
     return best
 
 
@@ -270,7 +277,7 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
         if kp <= 0 or kd < 0 or kd > kd_hi:
             return 1.0
         ki = float(ki_max(plant, p_fine, fine, np.array([kp]), np.array([kd]), r,
-                          refine=True)[0])
+                          refine=True, nyquist=(p_coarse, coarse))[0])
         return -ki / kp_scale if math.isfinite(ki) and ki > 0 else 1.0
 
     order = np.argsort(np.where(usable, -ki_mesh, np.inf))

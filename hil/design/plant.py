@@ -104,6 +104,15 @@ class DelayedPlant:
             out = np.append(out, 1.0 / self.delay)
         return out
 
+    def resonances(self, max_damping: float = 0.7) -> np.ndarray:
+        """Magnitudes of the complex poles and zeros with damping below `max_damping`: where
+        the frequency response turns fast and grids need more points."""
+        rest = np.trim_zeros(np.asarray(self.den), "b")
+        roots = np.concatenate([np.roots(rest), np.roots(self.num)])
+        roots = roots[(roots.imag > 0) & (np.abs(roots) > 0)]
+        damping = -roots.real / np.abs(roots)
+        return np.abs(roots[damping < max_damping])
+
     def phase_crossover(self) -> float | None:
         """Lowest frequency where the phase of P(iω) reaches −180°, or None if it never does."""
         corners = self.corner_frequencies()
