@@ -74,30 +74,45 @@ class Margins:
 def gain_crossovers(loop: Loop, omega: np.ndarray) -> list[float]:
     """Frequencies where |L(iω)| = 1, refined by root finding on log|L|."""
     mag = np.log(np.abs(loop.rational(omega)))
-    idx = np.nonzero(np.sign(mag[:-1]) != np.sign(mag[1:]))[0]
 
     def f(logw: float) -> float:
         return float(np.log(np.abs(loop.rational(np.array([math.exp(logw)]))[0])))
 
-    return [math.exp(brentq(f, math.log(omega[i]), math.log(omega[i + 1]), xtol=1e-14))
-            for i in idx]
+    return _sign_changes(f, omega, mag)
+
+
+def _sign_changes(f, omega: np.ndarray, values: np.ndarray) -> list[float]:
+    """Roots of f(log ω) between grid points where `values` (= f on the grid) changes sign."""
+    out = []
+    for i in np.nonzero(values[:-1] * values[1:] <= 0)[0]:
+        if values[i] == 0:
+            if not out or out[-1] != omega[i]:
+                out.append(float(omega[i]))
+            continue
+        if values[i + 1] == 0:
+            continue  # taken as values[i] == 0 on the next step
+        out.append(math.exp(brentq(f, math.log(omega[i]), math.log(omega[i + 1]), xtol=1e-14)))
+    return out
 
 
 def phase_crossovers(loop: Loop, omega: np.ndarray) -> list[float]:
     """Frequencies where arg L(iω) = −180° (mod 360°), with the delay."""
     val = loop.response(omega)
-    im = val.imag
-    idx = np.nonzero((np.sign(im[:-1]) != np.sign(im[1:])) & (val.real[:-1] < 0))[0]
 
     def f(logw: float) -> float:
         v = loop.response(np.array([math.exp(logw)]))[0]
         return float(v.imag / abs(v))
 
+    # Only sign changes of Im L with Re L < 0 at both ends (not the crossings of the +real axis).
+    keep = (val.real < 0) & np.concatenate([val.real[1:] < 0, [False]])
+    im = val.imag / np.abs(val)
     out = []
-    for i in idx:
-        w = math.exp(brentq(f, math.log(omega[i]), math.log(omega[i + 1]), xtol=1e-14))
-        if loop.response(np.array([w]))[0].real < 0:
-            out.append(w)
+    for i in np.nonzero(keep)[0]:
+        if im[i] == 0:
+            out.append(float(omega[i]))
+        elif im[i] * im[i + 1] < 0:
+            out.append(math.exp(brentq(f, math.log(omega[i]), math.log(omega[i + 1]),
+                                       xtol=1e-14)))
     return out
 
 

@@ -14,8 +14,9 @@ k² − 2k cos φ + 1 is convex in k (extremes at the ends) and decreasing in co
 an end.
 
 W_U (eq. 20, a second-order lead) is fitted to ℓ by least squares on log-magnitudes around the
-corner, then scaled up by the largest ratio ℓ/|W_U| on a dense grid: a plain least-squares fit
-under-covers. ||W_U T||∞ < 1 is then the sufficient condition of eq. 16.
+corner, then scaled up by the largest ratio ℓ/|W_U| on a dense grid (200,001 points over nine
+decades, plus a relative 1e-6): a plain least-squares fit under-covers. ||W_U T||∞ < 1 is then
+the sufficient condition of eq. 16.
 """
 
 from __future__ import annotations
@@ -144,8 +145,9 @@ def fit_lead_weight(gain_range: tuple[float, float], thetas: tuple[float, float]
     wz, xz, wp, xp = (float(v) for v in np.exp(res.x))
     fitted = LeadWeight(low, wz, xz, wp, xp)
     dense = np.geomspace(1e-4 / span, 1e5 / span, 200001) if omega is None else omega
+    # A relative 1e-6 on top: coverage must not hinge on rounding between grid points.
     scale = float(np.max(uncertainty_bound(dense, gain_range, thetas)
-                         / np.abs(fitted.response(dense))))
+                         / np.abs(fitted.response(dense)))) * (1.0 + 1e-6)
     return LeadWeight(low * scale, wz, xz, wp, xp), scale
 
 
