@@ -13,7 +13,12 @@ from hil.design.freq import unstable_closed_loop_poles
 from hil.design.loop import Loop, noise_filter
 from hil.design.margins import compute_margins, delay_margin
 from hil.design.plant import DelayedPlant
-from hil.design.robust import fit_lead_weight, theta_range, uncertainty_bound
+from hil.design.robust import (
+    exact_robust_stability,
+    fit_lead_weight,
+    theta_range,
+    uncertainty_bound,
+)
 from hil.design.twodof import default_omega0, setpoint_response, simulate_step
 from hil.errors import DesignError
 
@@ -127,6 +132,11 @@ def test_robust_peak_and_the_papers_claim(paper):
     assert r.peak_bound_t > 1.0
     assert r.exact_holds and r.paper_claim["exact_holds"]
     assert r.exact_worst_delay_margin_s == pytest.approx(paper.margins.delay_margin_worst_gain_s)
+    holds, worst, gain = exact_robust_stability(loop, 0.11, paper.plant.gain_range)
+    assert holds and worst == pytest.approx(r.exact_worst_delay_margin_s)
+    assert gain == pytest.approx(paper.plant.gain_range[1])
+    # ... and it is a real limit: at the worst gain the loop goes unstable just beyond it.
+    assert loop.with_gain(gain).unstable_poles(delay=worst * 1.001) > 0
 
 
 # -- 2DOF ----------------------------------------------------------------------------------------

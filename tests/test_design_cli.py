@@ -45,7 +45,12 @@ def test_json_has_every_key_of_the_issue(default_run):
             node = node[part]
         assert node is not None, dotted
     assert 0 < data["plant"]["dev_k"] < 1          # fractions, not percent
+    # The paper's gains, from the linearised default parameters (test_design_pid: from the
+    # paper's rounded transfer function).
     assert data["pid"]["kp"] == pytest.approx(12.7534, rel=1e-3)
+    assert data["pid"]["ki"] == pytest.approx(31.1783, rel=1e-3)
+    assert data["pid"]["kd"] == pytest.approx(0.1472, rel=1e-3)
+    assert data["plant"]["b0"] == pytest.approx(8.255e5, rel=1e-3)
     assert len(data["pid"]["tangency_rad_s"]) == 3
     assert 0 <= data["setpoint"]["overshoot"] <= 0.005
     assert data["robust"]["paper_claim"]["tau_max"] == 0.11

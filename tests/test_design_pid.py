@@ -10,8 +10,6 @@ import pytest
 from hil.design.pid import design_pid
 from hil.design.plant import DelayedPlant
 from hil.errors import DesignError, InfeasibleDesignError
-from hil.hydraulics.linearize import linearize
-from hil.hydraulics.params import HydraulicParams
 
 PAPER = DelayedPlant((8.255e5,), (1.0, 948.0, 2.219e6, 0.0), 0.03)
 
@@ -32,14 +30,6 @@ def test_papers_gains_within_a_tenth_of_a_percent(paper_design):
     w = np.array(d.tangency_rad_s)
     lw = (d.kp + 1j * (d.kd * w - d.ki / w)) * PAPER.freqresp(w)
     np.testing.assert_allclose(np.abs(1 + lw), 1 / 1.1, rtol=2e-5)
-
-
-def test_papers_gains_from_the_linearised_parameters():
-    lin = linearize(HydraulicParams.default())
-    d = design_pid(DelayedPlant(tuple(lin.num), tuple(lin.den), 0.03), 1.1)
-    assert d.kp == pytest.approx(12.7534, rel=1e-3)
-    assert d.ki == pytest.approx(31.1783, rel=1e-3)
-    assert d.kd == pytest.approx(0.1472, rel=1e-3)
 
 
 def test_pi_design_has_no_derivative_and_less_integral_action(paper_design):

@@ -15,7 +15,6 @@ from hil.design.plant import DelayedPlant
 from hil.design.result import DesignResult, PlantSummary, PlotData, RobustSummary
 from hil.design.robust import (
     UNCERTAINTY_DELAYS,
-    exact_robust_stability,
     robust_check,
     theta_range,
     uncertainty_bound,
@@ -138,7 +137,8 @@ def run_design(*, params: HydraulicParams | None = None,
     pid = design_pid(plant, ms, pi_only=pi_only, kd_max=kd_max)
     loop = Loop(plant=plant, kp=pid.kp, ki=pid.ki, kd=pid.kd)
     margins = compute_margins(loop, (lo_g, hi_g))
-    robust = _robust(loop, tau_nom, rtt.loc, tau_max, (lo_g, hi_g), uncertainty_delay)
+    robust = _robust(loop, tau_nom, rtt.loc, tau_max, (lo_g, hi_g), uncertainty_delay,
+                     margins.delay_margin_worst_gain_s, margins.worst_gain)
     twodof, step, step_raw = design_two_dof(plant, pid.kp, pid.ki, pid.kd, omega0=omega0,
                                             n=filter_n, b=b)
     summary = PlantSummary(num=plant.num, den=plant.den, delay=plant.delay, source=source,
@@ -154,7 +154,11 @@ def run_design(*, params: HydraulicParams | None = None,
 
 
 def _robust(loop: Loop, tau_nom: float, tau_min: float, tau_max: float,
-            gain_range: tuple[float, float], mode: str) -> RobustSummary:
+            gain_range: tuple[float, float], mode: str, worst: float,
+            worst_g: float) -> RobustSummary:
+    """The small-gain test for both readings; the exact verdict from the worst delay margin
+    over the gain range (`compute_margins`): stable for all k and all τ in [0, τ_max] iff it
+    exceeds τ_max."""
     other_mode = "total" if mode == "excess" else "excess"
     primary = robust_check(loop, mode, tau_nom, tau_min, tau_max, gain_range)
     other = robust_check(loop, other_mode, tau_nom, tau_min, tau_max, gain_range)
@@ -162,7 +166,7 @@ def _robust(loop: Loop, tau_nom: float, tau_min: float, tau_max: float,
     lw = loop.response(w)
     t = np.abs(lw / (1.0 + lw))
     bound = uncertainty_bound(w, gain_range, theta_range(mode, tau_nom, tau_min, tau_max))
-    holds, worst, worst_g = exact_robust_stability(loop, tau_max, gain_range)
+    holds = bool(worst > tau_max)
     claim: dict[str, object] = {"tau_max": PAPER_TAU_MAX}
     for m in UNCERTAINTY_DELAYS:
         c = robust_check(loop, m, tau_nom, min(tau_min, PAPER_TAU_MAX), PAPER_TAU_MAX,
