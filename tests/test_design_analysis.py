@@ -143,12 +143,17 @@ def test_robust_peak_and_the_papers_claim(paper):
 def test_filter_and_setpoint_parts_meet_their_targets(paper):
     tw = paper.twodof
     assert tw.n == 5
-    assert tw.omega0 == pytest.approx(default_omega0(paper.pid.kp, paper.pid.ki, paper.pid.kd))
     loop = _loop(paper, filter_omega0=tw.omega0, filter_n=tw.n)
+    assert tw.omega0 == pytest.approx(default_omega0(loop.plant, loop.kp, loop.ki, loop.kd))
     w = np.logspace(-3, 5, 100001)
     assert tw.ms_with_filter == pytest.approx(1 / np.min(np.abs(1 + loop.response(w))),
                                               rel=1e-3)
-    assert tw.ms_with_filter > paper.pid.ms_achieved
+    # The default ω0 spends 2.5 % of Ms on filtering, and not less: a lower ω0 would cost more.
+    assert tw.ms_with_filter == pytest.approx(1.025 * paper.pid.ms_achieved, rel=1e-3)
+    lower = _loop(paper, filter_omega0=0.9 * tw.omega0, filter_n=tw.n)
+    assert 1 / np.min(np.abs(1 + lower.response(w))) > 1.025 * paper.pid.ms_achieved
+    # Near the textbook T_f = T_d/N (ω0 = kp/(2 kd)) for the paper's PID.
+    assert tw.omega0 == pytest.approx(paper.pid.kp / (2 * paper.pid.kd), rel=0.1)
     assert np.max(np.abs(setpoint_response(loop, tw.b, tw.tau_sp, w))) <= 1 + 1e-6
     assert tw.overshoot <= 0.005
     assert tw.mw_without_filter > 1 and tw.tau_sp > 0   # the paper's case needs F_sp

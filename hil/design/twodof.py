@@ -7,11 +7,12 @@ proportional term only). The reference-to-output transfer function is (paper eq.
 
     W(s) = G_ff(s) F_sp(s) P(s) / (1 + C(s) Fn(s) P(s)).
 
-- Fn(s) = 1/(1 + s/(2Nω0))², N = 5 (eq. 22). The paper does not define ω0. Default:
-  ω0 = kp/(2 kd), i.e. the filter time constant 1/(2Nω0) = T_d/N with T_d = kd/kp, the usual
-  choice for a derivative filter (Åström & Hägglund 2006); for a PI controller T_i/N, i.e.
-  ω0 = ki/(2 kp). A filter lower than that (e.g. at the gain crossover) costs much robustness;
-  Ms with Fn in the loop is reported either way.
+- Fn(s) = 1/(1 + s/(2Nω0))², N = 5 (eq. 22). The paper does not define ω0. Default: the
+  smallest ω0 (the most noise filtering) for which Ms with Fn in the loop stays within 2.5 % of
+  the designed Ms. For the paper's PID this lands at ≈ 43 rad/s, i.e. filter time constant
+  1/(2Nω0) ≈ T_d/N (T_d = kd/kp), the textbook derivative-filter choice; ω0 at the gain
+  crossover (5.1 rad/s) would raise Ms to 1.37, and T_i/N for the PI design to 4.0. Ms with Fn
+  is reported either way.
 - b: the largest b in [0, 1] with max|W(iω)| <= 1 without F_sp (bisection); if even b = 0 peaks
   above 1, b = 0.
 - F_sp (eq. 24): τ_sp = (2π/ω_sp) sqrt(M_w² − 1), ω_sp the frequency of the peak M_w of |W|,
@@ -37,6 +38,8 @@ from hil.errors import DesignError
 
 FILTER_N = 5
 MAX_OVERSHOOT = 0.005
+#: The default ω0 lets Fn raise Ms by this fraction at most.
+MS_INCREASE = 0.025
 
 
 @dataclass(frozen=True)
@@ -100,11 +103,32 @@ class TwoDof:
         return asdict(self)
 
 
-def default_omega0(kp: float, ki: float, kd: float, n: int = FILTER_N) -> float:
-    """ω0 with 1/(2Nω0) = T_d/N (PID) or T_i/N (PI)."""
-    if kd > 0:
-        return kp / (2.0 * kd)
-    return ki / (2.0 * kp)
+def default_omega0(plant: DelayedPlant, kp: float, ki: float, kd: float, n: int = FILTER_N,
+                   ms_increase: float = MS_INCREASE) -> float:
+    """The smallest ω0 (most filtering) that keeps Ms with Fn within `ms_increase` of Ms.
+
+    Bisection in log ω0 (Ms with Fn falls as ω0 rises); a loop Fn would destabilise counts as
+    failing.
+    """
+    base = Loop(plant=plant, kp=kp, ki=ki, kd=kd)
+    w = base.grid(1000)
+    target = (1.0 + ms_increase) / float(np.min(np.abs(1.0 + base.response(w))))
+
+    def ok(omega0: float) -> bool:
+        loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd, filter_omega0=omega0, filter_n=n)
+        ms_f = 1.0 / float(np.min(np.abs(1.0 + loop.response(w))))
+        return ms_f <= target and loop.unstable_poles() == 0
+
+    scale = max(kp / kd if kd > 0 else 0.0, ki / kp if kp > 0 else 0.0,
+                float(np.max(plant.corner_frequencies(), initial=1.0)))
+    lo, hi = math.log(scale * 1e-4), math.log(scale * 1e4)
+    if not ok(math.exp(hi)):
+        raise DesignError("no measurement filter keeps Ms within "
+                          f"{100 * ms_increase:g} % of the unfiltered loop")
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if ok(math.exp(mid)) else (mid, hi)
+    return math.exp(hi)
 
 
 def setpoint_response(loop: Loop, b: float, tau_sp: float, omega: np.ndarray) -> np.ndarray:
@@ -185,7 +209,7 @@ def design_two_dof(plant: DelayedPlant, kp: float, ki: float, kd: float, *,
                                                                   StepResponse]:
     """Choose Fn, b and F_sp; returns the parts and the steps with and without F_sp."""
     if omega0 is None:
-        omega0 = default_omega0(kp, ki, kd, n)
+        omega0 = default_omega0(plant, kp, ki, kd, n)
     if not (math.isfinite(omega0) and omega0 > 0):
         raise DesignError(f"omega0 must be > 0 rad/s, got {omega0!r}")
     if b is not None and not (math.isfinite(b) and 0 <= b <= 1):
