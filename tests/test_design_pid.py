@@ -96,3 +96,12 @@ def test_pid_on_a_relative_degree_one_plant_is_refused():
 def test_plants_the_method_cannot_handle(num, den, delay, match):
     with pytest.raises(DesignError, match=match):
         design_pid(DelayedPlant(num, den, delay), 1.4, pi_only=True)
+
+
+@pytest.mark.parametrize("plant, pi_only", [
+    (DelayedPlant((1.0,), (1.0, 1.0), 0.0), True),           # first order, no delay
+    (DelayedPlant((1.0,), (1.0, 1.0, 0.0), 0.0), False),     # integrator + lag, no delay
+])
+def test_unbounded_problems_are_reported_not_answered(plant, pi_only):
+    with pytest.raises(DesignError, match="without bound"):
+        design_pid(plant, 1.4, pi_only=pi_only)

@@ -96,16 +96,17 @@ def _roots(p: np.ndarray, omega: np.ndarray, kp: np.ndarray, kd: np.ndarray,
     No interval: lo = +inf, hi = −inf. lo is clipped at 0 (ki < 0 is not searched). Also
     returns |A|² − r², the constraint at ki = 0 (the PD part alone).
     """
-    w = omega[None, :]
-    a = 1.0 + (kp[:, None] + 1j * kd[:, None] * w) * p[None, :]
-    b = -1j * p[None, :] / w
-    bb = np.abs(b) ** 2
-    ab = (a * np.conj(b)).real
-    aa = np.abs(a) ** 2 - r * r
-    disc = ab * ab - bb * aa
-    real = disc >= 0.0
-    sq = np.sqrt(np.where(real, disc, 0.0))
-    with np.errstate(invalid="ignore", divide="ignore"):
+    # Huge trial gains overflow to inf/nan here; those candidates simply come out infeasible.
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        w = omega[None, :]
+        a = 1.0 + (kp[:, None] + 1j * kd[:, None] * w) * p[None, :]
+        b = -1j * p[None, :] / w
+        bb = np.abs(b) ** 2
+        ab = (a * np.conj(b)).real
+        aa = np.abs(a) ** 2 - r * r
+        disc = ab * ab - bb * aa
+        real = disc >= 0.0
+        sq = np.sqrt(np.where(real, disc, 0.0))
         hi = (-ab + sq) / bb
         # The smaller root as aa / (bb · larger root): no cancellation when aa → 0.
         lo = np.where(-ab + sq > 0, aa / (-ab + sq), (-ab - sq) / bb)
@@ -274,7 +275,8 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
         nonlocal evaluations
         evaluations += 1
         kp, kd = float(x[0]) * kp_scale, float(x[1]) * kd_scale if not pi_only else 0.0
-        if kp <= 0 or kd < 0 or kd > kd_hi:
+        # Stay inside the searched box: leaving it means the problem is unbounded (below).
+        if not (0 < kp <= kp_grid[-1] and 0 <= kd <= min(kd_hi, kd_grid[-1])):
             return 1.0
         ki = float(ki_max(plant, p_fine, fine, np.array([kp]), np.array([kd]), r,
                           refine=True, nyquist=(p_coarse, coarse))[0])
