@@ -98,11 +98,15 @@ def _rtt(result: DesignResult, path: Path) -> Path:
     samples = result.plots.rtt_samples if result.plots else None
     fig, ax = plt.subplots(figsize=(7, 4.5))
     hi = max(g.ppf(0.9995), result.tau_max) * 1.1
-    if samples is not None and len(samples):
-        q = g.quantum if g.quantum > 0 else 0.01
-        edges = np.arange(np.min(samples) - q / 2, max(np.max(samples), hi) + q, q)
-        ax.hist(samples, bins=edges, density=True, alpha=0.5, label=f"{len(samples)} samples")
-        hi = max(hi, float(np.max(samples)) * 1.05)
+    q = g.quantum if g.quantum > 0 else 0.01
+    label = f"{0 if samples is None else len(samples)} samples"
+    if samples is None or not len(samples):
+        # No data: what the model predicts a 0.01 s-quantised measurement would look like.
+        samples = np.round(g.rvs(5000, seed=0) / q) * q
+        label = f"5000 seeded model draws, quantised to {q:g} s"
+    edges = np.arange(np.min(samples) - q / 2, max(np.max(samples), hi) + q, q)
+    ax.hist(samples, bins=edges, density=True, alpha=0.5, label=label)
+    hi = max(hi, float(np.max(samples)) * 1.05)
     x = np.linspace(g.loc, hi, 600)
     ax.plot(x, g.pdf(x), "r", label=f"shifted gamma: shape {g.shape:.3g}, scale {g.scale:.3g} s,"
             f" loc {g.loc:.3g} s")
