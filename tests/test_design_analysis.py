@@ -7,6 +7,8 @@ import math
 import control
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hil.design import run_design
 from hil.design.freq import unstable_closed_loop_poles
@@ -186,3 +188,15 @@ def test_step_simulation_with_delay_matches_a_pade_reference():
     wsys = control.feedback(p, c) * control.ss(control.tf([ki], [1.0, 0.0]))
     ref = control.forced_response(wsys, step.t, np.ones_like(step.t))
     np.testing.assert_allclose(step.y, ref.outputs, atol=3e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(k_lo=st.floats(0.05, 1.0), k_hi=st.floats(1.0, 3.0), t_lo=st.floats(-0.1, 0.0),
+       t_hi=st.floats(0.0, 0.3), w=st.floats(0.1, 300.0))
+def test_uncertainty_bound_dominates_every_point_of_the_box(k_lo, k_hi, t_lo, t_hi, w):
+    bound = uncertainty_bound(np.array([w]), (k_lo, k_hi), (t_lo, t_hi))[0]
+    ks = np.linspace(k_lo, k_hi, 9)[:, None]
+    ts = np.linspace(t_lo, t_hi, 301)[None, :]
+    values = np.abs(ks * np.exp(-1j * w * ts) - 1)
+    assert values.max() <= bound + 1e-12
+    assert bound <= values.max() + (k_hi * w * (t_hi - t_lo) / 300) + 1e-12

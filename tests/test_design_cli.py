@@ -125,3 +125,15 @@ def test_unknown_design_key_in_config(tmp_path):
     cfg.write_text("[design]\nmss = 1.1\n")
     code, _, err = _run(["design", "--config", str(cfg)])
     assert code == 2 and "design.mss" in err
+
+
+def test_params_file_pi_and_overlap_reach_the_controller_file(tmp_path):
+    rig = tmp_path / "rig.toml"
+    rig.write_text(resources.files("hil.data").joinpath("hydraulic_default.toml").read_text())
+    out = tmp_path / "ctl.toml"
+    code, _, err = _run(["design", "--params", str(rig), "--pi", "--overlap", "0.3", "--out",
+                         str(out)])
+    assert code == 0, err
+    cfg = tomllib.loads(out.read_text())
+    assert cfg["pid"]["kd"] == 0.0 and cfg["pid"]["ki"] > 0
+    assert cfg["deadzone"]["overlap"] == 0.3
