@@ -10,7 +10,7 @@ reliable. Samples arrive on a zenoh thread through a tiny callback into a bounde
 a blocking `recv` waits on it with a timeout, which zenoh's own handlers cannot.
 
 Sessions are closed explicitly by `close()`, and at interpreter exit for any link left open
-(a callback subscriber left declared can hang the exit).
+(a callback subscriber left declared hangs the exit: see the end of this module).
 """
 
 from __future__ import annotations
@@ -188,7 +188,16 @@ class ZenohLink(Link):
         self._inbox.wake()
 
 
-@atexit.register
 def _close_open_links() -> None:
     for link in list(_open_links):
         link.close()
+
+
+# zenoh runs each callback subscriber on a non-daemon Python thread that ends only when the
+# subscriber is undeclared, and the interpreter joins those threads *before* `atexit` hooks
+# run: a link left open would hang the exit. `threading._register_atexit` runs first (it is
+# what concurrent.futures uses for the same reason); plain atexit stays as the fallback.
+_register = getattr(threading, "_register_atexit", None)
+if _register is not None:
+    _register(_close_open_links)
+atexit.register(_close_open_links)
