@@ -135,15 +135,16 @@ class ZenohHarness(Harness):
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("connect/endpoints", json.dumps([self.plant_kw["listen"]]))
         session = zenoh.open(conf)
-        try:
-            pub = session.declare_publisher(f"{self.plant_kw['prefix']}/command")
-            assert wait_until(lambda: pub.matching_status.matching)
-            for c in chunks:
-                pub.put(c)
-            assert wait_until(lambda: plant.counters.received + plant.counters.rejected
-                              >= len(chunks))
-        finally:
-            session.close()
+        self.rogue = session  # kept open until close_all: samples in flight must land
+        pub = session.declare_publisher(f"{self.plant_kw['prefix']}/command")
+        assert wait_until(lambda: pub.matching_status.matching)
+        for c in chunks:
+            pub.put(c)
+
+    def close_all(self) -> None:
+        super().close_all()
+        if getattr(self, "rogue", None) is not None:
+            self.rogue.close()
 
 
 HARNESSES = {"loopback": LoopbackHarness, "tcp": TcpHarness, "zenoh": ZenohHarness}

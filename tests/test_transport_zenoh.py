@@ -39,15 +39,19 @@ def test_another_prefix_is_another_session(harness) -> None:
         stranger.close()
 
 
-def test_newest_only_keeps_one_sample(harness) -> None:
+def test_newest_only_never_goes_back_and_ends_on_the_newest(harness) -> None:
     harness.controller_kw["newest_only"] = True
     plant, controller = harness.pair()
-    for i in range(1, 21):
+    assert controller._capacity == 1  # zenoh's RingChannel(1)
+    for i in range(1, 201):
         plant.send(state(i))
-    assert wait_until(lambda: controller.counters.received == 20)
-    assert controller.recv(0) == state(20)
+    got = []
+    while not got or got[-1] != 200:
+        frame = controller.recv(5.0)
+        assert frame is not None
+        got.append(wire.decode(frame).seq)
+    assert got == sorted(set(got))
     assert controller.recv(0) is None
-    assert controller.counters.discarded == 19
 
 
 def test_block_congestion_control_makes_a_burst_lossless(harness) -> None:

@@ -208,7 +208,6 @@ class TcpLink(Link):
     def _cut_frames(self) -> None:
         """Move every complete frame out of the stream buffer into `_ready`, skip garbage."""
         buf = self._buf
-        ready = self._ready
         while True:
             p = self._pos
             avail = len(buf) - p
@@ -222,15 +221,25 @@ class TcpLink(Link):
             if avail < n:
                 break
             self._pos = p + n
-            self._in_garbage = False
-            self.counters.received += 1
-            if len(ready) >= self._max_pending:  # the caller stopped reading: keep the newest
-                ready.popleft()
-                self.counters.discarded += 1
-            ready.append(bytes(buf[p:p + n]))
+            self._deliver(bytes(buf[p:p + n]))
         if self._pos:
             del buf[:self._pos]
             self._pos = 0
+
+    @staticmethod
+    def _is_one_frame(data: bytes) -> bool:
+        try:
+            return wire.frame_length(data) == len(data)
+        except FrameError:
+            return False
+
+    def _deliver(self, frame: bytes) -> None:
+        self._in_garbage = False
+        self.counters.received += 1
+        if len(self._ready) >= self._max_pending:  # the caller stopped reading: keep the newest
+            self._ready.popleft()
+            self.counters.discarded += 1
+        self._ready.append(frame)
 
     def _skip_garbage(self) -> None:
         buf, p = self._buf, self._pos
@@ -303,7 +312,10 @@ class TcpLink(Link):
             if not data:
                 lost = "peer closed the connection"
                 break
-            self._buf += data
+            if not self._buf and self._is_one_frame(data):
+                self._deliver(data)  # the usual case: one read, one whole frame, no copy
+            else:
+                self._buf += data
             if len(data) < _READ_SIZE:
                 break
         self._cut_frames()  # before a loss too: complete frames that arrived are good

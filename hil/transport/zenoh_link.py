@@ -5,12 +5,17 @@ reverse. Peer mode by default with explicit endpoints and multicast scouting off
 processes find each other with no router; client mode to a router is an option. The QoS and
 why (docs/protocol.md, "zenoh QoS"): congestion control DROP (a stale sample is worth less than
 a late one; never block the 2 kHz loop), express (no batching delay), priority REAL_TIME,
-reliable. Samples arrive on a zenoh thread through a tiny callback into a bounded `Inbox`
-(capacity 1 with ``newest_only=True``, the equivalent of `RingChannel(1)`, or an ordered queue);
-a blocking `recv` waits on it with a timeout, which zenoh's own handlers cannot.
+reliable.
 
-Sessions are closed explicitly by `close()`, and at interpreter exit for any link left open
-(a callback subscriber left declared hangs the exit: see the end of this module).
+Receiving uses zenoh's own `RingChannel` (capacity 1 with ``newest_only=True``, else
+`queue_size`): no Python callback, so no thread hand-off and no Python thread for zenoh to
+create. `recv_latest` and `recv(0)` are `try_recv`; a blocking `recv` waits inside zenoh with
+the GIL released, exactly as z_ping does. zenoh's `recv()` has no timeout, so a finite timeout
+is served by a small waker thread that, at the deadline, puts a session-local wake-up sample on
+our own key (it never leaves the process). Matching events (peer present or gone) are drained
+from a channel too.
+
+Sessions are closed explicitly by `close()`, and at interpreter exit for any link left open.
 """
 
 from __future__ import annotations
@@ -18,15 +23,18 @@ from __future__ import annotations
 import atexit
 import json
 import logging
+import os
 import re
 import threading
+import time
 import weakref
 from typing import Any, ClassVar
 
 import zenoh
 
-from hil.errors import ConfigError, TransportError
-from hil.transport.base import DEFAULT_PREFIX, Inbox, Link
+from hil import wire
+from hil.errors import ConfigError, FrameError, TransportError
+from hil.transport.base import DEFAULT_PREFIX, Link
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +54,63 @@ def _endpoints(value: str | list[str] | tuple[str, ...] | None, what: str) -> li
     return items
 
 
+class _Waker:
+    """Ends a blocking zenoh `recv()` at a deadline by firing `fire(token)` from a thread.
+
+    Arming with the same timeout again and again (a loop's steady state) costs no thread
+    wake-up: the thread sleeps toward the earliest deadline it knows and re-checks.
+    """
+
+    def __init__(self, fire):
+        self._fire = fire
+        self._cond = threading.Condition(threading.Lock())
+        self._deadline: float | None = None
+        self._sleeping_until: float | None = None  # what the thread waits for; None: forever
+        self._token = 0
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="hil-zenoh-waker", daemon=True)
+        self._thread.start()
+
+    def arm(self, timeout_s: float) -> int:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            self._token += 1
+            self._deadline = deadline
+            if self._sleeping_until is None or deadline < self._sleeping_until:
+                self._cond.notify()
+            return self._token
+
+    def disarm(self) -> None:
+        self._deadline = None  # the thread notices when it next wakes
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        with self._cond:
+            while not self._stop:
+                deadline = self._deadline
+                if deadline is None:
+                    self._sleeping_until = None
+                    self._cond.wait()
+                    continue
+                left = deadline - time.monotonic()
+                if left > 0:
+                    self._sleeping_until = deadline
+                    self._cond.wait(left)
+                    continue
+                self._deadline = None
+                token = self._token
+                self._cond.release()
+                try:
+                    self._fire(token)
+                finally:
+                    self._cond.acquire()
+
+
 class ZenohLink(Link):
     """A frame link over a zenoh session.
 
@@ -60,10 +125,11 @@ class ZenohLink(Link):
     prefix : str
         Key prefix of the session (default "hil/session").
     newest_only : bool
-        Keep only the newest unread sample (older ones are discarded and counted). Default
-        False: an ordered queue of `queue_size` samples.
+        Keep only the newest unread sample (zenoh's `RingChannel(1)`). Default False: an
+        ordered ring of `queue_size` samples.
     queue_size : int
-        Capacity of the ordered receive queue (default 4096; the oldest goes when full).
+        Capacity of the ordered receive ring (default 4096; the oldest goes when full, which
+        zenoh does not report: sequence gaps show it).
     congestion_control : {"drop", "block"}
         What a put does when zenoh's transmit queue is full: "drop" the sample (default: the
         loop never waits; under a burst the network cannot drain, samples are lost) or
@@ -105,10 +171,14 @@ class ZenohLink(Link):
         out_key, in_key = ("state", "command") if role == "plant" else ("command", "state")
         self.out_key = f"{prefix}/{out_key}"
         self.in_key = f"{prefix}/{in_key}"
-        self._inbox = Inbox(1 if newest_only else queue_size, self.counters)
+        if queue_size < 1:
+            raise ConfigError(f"zenoh receive queue capacity {queue_size} must be >= 1")
+        self._capacity = 1 if newest_only else queue_size
         self._matched_once = False
-        self._lock = threading.Lock()
-
+        self._was_matched = False
+        # A wake-up sample carries this link's random marker, so no peer can forge one.
+        self._wake_prefix = b"\0hil-wake" + os.urandom(8)
+        self._waker: _Waker | None = None
         try:
             conf = zenoh.Config.from_file(config) if config else zenoh.Config()
         except Exception as e:  # zenoh raises its own ZError for a bad file
@@ -133,25 +203,24 @@ class ZenohLink(Link):
                 congestion_control=getattr(zenoh.CongestionControl, congestion_control.upper()),
                 priority=zenoh.Priority.REAL_TIME, express=True,
                 reliability=zenoh.Reliability.RELIABLE)
-            put = self._inbox.put
-            # Tiny callback: copy the payload out and queue it; zenoh runs it on its own
-            # Python thread (indirect), which measured faster than on the network thread.
             self._sub = self._session.declare_subscriber(
-                self.in_key, zenoh.handlers.Callback(lambda s: put(s.payload.to_bytes())))
-            self._matching = self._pub.declare_matching_listener(
-                zenoh.handlers.Callback(self._on_matching))
+                self.in_key, zenoh.handlers.RingChannel(self._capacity))
+            self._matching = self._pub.declare_matching_listener()
         except Exception as e:
             self._session.close()
             raise TransportError(f"zenoh link could not declare {self.out_key} / "
                                  f"{self.in_key}: {e}") from e
         _open_links.add(self)
 
-    def _on_matching(self, status: Any) -> None:
-        if status.matching:
-            with self._lock:
+    def _drain_matching(self) -> bool:
+        """Apply pending matching events (peer came or went); return the current state."""
+        while (event := self._matching.try_recv()) is not None:
+            if event.matching and not self._was_matched:
                 if self._matched_once:
                     self.counters.reconnects += 1
                 self._matched_once = True
+            self._was_matched = event.matching
+        return self._was_matched
 
     @property
     def connected(self) -> bool:
@@ -159,6 +228,7 @@ class ZenohLink(Link):
         if self._closed:
             return False
         try:
+            self._drain_matching()
             status = self._pub.matching_status
             return bool(getattr(status, "matching", status))
         except Exception:  # session already gone
@@ -174,18 +244,65 @@ class ZenohLink(Link):
             return
         self.counters.sent += 1
 
+    def _take(self, sample: Any) -> bytes | None:
+        """The frame in `sample`, or None for a wake-up or a rejected sample."""
+        data = sample.payload.to_bytes()
+        if data.startswith(self._wake_prefix):
+            return None
+        try:
+            wire.check_framing(data)
+        except FrameError:
+            self.counters.rejected += 1
+            return None
+        self.counters.received += 1
+        return data
+
     def _recv(self, timeout_s: float | None) -> bytes | None:
-        return self._inbox.get(timeout_s)
+        sub = self._sub
+        while (sample := sub.try_recv()) is not None:
+            frame = self._take(sample)
+            if frame is not None:
+                return frame
+        if timeout_s == 0:
+            return None
+        token = None
+        if timeout_s is not None:
+            if self._waker is None:
+                self._waker = _Waker(self._wake)
+            token = self._wake_prefix + self._waker.arm(timeout_s).to_bytes(8, "little")
+        try:
+            while True:
+                try:
+                    sample = sub.recv()  # blocks inside zenoh, GIL released
+                except Exception as e:  # undeclared: the link is closing
+                    log.debug("zenoh recv ended: %s", e)
+                    return None
+                frame = self._take(sample)
+                if frame is not None:
+                    return frame
+                if token is not None and sample.payload.to_bytes() == token:
+                    return None
+        finally:
+            if self._waker is not None:
+                self._waker.disarm()
+
+    def _wake(self, token: int) -> None:
+        try:
+            self._session.put(self.in_key, self._wake_prefix + token.to_bytes(8, "little"),
+                              allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        except Exception as e:  # the session is closing
+            log.debug("zenoh wake-up put failed: %s", e)
 
     def _close(self) -> None:
         _open_links.discard(self)
+        if self._waker is not None:
+            self._waker.stop()
         for entity in (self._matching, self._sub, self._pub):
             try:
                 entity.undeclare()
             except Exception as e:  # already undeclared with the session
                 log.debug("zenoh undeclare: %s", e)
         self._session.close()
-        self._inbox.wake()
 
 
 def _close_open_links() -> None:
@@ -193,10 +310,11 @@ def _close_open_links() -> None:
         link.close()
 
 
-# zenoh runs each callback subscriber on a non-daemon Python thread that ends only when the
-# subscriber is undeclared, and the interpreter joins those threads *before* `atexit` hooks
-# run: a link left open would hang the exit. `threading._register_atexit` runs first (it is
-# what concurrent.futures uses for the same reason); plain atexit stays as the fallback.
+# zenoh runs a callback subscriber on a non-daemon Python thread that ends only when the
+# subscriber is undeclared, and the interpreter joins such threads *before* `atexit` hooks
+# run. This link declares no callbacks, but whoever adds one must keep this: links left open
+# are closed in `threading._register_atexit` (what concurrent.futures uses for the same
+# reason), which runs first; plain atexit stays as the fallback.
 _register = getattr(threading, "_register_atexit", None)
 if _register is not None:
     _register(_close_open_links)
