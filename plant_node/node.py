@@ -187,6 +187,11 @@ class PlantNode:
         stats.skipped += t.skipped
         if overrun or t.skipped:
             stats.overruns += 1
+            n = stats.overruns
+            if n & (n - 1) == 0:  # warn at the 1st, 2nd, 4th, … overrun: counted, not spam
+                self._event("overrun", f"tick {t.index}: {compute / 1e3:.0f} us compute, "
+                                       f"{t.lateness_ns / 1e3:.0f} us late, {t.skipped} "
+                                       f"skipped", n)
         stats.lateness_ns.append(t.lateness_ns)
         stats.compute_ns.append(compute)
         self._record("/plant/timing", {
