@@ -139,7 +139,10 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
         section, _, key = dotted.partition(".")
         if section not in data or key not in data[section]:
             raise ConfigError(f"{source}: unknown configuration key {dotted!r}")
-        data[section][key] = _coerce(dotted, value, DEFAULTS[section][key])
+        try:
+            data[section][key] = _coerce(dotted, value, DEFAULTS[section][key])
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
         sources[dotted] = source
 
     if path is not None:

@@ -1,0 +1,74 @@
+"""`docker-compose up` for real: a short two-node lab session in containers, then assertions on
+the recordings in the mounted directory. Needs a Docker engine: ../shared/tools/docker-engine
+brings one up where it exists (CI); elsewhere without Docker the test is skipped."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from hil.delay import parse_delay
+from hil.recording.read import read_tables
+
+ROOT = Path(__file__).resolve().parents[1]
+ENGINE = ROOT.parent / "shared" / "tools" / "docker-engine"
+
+
+def _compose() -> list[str]:
+    if ENGINE.exists():
+        subprocess.run([str(ENGINE)], check=True, capture_output=True, timeout=1500)
+    if shutil.which("docker-compose"):
+        cmd = ["docker-compose"]
+    elif shutil.which("docker"):
+        cmd = ["docker", "compose"]
+    else:
+        pytest.skip("no Docker engine here (no ../shared/tools/docker-engine, no docker)")
+    if subprocess.run([*cmd, "version"], capture_output=True).returncode != 0:
+        pytest.skip("docker compose is not usable here")
+    if subprocess.run(["docker", "info"], capture_output=True).returncode != 0:
+        pytest.skip("no Docker engine answers here")
+    return cmd
+
+
+@pytest.mark.docker
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", ["zenoh", "tcp"])
+def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
+    compose = _compose()
+    project = f"hiltest{uuid.uuid4().hex[:8]}"
+    delay = "gamma:shape=2,scale=0.01,loc=0.01"
+    env = dict(os.environ, HIL_TRANSPORT=transport, HIL_DURATION="14", HIL_DELAY=delay,
+               HIL_SEED="3", HIL_SESSION="t", HIL_RECORDINGS=str(tmp_path))
+    base = [*compose, "-p", project, "-f", str(ROOT / "docker-compose.yml")]
+    try:
+        up = subprocess.run([*base, "up", "--build", "--abort-on-container-exit",
+                             "--exit-code-from", "plant"], env=env, capture_output=True,
+                            text=True, timeout=1200)
+        assert up.returncode == 0, up.stdout[-3000:] + up.stderr[-3000:]
+    finally:
+        subprocess.run([*base, "down", "--remove-orphans"], env=env, capture_output=True,
+                       timeout=300)
+    out = tmp_path / "t"
+    plant = read_tables(out / "plant.mcap")
+    ctrl = read_tables(out / "controller.mcap")
+    netem = read_tables(out / "netem.mcap")
+    for topic in ("/plant/state", "/plant/timing", "/link/rtt"):
+        assert len(plant[topic]) > 0, topic
+    assert len(ctrl["/controller/command"]) > 500
+    assert len(netem["/netem/delay"]) > 1000
+    # measured RTT against the configured model
+    rtt = plant["/link/rtt"]["rtt_s"]
+    assert len(rtt) > 500
+    ks = stats.kstest(rtt, parse_delay(delay).cdf).statistic
+    assert ks < 0.1, f"KS {ks:.3f} of the measured RTT against {delay}"
+    # tracking: the pulse up to 0.15 m is followed
+    x = plant["/plant/state"]["position_m"]
+    assert x.max() == pytest.approx(0.15, abs=5e-3)
+    assert np.isfinite(x).all()

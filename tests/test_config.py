@@ -1,0 +1,79 @@
+"""Session configuration layers (defaults < file < environment < flags) and the Ticker."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hil.clock import FakeClock
+from hil.config import DEFAULTS, load_session, session_key
+from hil.errors import ConfigError
+from hil.rt import Ticker
+
+
+def test_defaults_reproduce_the_paper() -> None:
+    s = load_session(None, env={})
+    assert s["plant.tick_s"] == 0.0005 and s["controller.period_s"] == 0.01
+    assert s["netem.delay"].startswith("gamma:")
+    assert s["plant.watchdog_s"] == 0.1
+
+
+def test_layers_later_wins_and_sources_are_kept(tmp_path: Path) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text('[session]\nduration_s = 12\nseed = 4\n[link]\ntransport = "tcp"\n')
+    s = load_session(f, env={"HIL_SEED": "9", "HIL_PLANT_WATCHDOG_S": "0.2",
+                             "HIL_CONTROLLER_ANTIWINDUP": "false", "UNRELATED": "x"},
+                     overrides={"session.seed": 11, "session.duration_s": None})
+    assert s["session.duration_s"] == 12.0 and s.sources["session.duration_s"] == str(f)
+    assert s["session.seed"] == 11 and s.sources["session.seed"] == "flag"
+    assert s["plant.watchdog_s"] == 0.2 and s.sources["plant.watchdog_s"] == "$HIL_PLANT_WATCHDOG_S"
+    assert s["controller.antiwindup"] is False
+    assert s["link.transport"] == "tcp"
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("[plant]\ntick_s = 'fast'\n", "plant.tick_s must be a number"),
+    ("[plant]\nticks = 1\n", "unknown configuration key 'plant.ticks'"),
+    ("[link]\ntransport = 'carrier-pigeon'\n", "link.transport"),
+    ("[session]\nduration_s = -1\n", "duration_s must be >= 0"),
+    ("plant = 3\n", "must be a \\[section\\]"),
+    ("[plant\n", "not valid TOML"),
+])
+def test_bad_files_are_clear_errors(tmp_path: Path, text: str, match: str) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        load_session(f, env={})
+
+
+def test_bad_environment_values_name_the_variable() -> None:
+    with pytest.raises(ConfigError, match=r"\$HIL_DURATION.*session.duration_s"):
+        load_session(None, env={"HIL_DURATION": "soon"})
+
+
+def test_every_default_has_a_type_the_coercion_knows() -> None:
+    for section, table in DEFAULTS.items():
+        for key, value in table.items():
+            assert isinstance(value, bool | int | float | str), f"{section}.{key}"
+
+
+def test_session_key_is_hex_of_at_least_16_bytes() -> None:
+    assert session_key(load_session(None, env={})) is None
+    assert session_key(load_session(None, env={"HIL_KEY": "ab" * 16})) == bytes([0xAB] * 16)
+    with pytest.raises(ConfigError, match="hex"):
+        session_key(load_session(None, env={"HIL_KEY": "zz"}))
+    with pytest.raises(ConfigError, match="16 bytes"):
+        session_key(load_session(None, env={"HIL_KEY": "abcd"}))
+
+
+def test_ticker_keeps_absolute_deadlines_and_skips_missed_ones() -> None:
+    clock = FakeClock()
+    ticker = Ticker(500_000, clock)
+    first = ticker.wait()
+    assert first.deadline_ns == 500_000 and first.lateness_ns == 0
+    clock.advance(1_700_000)  # the loop body took 1.7 ms: the 1.0 and 1.5 ms deadlines passed
+    late = ticker.wait()
+    assert late.skipped == 2 and late.deadline_ns == 2_000_000 and late.lateness_ns == 200_000
+    assert ticker.wait().deadline_ns == 2_500_000  # back on the original grid, no drift
+    assert ticker.skipped_total == 2
