@@ -46,6 +46,8 @@ def register(subparsers: Any) -> None:
     d.add_argument("--omega0", type=float, help="omega0 of Fn in rad/s (default kp/(2 kd))")
     d.add_argument("--b", type=float, help="fix the set-point weight b")
     d.add_argument("--overlap", type=float, help="dead-zone overlap for the controller")
+    d.add_argument("--period", type=float, metavar="S",
+                   help="controller period for the discrete loop's Ms (default 0.01)")
     o = p.add_argument_group("output")
     o.add_argument("--json", action="store_true", help="print one JSON object")
     o.add_argument("--out", metavar="FILE", help="write the controller configuration (TOML)")
@@ -76,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     for flag, key in (("delay", "delay"), ("ms", "ms"), ("pi", "pi_only"), ("kd_max", "kd_max"),
                       ("rtt_quantum", "rtt_quantum"), ("tau_max_quantile", "tau_max_quantile"),
                       ("uncertainty_delay", "uncertainty_delay"), ("omega0", "omega0"),
-                      ("b", "b"), ("overlap", "overlap")):
+                      ("b", "b"), ("overlap", "overlap"), ("period", "period_s")):
         value = getattr(args, flag)
         if value is not None:
             kwargs[key] = value
@@ -157,6 +159,8 @@ def _summary(d: dict[str, Any], out: str | None, plots: list) -> None:
          f"{_fmt(rb['paper_claim']['exact_holds'])}"),
         ("2DOF", "Fn ω0, N", f"{_fmt(fi['omega0'], 'rad/s')}, {fi['n']}"),
         ("", "Ms with Fn", _fmt(fi["ms_with_filter"])),
+        ("", "Ms, discrete law + ZOH", f"{_fmt(d['discrete']['ms'])} at T = "
+                                        f"{_fmt(d['discrete']['period_s'], 's')}"),
         ("", "b, τ_sp", f"{_fmt(sp['b'])}, {_fmt(sp['tau_sp'], 's')}"),
         ("", "max|W| without / with F_sp", f"{_fmt(sp['mw_without_filter'])} / {_fmt(sp['mw'])}"),
         ("", "step overshoot without / with",

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from hil import __version__
+from hil.design.discrete import DiscreteLoop
 from hil.design.margins import Margins
 from hil.design.pid import PidDesign
 from hil.design.robust import RobustCheck
@@ -92,6 +93,8 @@ class DesignResult:
     overlap : float
         δ of the inverse dead-zone the controller applies.
     runtime_s : float
+    discrete : DiscreteLoop
+        Ms of the loop with the discrete controller at its period and ZOH.
     """
 
     plant: PlantSummary
@@ -105,6 +108,7 @@ class DesignResult:
     twodof: TwoDof
     overlap: float
     runtime_s: float
+    discrete: DiscreteLoop | None = None
     plots: PlotData | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -179,6 +183,9 @@ class DesignResult:
                 "settling_time_s": tw.settling_time_s,
             },
             "deadzone": {"overlap": self.overlap},
+            "discrete": None if self.discrete is None else {
+                "period_s": self.discrete.period_s, "ms": self.discrete.ms,
+                "peak_rad_s": self.discrete.peak_rad_s},
             "runtime_s": self.runtime_s,
         })
 

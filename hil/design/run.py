@@ -8,6 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from hil.design.discrete import discrete_loop_ms
 from hil.design.loop import Loop
 from hil.design.margins import compute_margins
 from hil.design.pid import design_pid
@@ -24,6 +25,7 @@ from hil.design.twodof import FILTER_N, design_two_dof
 from hil.errors import DesignError
 from hil.hydraulics.linearize import linearize
 from hil.hydraulics.params import HydraulicParams
+from hil.law import ControllerConfig
 
 #: The paper's claim to check: robust stability up to τ_max = 0.11 s.
 PAPER_TAU_MAX = 0.11
@@ -40,7 +42,7 @@ def run_design(*, params: HydraulicParams | None = None,
                uncertainty_delay: str = "excess",
                gain_range: tuple[float, float] | None = None, omega0: float | None = None,
                filter_n: int = FILTER_N, b: float | None = None,
-               overlap: float | None = None) -> DesignResult:
+               overlap: float | None = None, period_s: float = 0.01) -> DesignResult:
     """Design the robust 2DOF PID for a plant.
 
     Parameters
@@ -81,6 +83,8 @@ def run_design(*, params: HydraulicParams | None = None,
     overlap : float, optional
         δ of the inverse dead-zone for the controller (default: params.overlap, or the shipped
         set's for a transfer-function plant).
+    period_s : float
+        The controller period the discrete loop's Ms is reported for (`hil.design.discrete`).
 
     Raises
     ------
@@ -144,8 +148,12 @@ def run_design(*, params: HydraulicParams | None = None,
     summary = PlantSummary(num=plant.num, den=plant.den, delay=plant.delay, source=source,
                            gain_range=(lo_g, hi_g), gain_range_source=range_source,
                            linearisation=lin)
+    law = ControllerConfig(kp=pid.kp, ki=pid.ki, kd=pid.kd, omega0=twodof.omega0,
+                           n=twodof.n, b=twodof.b, tau_sp=twodof.tau_sp, overlap=float(overlap),
+                           period_s=period_s)
+    discrete = discrete_loop_ms(plant, law)
     return DesignResult(
-        plant=summary, rtt=rtt, tau_nom=tau_nom, tau_max=tau_max,
+        plant=summary, rtt=rtt, tau_nom=tau_nom, tau_max=tau_max, discrete=discrete,
         tau_max_quantile=tau_max_quantile, pid=pid, margins=margins, robust=robust,
         twodof=twodof, overlap=float(overlap), runtime_s=time.perf_counter() - start,
         plots=PlotData(rtt_samples=None if rtt_samples is None else np.asarray(rtt_samples),
