@@ -8,7 +8,10 @@ Timing, as the real nodes will run:
 - the controller runs every `period_s` on the newest sample that has arrived (largest
   sequence number), and its command echoes that sample;
 - each sample gets an uplink delay and each command a downlink delay, drawn per message from
-  the round-trip delay model split over the two directions (`DelayModel.split`);
+  the round-trip delay model split over the two directions (`DelayModel.split`); by default
+  each direction keeps message order, as the paper's TCP link does (`order="fifo"`: the
+  delays of an order-keeping queue whose output has the model's distribution,
+  `hil.delay.FifoProcess`), or messages overtake each other (`order="independent"`, zenoh);
 - the plant measures the RTT of every command it receives as (tick at which it sees the
   command) − (stamp of the echoed sample), exactly as plant_node does. It therefore includes the
   controller's wait for its next period and the plant's tick quantisation on top of the network
@@ -27,7 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil.delay import DEFAULT_DELAY_SPEC, parse_delay
+from hil.delay import DEFAULT_DELAY_SPEC, make_process, parse_delay
 from hil.errors import ConfigError
 from hil.hydraulics.linear import LinearCylinder
 from hil.hydraulics.model import Cylinder
@@ -54,6 +57,8 @@ class SimSettings:
     plant: PlantKind = "nonlinear"
     integrator: str = "semi-implicit"
     substeps: int = 10
+    order: str = "fifo"  # "fifo": each direction keeps message order (TCP, the paper's link);
+    #                      "independent": one draw per message, messages overtake (zenoh)
 
     def __post_init__(self) -> None:
         if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
@@ -64,6 +69,8 @@ class SimSettings:
             raise ConfigError(f"uplink fraction must be in [0, 1], got {self.uplink_fraction!r}")
         if not self.delay_scale >= 0:
             raise ConfigError(f"delay scale must be >= 0, got {self.delay_scale!r}")
+        if self.order not in ("fifo", "independent"):
+            raise ConfigError(f"order must be 'fifo' or 'independent', got {self.order!r}")
         if self.plant not in ("nonlinear", "linear"):
             raise ConfigError(f"plant must be 'nonlinear' or 'linear', got {self.plant!r}")
 
@@ -165,8 +172,16 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
         rng = np.random.default_rng(s.seed)
         up_model, down_model = parse_delay(s.delay).scaled(s.delay_scale).split(
             s.uplink_fraction)
-        d_up = np.asarray(up_model.sample(rng, (runs, n_ticks)), dtype=float)
-        d_dn = np.asarray(down_model.sample(rng, (runs, n_ctrl)), dtype=float)
+        if s.order == "fifo":
+            # Delays an order-keeping link releases, with exactly the model's marginal.
+            d_up = make_process(up_model, "fifo", seed=rng, interval_s=dt).sample_path(
+                t, runs=runs)
+            d_dn = make_process(down_model, "fifo", seed=rng, interval_s=ts).sample_path(
+                t_ctrl, runs=runs)
+        else:
+            d_up = np.asarray(up_model.sample(rng, (runs, n_ticks)), dtype=float)
+            d_dn = np.asarray(down_model.sample(rng, (runs, n_ctrl)), dtype=float)
+        d_up, d_dn = np.atleast_2d(d_up), np.atleast_2d(d_dn)
     else:
         d_up, d_dn = (np.asarray(c, dtype=float) for c in channel)
         if d_up.shape != (runs, n_ticks) or d_dn.shape != (runs, n_ctrl):

@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--profile", help="reference profile spec")
     p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs, vectorised")
     p.add_argument("--plant", choices=["nonlinear", "linear"], default="nonlinear")
+    p.add_argument("--order", choices=["fifo", "independent"], default="fifo",
+                   help="fifo: each direction keeps message order (TCP, default); "
+                        "independent: messages overtake each other (zenoh)")
     p.add_argument("--sweep-delay-scale", metavar="LIST",
                    help="comma-separated delay scales: report the unstable fraction of --runs "
                         "runs at each, and the boundary next to the design's delay margin")
@@ -63,7 +66,7 @@ def settings_from_args(args: argparse.Namespace) -> tuple[ControllerConfig, SimS
         duration_s=duration, tick_s=session["plant.tick_s"], delay=session["netem.delay"],
         delay_scale=args.delay_scale, uplink_fraction=session["netem.uplink_fraction"],
         seed=session["session.seed"], runs=args.runs, profile=session["controller.profile"],
-        plant=args.plant, integrator=session["plant.integrator"],
+        plant=args.plant, order=args.order, integrator=session["plant.integrator"],
         substeps=session["plant.substeps"])
     return controller, settings, params
 
