@@ -362,3 +362,9 @@ def test_framing_helpers() -> None:
         wire.check_framing(GOOD[:-1])
     # Framing is version-independent: a v2 frame is still delimited (and then rejected).
     assert wire.frame_length(b"HL\x02\x07" + (64).to_bytes(2, "little")) == 64
+
+
+def test_crc_is_the_common_crc32_the_docs_describe() -> None:
+    assert zlib.crc32(b"123456789") == 0xCBF43926
+    data = wire.Hello(1, 0, wire.ROLE_PLANT, 500_000).encode()
+    assert struct.unpack_from("<I", data, len(data) - 4)[0] == zlib.crc32(data[:-4])
