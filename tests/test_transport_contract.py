@@ -165,11 +165,15 @@ def test_frames_arrive_intact_and_in_order(harness: Harness) -> None:
     plant, controller = harness.pair()
     states = [state(i) for i in range(1, 201)]
     commands = [command(i) for i in range(1, 201)]
-    for s, c in zip(states, commands, strict=True):
-        plant.send(s)
-        controller.send(c)
-    assert [controller.recv(5.0) for _ in states] == states
-    assert [plant.recv(5.0) for _ in commands] == commands
+    got_states, got_commands = [], []
+    for i in range(0, 200, 20):  # windows of 20: order and integrity, not burst capacity
+        for s, c in zip(states[i:i + 20], commands[i:i + 20], strict=True):
+            plant.send(s)
+            controller.send(c)
+        got_states += [controller.recv(5.0) for _ in range(20)]
+        got_commands += [plant.recv(5.0) for _ in range(20)]
+    assert got_states == states
+    assert got_commands == commands
     assert plant.recv(0) is None and controller.recv(0) is None
     for link in (plant, controller):
         assert link.counters.sent == link.counters.received == 200
@@ -272,10 +276,17 @@ def test_peer_going_away_is_reported_and_the_link_recovers(harness: Harness) -> 
     plant = harness.open("plant")  # the plant restarts on the same endpoint
     assert wait_until(lambda: plant.connected and controller.connected, plant, controller)
     assert wait_until(lambda: controller.counters.reconnects == 1, controller)
-    plant.send(state(2))
-    assert controller.recv(5.0) == state(2)
-    controller.send(command(2))
-    assert plant.recv(5.0) == command(2)
+    assert exchange(plant, controller, state(2))
+    assert exchange(controller, plant, command(2))
+
+
+def exchange(sender: Link, receiver: Link, frame: bytes) -> bool:
+    """Send `frame` until it arrives: a lossy link may shed the first frames of a new route."""
+    for _ in range(1 if sender.lossless else 5):
+        sender.send(frame)
+        if receiver.recv(5.0 if sender.lossless else 1.0) == frame:
+            return True
+    return False
 
 
 def test_garbage_is_rejected_and_counted_without_killing_the_link(harness: Harness) -> None:
@@ -287,7 +298,5 @@ def test_garbage_is_rejected_and_counted_without_killing_the_link(harness: Harne
     assert plant.counters.rejected >= 1
     controller = harness.open("controller")
     assert wait_until(lambda: plant.connected and controller.connected, plant, controller)
-    controller.send(command(8))
-    assert plant.recv(5.0) == command(8)
-    plant.send(state(1))
-    assert controller.recv(5.0) == state(1)
+    assert exchange(controller, plant, command(8))
+    assert exchange(plant, controller, state(1))

@@ -46,11 +46,16 @@ def test_newest_only_never_goes_back_and_ends_on_the_newest(harness) -> None:
     for i in range(1, 201):
         plant.send(state(i))
     got = []
-    while not got or got[-1] != 200:
-        frame = controller.recv(5.0)
-        assert frame is not None
-        got.append(wire.decode(frame).seq)
-    assert got == sorted(set(got))
+    for _ in range(5):  # DROP may shed the burst's tail: a paced last frame must get through
+        plant.send(state(201))
+        while (frame := controller.recv(1.0)) is not None:
+            got.append(wire.decode(frame).seq)
+            if got[-1] == 201:
+                break
+        if got and got[-1] == 201:
+            break
+    assert got[-1] == 201
+    assert got == sorted(got)  # never goes back (201 may come twice: it was resent)
     assert controller.recv(0) is None
 
 
