@@ -526,6 +526,17 @@ def decode(data: bytes | bytearray | memoryview, key: bytes | None = None, *,
     return _hello_from(fields)
 
 
+def _opt(name: str, present: int, v: float) -> float | None:
+    """An optional channel: finite if its bit is set, NaN (-> None) if clear."""
+    if present:
+        if v - v != 0.0:  # NaN or ±Inf (cheaper than math.isfinite on the hot path)
+            raise FrameValueError(f"{name}={v!r} is not finite")
+        return v
+    if v == v:
+        raise FrameValueError(f"{name}={v!r} is absent (channel bit clear) but not NaN")
+    return None
+
+
 def _state_from(f: tuple) -> State:
     (_, _, _, _, _, seq, sess, stamp, pos, status, applied, channels, reserved,
      vel, pres, spool, valve, _, _) = f
@@ -535,21 +546,17 @@ def _state_from(f: tuple) -> State:
         raise FrameFlagsError(f"unknown status bits {status & ~STATUS_ALL:#x}")
     if channels & ~CHANNEL_ALL:
         raise FrameFlagsError(f"unknown channel bits {channels & ~CHANNEL_ALL:#x}")
-    _finite("position_m", pos)
-    opt = [vel, pres, spool, valve]
-    for i, (name, bit) in enumerate(_OPTIONAL):
-        v = opt[i]
-        if channels & bit:
-            _finite(name, v)
-        elif v == v:  # absent channels must be NaN
-            raise FrameValueError(f"{name}={v!r} is absent (channel bit clear) but not NaN")
-        else:
-            opt[i] = None
-    if opt[2] is not None:
-        _unit("spool", opt[2])
-    if opt[3] is not None:
-        _unit("valve_applied", opt[3])
-    return State(seq, stamp, pos, status, applied, opt[0], opt[1], opt[2], opt[3], sess)
+    if pos - pos != 0.0:
+        raise FrameValueError(f"position_m={pos!r} is not finite")
+    vel = _opt("velocity_m_s", channels & CHANNEL_VELOCITY, vel)
+    pres = _opt("load_pressure_pa", channels & CHANNEL_LOAD_PRESSURE, pres)
+    spool = _opt("spool", channels & CHANNEL_SPOOL, spool)
+    valve = _opt("valve_applied", channels & CHANNEL_VALVE, valve)
+    if spool is not None and not -U_MAX <= spool <= U_MAX:
+        raise FrameValueError(f"spool={spool!r} outside [-{U_MAX}, {U_MAX}]")
+    if valve is not None and not -U_MAX <= valve <= U_MAX:
+        raise FrameValueError(f"valve_applied={valve!r} outside [-{U_MAX}, {U_MAX}]")
+    return State(seq, stamp, pos, status, applied, vel, pres, spool, valve, sess)
 
 
 def _command_from(f: tuple) -> Command:
