@@ -42,7 +42,7 @@ def test_another_prefix_is_another_session(harness) -> None:
 def test_newest_only_never_goes_back_and_ends_on_the_newest(harness) -> None:
     harness.controller_kw["newest_only"] = True
     plant, controller = harness.pair()
-    assert controller._capacity == 1  # zenoh's RingChannel(1)
+    assert controller._capacity == 2  # zenoh RingChannel: newest frame + a stray wake-up
     for i in range(1, 201):
         plant.send(state(i))
     got = []

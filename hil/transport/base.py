@@ -176,9 +176,9 @@ class Link(ABC):
 class Inbox:
     """A bounded, thread-safe receive queue for back-ends that get frames on another thread.
 
-    `put` is called from the back-end's thread (a zenoh callback, a loopback peer); `get` from
-    the link's owner. When full, the oldest frame makes room and is counted as discarded:
-    capacity 1 is "newest sample only" (zenoh's `RingChannel(1)`).
+    `put` is called from whichever thread delivers (the loopback peer, a plug-in's receive
+    thread or callback); `get` from the link's owner. When full, the oldest frame makes room
+    and is counted as discarded: capacity 1 is "newest sample only".
     """
 
     def __init__(self, capacity: int, counters: LinkCounters):

@@ -125,8 +125,8 @@ class ZenohLink(Link):
     prefix : str
         Key prefix of the session (default "hil/session").
     newest_only : bool
-        Keep only the newest unread sample (zenoh's `RingChannel(1)`). Default False: an
-        ordered ring of `queue_size` samples.
+        Keep only the newest unread sample (a zenoh `RingChannel`, drained to its newest
+        entry on every receive). Default False: an ordered ring of `queue_size` samples.
     queue_size : int
         Capacity of the ordered receive ring (default 4096; the oldest goes when full, which
         zenoh does not report: sequence gaps show it).
@@ -173,7 +173,10 @@ class ZenohLink(Link):
         self.in_key = f"{prefix}/{in_key}"
         if queue_size < 1:
             raise ConfigError(f"zenoh receive queue capacity {queue_size} must be >= 1")
-        self._capacity = 1 if newest_only else queue_size
+        # newest_only: a 2-slot ring, so that a stray wake-up sample (below) can never evict
+        # the newest frame; `_recv` returns the newest of what is there.
+        self._newest_only = newest_only
+        self._capacity = 2 if newest_only else queue_size
         self._matched_once = False
         self._was_matched = False
         # A wake-up sample carries this link's random marker, so no peer can forge one.
@@ -205,7 +208,8 @@ class ZenohLink(Link):
                 reliability=zenoh.Reliability.RELIABLE)
             self._sub = self._session.declare_subscriber(
                 self.in_key, zenoh.handlers.RingChannel(self._capacity))
-            self._matching = self._pub.declare_matching_listener()
+            # a ring: a FIFO that nobody drains would block zenoh's thread when full
+            self._matching = self._pub.declare_matching_listener(zenoh.handlers.RingChannel(16))
         except Exception as e:
             self._session.close()
             raise TransportError(f"zenoh link could not declare {self.out_key} / "
@@ -257,12 +261,23 @@ class ZenohLink(Link):
         self.counters.received += 1
         return data
 
+    def _newest(self, frame: bytes) -> bytes:
+        """With newest_only, skip to the newest frame already queued (counting the rest)."""
+        if self._newest_only:
+            while (sample := self._sub.try_recv()) is not None:
+                newer = self._take(sample)
+                if newer is not None:
+                    self.counters.discarded += 1
+                    frame = newer
+        return frame
+
     def _recv(self, timeout_s: float | None) -> bytes | None:
         sub = self._sub
+        self._drain_matching()
         while (sample := sub.try_recv()) is not None:
             frame = self._take(sample)
             if frame is not None:
-                return frame
+                return self._newest(frame)
         if timeout_s == 0:
             return None
         token = None
@@ -279,7 +294,7 @@ class ZenohLink(Link):
                     return None
                 frame = self._take(sample)
                 if frame is not None:
-                    return frame
+                    return self._newest(frame)
                 if token is not None and sample.payload.to_bytes() == token:
                     return None
         finally:
