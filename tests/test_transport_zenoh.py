@@ -94,3 +94,11 @@ def test_a_link_left_open_does_not_hang_interpreter_exit() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "open", out.stderr
+
+
+def test_listen_endpoint_in_use_is_a_transport_error(harness) -> None:
+    from hil.errors import TransportError
+
+    plant = harness.open("plant")
+    with pytest.raises(TransportError, match="could not open"):
+        open_link("zenoh", "plant", listen=plant.listen_endpoints[0])
