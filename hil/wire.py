@@ -45,7 +45,6 @@ from hil.errors import (
     FrameValueError,
     FrameVersionError,
 )
-from hil.hydraulics.model import STATUS_END_STOP_HIGH, STATUS_END_STOP_LOW, STATUS_PRESSURE_LIMIT
 
 __all__ = [
     "MAGIC", "VERSION", "HEADER_SIZE", "TRAILER_SIZE", "TAG_SIZE", "PREFIX_SIZE",
@@ -68,8 +67,13 @@ KEY_MIN_BYTES = 16
 U_MAX = 1.0  # valve command and spool are normalised to [-1, 1]
 SEQ_MODULUS = 1 << 32
 
-# STATE status bits. End stop / pressure values are the plant model's (hil.hydraulics.model).
+# STATE status bits. End stop and pressure values equal the plant model's
+# (hil.hydraulics.model, checked by a test); not imported from there, because the controller
+# imports this module and must never load the plant model (tests/test_layout.py).
 STATUS_WATCHDOG = 1 << 0
+STATUS_END_STOP_LOW = 1 << 1
+STATUS_END_STOP_HIGH = 1 << 2
+STATUS_PRESSURE_LIMIT = 1 << 3
 STATUS_DRIVER_FAULT = 1 << 4
 STATUS_ALL = (STATUS_WATCHDOG | STATUS_END_STOP_LOW | STATUS_END_STOP_HIGH
               | STATUS_PRESSURE_LIMIT | STATUS_DRIVER_FAULT)

@@ -368,3 +368,16 @@ def test_crc_is_the_common_crc32_the_docs_describe() -> None:
     assert zlib.crc32(b"123456789") == 0xCBF43926
     data = wire.Hello(1, 0, wire.ROLE_PLANT, 500_000).encode()
     assert struct.unpack_from("<I", data, len(data) - 4)[0] == zlib.crc32(data[:-4])
+
+
+def test_wire_and_transports_do_not_load_the_plant_model() -> None:
+    # The controller imports these; DESIGN.md forbids it the plant model.
+    import subprocess
+    import sys
+
+    code = ("import sys, hil.wire, hil.transport, hil.transport.tcp, hil.transport.zenoh_link, "
+            "hil.transport.loopback, hil.transport.options\n"
+            "print(sorted(m for m in sys.modules if m.startswith('hil.hydraulics')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60).stdout.strip()
+    assert out == "[]"
