@@ -189,21 +189,32 @@ class TcpLink(Link):
     # --- receive --------------------------------------------------------------------------
 
     def _recv(self, timeout_s: float | None) -> bytes | None:
-        frame = self._pop_frame()
-        if frame is not None:
-            return frame
+        ready = self._ready
+        if ready:
+            return ready.popleft()
+        if timeout_s == 0:  # the loop's poll: one service pass, no clock reads
+            self._service(0.0)
+            return ready.popleft() if ready else None
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             wait = None if deadline is None else max(0.0, deadline - time.monotonic())
             self._service(wait)
-            frame = self._pop_frame()
-            if frame is not None or self._closed:
-                return frame
-            if deadline is not None and time.monotonic() >= deadline:
+            if ready:
+                return ready.popleft()
+            if self._closed or (deadline is not None and time.monotonic() >= deadline):
                 return None
 
-    def _pop_frame(self) -> bytes | None:
-        return self._ready.popleft() if self._ready else None
+    def recv_latest(self) -> bytes | None:
+        # One poll per call (the base class would poll again to learn the queue is empty).
+        self._check_open()
+        self._service(0.0)
+        ready = self._ready
+        if not ready:
+            return None
+        self.counters.discarded += len(ready) - 1
+        newest = ready[-1]
+        ready.clear()
+        return newest
 
     def _cut_frames(self) -> None:
         """Move every complete frame out of the stream buffer into `_ready`, skip garbage."""
@@ -287,14 +298,14 @@ class TcpLink(Link):
             return
         for fd, ev in events:
             sock = self._polled.get(fd)
-            if sock is None:
+            if sock is self._sock and sock is not None:
+                self._read(ev)
+            elif sock is None:
                 continue
-            if sock is self._listener:
+            elif sock is self._listener:
                 self._accept()
             elif sock is self._pending:
                 self._finish_connect(ev)
-            elif sock is self._sock:
-                self._read(ev)
         if self._pending is not None and time.monotonic() >= self._pending_deadline:
             self._connect_failed(f"timed out after {self._connect_timeout} s")
 
@@ -318,7 +329,8 @@ class TcpLink(Link):
                 self._buf += data
             if len(data) < _READ_SIZE:
                 break
-        self._cut_frames()  # before a loss too: complete frames that arrived are good
+        if self._buf:
+            self._cut_frames()  # before a loss too: complete frames that arrived are good
         if lost:
             self._lost(lost)
 
