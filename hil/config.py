@@ -53,6 +53,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "plant_listen": "",     # endpoint the plant listens on ("" = transport default)
         "controller_connect": "",
         "prefix": "hil/session",
+        "zenoh_mode": "peer",   # peer (no router needed) | client (to a router at connect)
     },
     "netem": {
         "delay": DEFAULT_DELAY_SPEC,  # round-trip delay model (docs/delay-models.md)
@@ -175,6 +176,9 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
     if data["link"]["transport"] not in {"tcp", "zenoh", "loopback"}:
         raise ConfigError(f"link.transport must be tcp or zenoh, got "
                           f"{data['link']['transport']!r}")
+    if data["link"]["zenoh_mode"] not in {"peer", "client"}:
+        raise ConfigError(f"link.zenoh_mode must be 'peer' or 'client', got "
+                          f"{data['link']['zenoh_mode']!r}")
     if data["controller"]["mode"] not in {"periodic", "every-sample"}:
         raise ConfigError(f"controller.mode must be 'periodic' or 'every-sample', got "
                           f"{data['controller']['mode']!r}")
@@ -194,6 +198,8 @@ def add_node_arguments(parser: Any) -> None:
     parser.add_argument("--duration", type=float, help="seconds to run; 0 = until stopped")
     parser.add_argument("--record", help="MCAP file to record to")
     parser.add_argument("--prefix", help="zenoh key prefix of the session")
+    parser.add_argument("--zenoh-mode", choices=["peer", "client"],
+                        help="zenoh session mode (client: to a router at --connect)")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--status", action="store_true",
                         help="print a JSON status line to stdout every 0.25 s (`hil lab`)")
@@ -204,12 +210,15 @@ def add_node_arguments(parser: Any) -> None:
 def node_overrides(args: Any, *, listen_key: str, connect_key: str) -> dict[str, Any]:
     return {"link.transport": args.transport, listen_key: args.listen,
             connect_key: args.connect, "session.duration_s": args.duration,
-            "link.prefix": args.prefix, "session.seed": args.seed}
+            "link.prefix": args.prefix, "session.seed": args.seed,
+            "link.zenoh_mode": getattr(args, "zenoh_mode", None)}
 
 
 def link_options(session: SessionConfig) -> dict[str, Any]:
     """Back-end options of `hil.transport.open_link` that come from the session."""
-    return {"prefix": session["link.prefix"]} if session["link.transport"] == "zenoh" else {}
+    if session["link.transport"] != "zenoh":
+        return {}
+    return {"prefix": session["link.prefix"], "mode": session["link.zenoh_mode"]}
 
 
 def session_key(session: SessionConfig) -> bytes | None:

@@ -42,15 +42,20 @@ def test_another_prefix_is_another_session(harness) -> None:
 def test_newest_only_never_goes_back_and_ends_on_the_newest(harness) -> None:
     harness.controller_kw["newest_only"] = True
     plant, controller = harness.pair()
-    assert controller._capacity == 1  # zenoh's RingChannel(1)
+    assert controller._capacity == 2  # zenoh RingChannel: newest frame + a stray wake-up
     for i in range(1, 201):
         plant.send(state(i))
     got = []
-    while not got or got[-1] != 200:
-        frame = controller.recv(5.0)
-        assert frame is not None
-        got.append(wire.decode(frame).seq)
-    assert got == sorted(set(got))
+    for _ in range(5):  # DROP may shed the burst's tail: a paced last frame must get through
+        plant.send(state(201))
+        while (frame := controller.recv(1.0)) is not None:
+            got.append(wire.decode(frame).seq)
+            if got[-1] == 201:
+                break
+        if got and got[-1] == 201:
+            break
+    assert got[-1] == 201
+    assert got == sorted(got)  # never goes back (201 may come twice: it was resent)
     assert controller.recv(0) is None
 
 
@@ -89,3 +94,11 @@ def test_a_link_left_open_does_not_hang_interpreter_exit() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "open", out.stderr
+
+
+def test_listen_endpoint_in_use_is_a_transport_error(harness) -> None:
+    from hil.errors import TransportError
+
+    plant = harness.open("plant")
+    with pytest.raises(TransportError, match="could not open"):
+        open_link("zenoh", "plant", listen=plant.listen_endpoints[0])
