@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import random
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +23,7 @@ import numpy as np
 from hil import wire
 from hil.clock import Clock
 from hil.config import SessionConfig
+from hil.errors import ConfigError, FrameVersionError
 from hil.law import ControllerConfig, TwoDofPid
 from hil.profiles import parse_profile
 from hil.rt import Ticker
@@ -82,9 +84,16 @@ class ControllerNode:
             return False
         frame = self.decoder.try_decode(data)
         if frame is None:
-            reason = self.decoder.last_error.reason if self.decoder.last_error else "decode"
+            err = self.decoder.last_error
+            if isinstance(err, FrameVersionError):
+                # A mismatch never resolves itself: stop with a clear error (protocol.md).
+                raise ConfigError(f"the plant speaks protocol v{err.peer_version}, this "
+                                  f"controller v{wire.VERSION}")
+            reason = err.reason if err else "decode"
             self.stats.rejected[reason] = self.stats.rejected.get(reason, 0) + 1
             return False
+        if isinstance(frame, wire.Hello):
+            return False  # the session id also arrives with every STATE
         if not isinstance(frame, wire.State):
             return False
         self.stats.samples += 1
@@ -168,8 +177,17 @@ class ControllerNode:
                                          | {"link": self.link.counters.as_dict()}),
                     "count": 1}, publish_time_ns=stamp, sequence=1)
 
+    def hello(self) -> None:
+        """Announce ourselves; the plant answers with its HELLO (protocol.md)."""
+        self._seq_hello = getattr(self, "_seq_hello", 0) + 1
+        period = int(round(self.config.period_s * 1e9))
+        self.link.send(wire.Hello(seq=self._seq_hello, stamp_ns=self.clock.wall_ns(),
+                                  role=wire.ROLE_CONTROLLER, period_ns=period,
+                                  nonce=random.getrandbits(64)).encode(self.key))
+
     def _run(self, duration_s: float, on_status: Any, status_ns: int) -> ControllerStats:
         clock = self.clock
+        self.hello()
         end = None if duration_s <= 0 else clock.monotonic_ns() + int(duration_s * 1e9)
         next_status = clock.monotonic_ns() + status_ns
         ticker = Ticker(int(round(self.config.period_s * 1e9)), clock) \

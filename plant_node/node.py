@@ -25,6 +25,7 @@ import numpy as np
 from hil import wire
 from hil.clock import Clock
 from hil.config import SessionConfig
+from hil.errors import FrameVersionError
 from hil.rt import Ticker
 from hil.transport import Link
 from plant_node.driver import PlantDriver
@@ -90,6 +91,8 @@ class PlantNode:
         self._event_seq = 0
         self._stop = False
         self._last_position = float("nan")
+        self._hello_seq = 0
+        self._versions_seen: set[int] = set()
 
     # -- recording helpers --------------------------------------------------------------------
     def _record(self, topic: str, message: dict[str, Any], stamp_ns: int, seq: int) -> None:
@@ -145,6 +148,8 @@ class PlantNode:
                 else 0}
 
     def tick(self) -> None:
+        if self._hello_seq == 0:
+            self._hello()  # announce the session on start (protocol.md, "Session start")
         t = self.ticker.wait()
         clock, stats = self.clock, self.stats
         now_wall = clock.wall_ns()
@@ -204,12 +209,20 @@ class PlantNode:
         while (data := self.link.recv(0)) is not None:
             frame = self.decoder.try_decode(data)
             if frame is None:
-                self._reject(self.decoder.last_error.reason if self.decoder.last_error
-                             else "decode")
+                err = self.decoder.last_error
+                if isinstance(err, FrameVersionError) and err.peer_version not in \
+                        self._versions_seen:
+                    self._versions_seen.add(err.peer_version)
+                    self._event("version_mismatch", f"peer speaks protocol "
+                                f"v{err.peer_version}, this plant v{wire.VERSION}")
+                    self._hello()
+                self._reject(err.reason if err else "decode")
+                continue
+            if isinstance(frame, wire.Hello):
+                self._hello()  # the answer tells the controller our session id (protocol.md)
                 continue
             if not isinstance(frame, wire.Command):
-                if not isinstance(frame, wire.Hello):
-                    self._reject("unexpected_type")
+                self._reject("unexpected_type")
                 continue
             self.stats.commands += 1
             echo_ok = (frame.echo_seq != 0
@@ -220,7 +233,7 @@ class PlantNode:
                 self._record("/link/rtt", {"seq": frame.echo_seq, "stamp_ns": now_wall,
                                            "rtt_s": rtt, "command_seq": frame.seq},
                              now_wall, frame.seq)
-            if frame.session not in (0, self.session_id):
+            if frame.session != self.session_id:
                 self._reject("session")
                 continue
             if not echo_ok or now_wall - frame.echo_stamp_ns > self.stale_ns:
@@ -238,6 +251,13 @@ class PlantNode:
             if self._tripped:
                 self._tripped = False
                 self._event("watchdog_clear", f"commands resumed (seq {newest.seq})")
+
+    def _hello(self) -> None:
+        self._hello_seq = wire.next_seq(self._hello_seq)
+        hello = wire.Hello(seq=self._hello_seq, stamp_ns=self.clock.wall_ns(),
+                           role=wire.ROLE_PLANT, period_ns=self.period_ns,
+                           nonce=random.getrandbits(64), session=self.session_id)
+        self.link.send(hello.encode(self.key))
 
     def _reject(self, reason: str) -> None:
         self.stats.rejected[reason] += 1

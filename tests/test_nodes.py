@@ -75,7 +75,9 @@ def test_malformed_stale_and_foreign_commands_never_reach_the_valve() -> None:
     seq = plant._seq
     good_echo = dict(echo_seq=seq, echo_stamp_ns=int(plant._stamps[seq % len(plant._stamps)]))
     bad = [
-        wire.Command(seq=10_000, stamp_ns=1, u=1.0, echo_seq=seq, echo_stamp_ns=123),  # forged
+        wire.Command(seq=10_000, stamp_ns=1, u=1.0, echo_seq=seq, echo_stamp_ns=123,
+                     session=plant.session_id),  # echoes a stamp this plant never sent
+        wire.Command(seq=10_002, stamp_ns=1, u=1.0, **good_echo),  # no session id
         wire.Command(seq=10_001, stamp_ns=1, u=-1.0, session=plant.session_id ^ 1,
                      **good_echo),  # another session
         wire.Command(seq=1, stamp_ns=1, u=-1.0, session=plant.session_id,
@@ -89,7 +91,7 @@ def test_malformed_stale_and_foreign_commands_never_reach_the_valve() -> None:
     plant.tick()
     assert plant._u == u_before
     assert plant.stats.rejected["stale"] == 1
-    assert plant.stats.rejected["session"] == 1
+    assert plant.stats.rejected["session"] == 2
     assert plant.stats.rejected["out_of_order"] == 1
     assert plant.stats.rejected["crc"] == 1
 
@@ -151,3 +153,26 @@ def test_a_custom_driver_runs_the_loop_and_absent_channels_travel_as_absent() ->
     assert plant.driver.x > 0.1  # it followed the pulse up
     assert ctrl._sample.velocity_m_s is None and ctrl._sample.load_pressure_pa is None
     assert np.isfinite(ctrl._sample.position_m)
+
+
+def test_session_start_hello_and_version_mismatch() -> None:
+    session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
+    plant.tick()  # the plant announces its session on start
+    hello = wire.decode(ctrl_link.recv(0))
+    assert isinstance(hello, wire.Hello) and hello.session == plant.session_id
+    ctrl.hello()
+    plant.tick()
+    frames = [wire.decode(f) for f in iter(lambda: ctrl_link.recv(0), None)]
+    assert any(isinstance(f, wire.Hello) for f in frames)  # answered
+    # a frame of another protocol version: the plant logs it and keeps the valve closed
+    alien = bytearray(wire.Command(seq=5, stamp_ns=1, u=1.0).encode())
+    alien[2] = 9
+    ctrl_link.send(bytes(alien))
+    plant.tick()
+    assert plant.stats.rejected["version"] == 1 and plant._u == 0.0
+    assert 9 in plant._versions_seen
+    # the controller stops with a clear error on a plant of another version
+    bad_state = bytearray(wire.State(seq=1, stamp_ns=1, position_m=0.05).encode())
+    bad_state[2] = 9
+    with pytest.raises(ConfigError, match="v9"):
+        ctrl._take(bytes(bad_state))
