@@ -21,6 +21,7 @@ Arrays may carry a leading run axis: y of shape (runs, n) gives one value per ru
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -104,7 +105,9 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
             return nan
         stack = np.vstack(values)
         if how == "mean":
-            return np.nanmean(stack, axis=0) if np.isfinite(stack).any() else nan
+            with warnings.catch_warnings():  # runs with no value at all stay NaN, quietly
+                warnings.simplefilter("ignore", RuntimeWarning)
+                return np.nanmean(stack, axis=0)
         if how == "absmax":
             return stack[np.nanargmax(np.abs(stack), axis=0), np.arange(runs)]
         # max, but NaN (never settled) wins: a run that does not settle has no settling time
