@@ -1,0 +1,115 @@
+"""Who may command the plant: with a session key, a client that knows the protocol but not the
+key cannot move the cylinder (real processes over TCP); and every decoder survives 100,000
+generated inputs, each rejected and counted."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import socket
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import pytest
+
+from hil import wire
+from hil.recording.read import read_tables
+
+KEY = "6b" * 32
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -> None:
+    ep = f"127.0.0.1:{free_port()}"
+    plant_env = dict(os.environ, HIL_KEY=KEY)
+    rogue_env = {k: v for k, v in os.environ.items() if k != "HIL_KEY"}
+    plant = subprocess.Popen(
+        [sys.executable, "-m", "plant_node", "--transport", "tcp", "--listen", ep,
+         "--duration", "5", "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=plant_env)
+    time.sleep(1.0)
+    rogue = subprocess.run(  # a correct controller, with the wrong (no) key
+        [sys.executable, "-m", "controller_node", "--transport", "tcp", "--connect", ep,
+         "--duration", "3", "--profile", "const:0.15"],
+        capture_output=True, text=True, timeout=60, env=rogue_env)
+    out, err = plant.communicate(timeout=60)
+    assert plant.returncode == 0, err
+    final = json.loads(out.strip().splitlines()[-1])["final"]
+    assert rogue.returncode in (0, 2)
+    assert final["rejected"].get("flags", 0) + final["rejected"].get("auth", 0) > 100
+    state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
+    assert state["position_m"].min() == state["position_m"].max() == pytest.approx(0.05)
+    assert (state["valve_command"] == 0).all()
+
+
+def test_the_keyed_controller_is_obeyed(tmp_path: Path) -> None:
+    ep = f"127.0.0.1:{free_port()}"
+    env = dict(os.environ, HIL_KEY=KEY)
+    plant = subprocess.Popen(
+        [sys.executable, "-m", "plant_node", "--transport", "tcp", "--listen", ep,
+         "--duration", "4", "--rt-priority", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    time.sleep(1.0)
+    subprocess.run([sys.executable, "-m", "controller_node", "--transport", "tcp", "--connect",
+                    ep, "--duration", "2", "--profile", "const:0.1"], capture_output=True,
+                   text=True, timeout=60, env=env, check=True)
+    out, _ = plant.communicate(timeout=60)
+    final = json.loads(out.strip().splitlines()[-1])["final"]
+    assert final["commands"] > 100 and not final["rejected"]
+
+
+def test_every_decoder_rejects_100k_generated_inputs_without_crashing() -> None:
+    rng = random.Random(1234)
+    key = bytes.fromhex(KEY)
+    decoders = [wire.Decoder(), wire.Decoder(key), wire.Decoder(key, session=77)]
+    valid = [wire.State(seq=3, stamp_ns=10, position_m=0.1, session=77).encode(key),
+             wire.Command(seq=4, stamp_ns=11, u=0.5, echo_seq=3, echo_stamp_ns=10,
+                          session=77).encode(key),
+             wire.Hello(seq=1, stamp_ns=12, role=wire.ROLE_PLANT, period_ns=500_000,
+                        session=77).encode(key)]
+    n = accepted_unkeyed = 0
+    for i in range(100_000):
+        base = bytearray(rng.choice(valid))
+        kind = i % 4
+        if kind == 0:      # random bytes of a random length
+            data = bytes(rng.getrandbits(8) for _ in range(rng.randrange(0, 130)))
+        elif kind == 1:    # one to four flipped bytes
+            for _ in range(rng.randrange(1, 5)):
+                base[rng.randrange(len(base))] ^= rng.randrange(1, 256)
+            data = bytes(base)
+        elif kind == 2:    # truncated or extended
+            cut = rng.randrange(0, len(base) + 8)
+            data = bytes(base[:cut]) + bytes(rng.getrandbits(8) for _ in range(max(0, cut
+                                                                                  - len(base))))
+        else:              # NaN / inf / out-of-range values, with a valid CRC again, so the
+            off = rng.randrange(24, len(base) - 28)  # value checks (not the CRC) must catch it
+            base[off:off + 8] = rng.choice([b"\x00\x00\x00\x00\x00\x00\xf8\x7f",
+                                            b"\x00\x00\x00\x00\x00\x00\xf0\x7f",
+                                            b"\x00\x00\x00\x00\x00\x00\x14\x40"])
+            base[-4:] = struct.pack("<I", zlib.crc32(bytes(base[:-4])))
+            data = bytes(base)
+        if data in valid:
+            continue
+        n += 1
+        for d in decoders[1:]:  # keyed: the tag covers every byte, nothing else gets through
+            assert d.try_decode(data) is None
+        frame = decoders[0].try_decode(data)  # unkeyed (no authentication configured):
+        if frame is not None:                 # only frames whose every value is valid
+            frame.encode()                    # (encode re-checks them all; raises if not)
+            accepted_unkeyed += 1
+    for d in decoders[1:]:
+        assert d.rejected_total == n and d.accepted == 0
+    assert decoders[0].rejected_total + accepted_unkeyed == n
+    reasons = decoders[0].rejected
+    assert reasons["crc"] > 0 and reasons["size"] > 0 and reasons["value"] > 0
