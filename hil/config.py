@@ -58,7 +58,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "delay": DEFAULT_DELAY_SPEC,  # round-trip delay model (docs/delay-models.md)
         "uplink_fraction": 0.5,
         "loss": "none",
-        "order": "ar1",         # how draws keep frame order on links that cannot reorder
+        "split": "rtt",         # netem: "rtt" (round trip on the downlink, against the echo
+                                # stamp) or an uplink fraction in [0, 1] (docs/netem.md)
+        "order": "auto",        # netem: fifo on TCP, independent on zenoh, or a process spec
         "listen": "",
         "connect": "",
     },

@@ -1,0 +1,210 @@
+"""`hil netem` / `python -m netem`: the latency shim between plant and controller.
+
+TCP: listens for the controller on --listen, connects to the plant at --connect, and delays
+each frame on its own (in order). zenoh: bridges {plant-prefix}/state to
+{controller-prefix}/state and {controller-prefix}/command to {plant-prefix}/command, each
+sample delayed on its own. The round-trip model is applied as --split says (docs/netem.md).
+
+Also: `--export-tc FILE` writes the model as a Linux tc netem table and exits;
+`--send-control EP JSON` sends one request to a running shim's --control interface.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import logging
+import os
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from hil.clock import SystemClock
+from hil.config import add_node_arguments, load_session
+from hil.delay import netem_table, parse_delay
+from hil.errors import ConfigError
+from hil.rt import configure_realtime
+
+log = logging.getLogger("netem")
+
+DEFAULT_TCP = ("127.0.0.1:7601", "127.0.0.1:7600")  # listen, connect
+DEFAULT_ZENOH = ("tcp/127.0.0.1:7448", "tcp/127.0.0.1:7447")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_node_arguments(p)
+    p.add_argument("--status", action="store_true",
+                   help="print a JSON status line to stdout every 0.25 s (for `hil lab`)")
+    p.add_argument("--delay", help="round-trip delay model spec (default: the paper's gamma, "
+                                   "docs/delay-models.md)")
+    p.add_argument("--loss", help="loss model: none, bernoulli:p=P, gilbert:p=P,r=R[,h=H][,k=K]")
+    p.add_argument("--order", help="auto (fifo on tcp, independent on zenoh), independent, "
+                                   "ar1[:tau=S], hold[:tau=S], fifo[:interval=S]")
+    p.add_argument("--split", help="rtt (default: the whole round trip on the downlink, "
+                                   "against the echoed sample's stamp) or the uplink fraction "
+                                   "0..1 of a per-direction split")
+    p.add_argument("--lead", type=float,
+                   help="rtt mode: release this many seconds early (default half the plant "
+                        "tick, centring the plant's rounding up to its tick)")
+    p.add_argument("--plant-prefix", help="zenoh key prefix of the plant (default: --prefix)")
+    p.add_argument("--controller-prefix",
+                   help="zenoh key prefix the controller uses (default: PREFIX/netem)")
+    p.add_argument("--control", metavar="EP",
+                   help="serve the control interface on this localhost HOST:PORT")
+    p.add_argument("--rt-priority", type=int, default=40,
+                   help="SCHED_FIFO priority of the forwarding thread when permitted (0: do "
+                        "not ask; the plant asks 50)")
+    p.add_argument("--spin-us", type=float, default=200.0,
+                   help="busy-wait this long before each release instead of sleeping")
+    p.add_argument("--export-tc", metavar="FILE",
+                   help="write the delay model as a tc netem distribution table and exit")
+    p.add_argument("--send-control", nargs=2, metavar=("EP", "JSON"),
+                   help="send one control request to a running shim, print the reply, exit")
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("netem", help="run the latency shim between plant and controller",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _print(obj: dict[str, Any]) -> None:
+    print(json.dumps(obj), flush=True)
+
+
+def export_tc(spec: str, path: str) -> int:
+    table = netem_table(parse_delay(spec))
+    name = Path(path).stem
+    Path(path).write_text(table.text)
+    print(f"wrote {path}: install it as {name}.dist in tc's lib directory (/usr/lib/tc) and "
+          f"run: tc qdisc add dev DEV root netem {table.tc_args(name)}")
+    if table.warning:
+        print(f"warning: {table.warning}", file=sys.stderr)
+    return 0
+
+
+def _realtime_threads(priority: int) -> str:
+    """Give every thread of this process the forwarding thread's SCHED_FIFO priority.
+
+    The recorder's and zenoh's threads run Python code: one preempted by an ordinary process
+    while it holds the GIL would stall the forwarding thread for a whole time slice (priority
+    inversion, tens of ms on a loaded host). Their work is bounded by the message rate.
+    """
+    done = 0
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError as e:
+        return f"not available ({e})"
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            done += 1
+        except (OSError, AttributeError):
+            continue
+    return f"SCHED_FIFO {priority} on {done} of {len(tids)}"
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.send_control:
+        from netem.control import send_control
+
+        endpoint, text = args.send_control
+        try:
+            json.loads(text)
+        except ValueError as e:
+            raise ConfigError(f"--send-control: {text!r} is not JSON ({e})") from None
+        reply = send_control(endpoint, text)
+        _print(reply)
+        return 0 if reply.get("ok") else 1
+    session = load_session(args.config, overrides={
+        "link.transport": args.transport, "session.duration_s": args.duration,
+        "session.seed": args.seed, "link.prefix": args.prefix, "netem.delay": args.delay,
+        "netem.loss": args.loss, "netem.order": args.order, "netem.split": args.split,
+        "netem.listen": args.listen, "netem.connect": args.connect})
+    if args.export_tc:
+        return export_tc(session["netem.delay"], args.export_tc)
+    return serve(session, args)
+
+
+def serve(session: Any, args: argparse.Namespace) -> int:
+    from netem.core import NetemCore
+    from netem.scheduler import Shaper
+
+    transport = session["link.transport"]
+    if transport not in ("tcp", "zenoh"):
+        raise ConfigError(f"netem runs over tcp or zenoh, not {transport!r}")
+    tick = session["plant.tick_s"]
+    publish = tick * session["plant.publish_every"]
+    periodic = session["controller.mode"] == "periodic"
+    split = session["netem.split"]
+    clock = SystemClock()
+    shaper = Shaper(session["netem.delay"], session["netem.loss"], session["netem.order"],
+                    split, keeps_order=transport == "tcp", seed=session["session.seed"],
+                    uplink_interval_s=publish,
+                    # "rtt" anchors on echo stamps, at least one publish interval apart
+                    downlink_interval_s=session["controller.period_s"]
+                    if periodic and split != "rtt" else publish,
+                    lead_s=tick / 2 if args.lead is None else args.lead, clock=clock)
+    recorder = None
+    if args.record:
+        from hil.recording.recorder import Recorder
+
+        recorder = Recorder(args.record, node="netem", clock=clock).start()
+        recorder.add_metadata("session", session.to_dict())
+    core = NetemCore(shaper, clock=clock, recorder=recorder)
+    default_listen, default_connect = DEFAULT_TCP if transport == "tcp" else DEFAULT_ZENOH
+    listen = session["netem.listen"] or default_listen
+    connect = session["netem.connect"] or default_connect
+    spin = int(args.spin_us * 1e3)
+    control = None
+    shim: Any = None
+    try:
+        if transport == "tcp":
+            from netem.tcp_proxy import TcpProxy
+
+            shim = TcpProxy(core, listen, connect, spin_ns=spin)
+        else:
+            from netem.zenoh_bridge import ZenohBridge
+
+            prefix = session["link.prefix"]
+            shim = ZenohBridge(core, listen, connect, spin_ns=spin,
+                               plant_prefix=args.plant_prefix or prefix,
+                               controller_prefix=args.controller_prefix or f"{prefix}/netem")
+        if args.control:
+            from netem.control import ControlServer
+
+            control = ControlServer(core, args.control).start()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: shim.stop())
+        rt = configure_realtime(priority=args.rt_priority, switch_interval_s=0.0002)
+        if args.rt_priority > 0:
+            rt["threads"] = _realtime_threads(args.rt_priority)
+        core.event("config_change", json.dumps({"change": "start", "transport": transport,
+                                                "listen": listen, "connect": connect,
+                                                "config": shaper.snapshot(), "realtime": rt}))
+        log.warning("netem: %s, controller side %s, plant %s, delay %s (%s), loss %s",
+                    transport, listen, connect, shaper.delay_spec, shaper.config["split"],
+                    shaper.config["loss"])
+        # Everything built so far lives for the whole run: keep it out of the collector, so
+        # a full collection does not scan numpy's, scipy's and zenoh's objects (tens of ms).
+        gc.collect()
+        gc.freeze()
+        shim.run(session["session.duration_s"], on_status=_print if args.status else None)
+    finally:
+        if control is not None:
+            control.close()
+        if shim is not None:
+            shim.close()
+        if recorder is not None:
+            recorder.close()
+    _print({"node": "netem", "final": core.summary()})
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hil.cli import main as hil_main
+
+    return hil_main(["netem", *(sys.argv[1:] if argv is None else argv)])

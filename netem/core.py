@@ -1,0 +1,201 @@
+"""The transport-independent part of the shim: shaper + release queue + counters + recording.
+
+A transport (tcp_proxy, zenoh_bridge) calls `on_frame` for each frame that arrives and
+`release_due(send)` when the first queued frame is due; `NetemCore` decides, queues, counts
+and records every frame on ``/netem/delay`` (forwarded or dropped) and every configuration
+change on ``/events`` (kind ``config_change``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from hil.clock import Clock, SystemClock
+from hil.errors import ConfigError
+from netem.scheduler import DIRECTIONS, Decision, ReleaseQueue, Shaper
+
+log = logging.getLogger("netem")
+
+Send = Callable[[str, bytes], bool]
+CONTROL_KEYS = ("delay", "loss", "order", "split", "partition_s", "get")
+_ERRORS_KEPT = 1 << 20
+
+
+def wait_until_wall(clock: Clock, t_ns: int, spin_ns: int) -> None:
+    """Sleep until `spin_ns` before `t_ns` (wall ns), then spin, yielding the GIL."""
+    remaining = t_ns - clock.wall_ns()
+    if remaining > spin_ns:
+        time.sleep((remaining - spin_ns) / 1e9)
+    while clock.wall_ns() < t_ns:
+        time.sleep(0)
+
+
+class NetemCore:
+    """Decisions, queue, counters and the recording of one shim.
+
+    Parameters
+    ----------
+    shaper : Shaper
+    clock : Clock, optional
+        Its ``wall_ns`` stamps arrivals and releases (the plant's stamps are wall clock).
+    recorder : hil.recording.Recorder, optional
+    """
+
+    def __init__(self, shaper: Shaper, *, clock: Clock | None = None,
+                 recorder: Any | None = None) -> None:
+        self.shaper = shaper
+        self.clock = clock or SystemClock()
+        self.recorder = recorder
+        self.queue = ReleaseQueue()
+        self.counters: dict[str, int] = {"received": 0, "forwarded": 0, "dropped": 0, "lost": 0,
+                                         "partitioned": 0, "undeliverable": 0, "rejected": 0,
+                                         "config_changes": 0}
+        self.per_direction = {d: {"forwarded": 0, "dropped": 0} for d in DIRECTIONS}
+        self.release_error_ns: deque[int] = deque(maxlen=_ERRORS_KEPT)
+        self._lock = threading.Lock()
+        self._record_seq = 0
+        self._event_seq = 0
+
+    # -- frames --------------------------------------------------------------------------------
+    def on_frame(self, direction: str, frame: bytes, arrival_ns: int | None = None) -> Decision:
+        """A frame arrived: decide, then queue it or record its drop."""
+        arrival = self.clock.wall_ns() if arrival_ns is None else arrival_ns
+        d = self.shaper.decide(direction, frame, arrival)
+        with self._lock:
+            self.counters["received"] += 1
+        if d.dropped:
+            self._dropped(d, d.dropped)
+        else:
+            self.queue.push(d, frame)
+        return d
+
+    def rejected(self, n: int = 1) -> None:
+        """Count bytes that were not a frame (a garbage run)."""
+        with self._lock:
+            self.counters["rejected"] += n
+
+    def release_due(self, send: Send) -> int:
+        """Send every frame whose release time has come; returns how many were handled."""
+        items = self.queue.pop_due(self.clock.wall_ns())
+        for d, frame in items:
+            ok = send(d.direction, frame)
+            t = self.clock.wall_ns()
+            if ok:
+                with self._lock:
+                    self.counters["forwarded"] += 1
+                    self.per_direction[d.direction]["forwarded"] += 1
+                    self.release_error_ns.append(t - d.release_ns)
+                self._record(d, t, False, "")
+            else:
+                self._dropped(d, "undeliverable")
+        return len(items)
+
+    def discard(self, direction: str) -> None:
+        """Drop everything queued for one direction (its receiver went away)."""
+        for d, _ in self.queue.drop_direction(direction):
+            self._dropped(d, "undeliverable")
+
+    def _dropped(self, d: Decision, reason: str) -> None:
+        key = {"loss": "lost", "partition": "partitioned"}.get(reason, reason)
+        with self._lock:
+            self.counters["dropped"] += 1
+            self.counters[key] += 1
+            self.per_direction[d.direction]["dropped"] += 1
+        self._record(d, d.arrival_ns, True, reason)
+
+    def _record(self, d: Decision, released_ns: int, dropped: bool, reason: str) -> None:
+        if self.recorder is None:
+            return
+        with self._lock:
+            self._record_seq += 1
+            seq = self._record_seq
+        self.recorder.write("/netem/delay", {
+            "seq": seq, "stamp_ns": released_ns, "direction": d.direction,
+            "frame_seq": d.frame_seq, "arrival_ns": d.arrival_ns, "release_ns": released_ns,
+            "delay_s": d.delay_s, "dropped": dropped, "reason": reason,
+            "scheduled_ns": d.release_ns, "drawn_s": d.drawn_s, "anchor_ns": d.anchor_ns},
+            publish_time_ns=released_ns, sequence=seq)
+
+    # -- control -------------------------------------------------------------------------------
+    def event(self, kind: str, detail: str) -> None:
+        stamp = self.clock.wall_ns()
+        with self._lock:
+            self._event_seq += 1
+            seq = self._event_seq
+        log.warning("netem %s: %s", kind, detail)
+        if self.recorder is not None:
+            self.recorder.write("/events", {"seq": seq, "stamp_ns": stamp, "source": "netem",
+                                            "kind": kind, "detail": detail, "count": 1},
+                                publish_time_ns=stamp, sequence=seq)
+
+    def apply(self, message: dict[str, Any]) -> dict[str, Any]:
+        """Apply one control message (see docs/netem.md); returns the current configuration.
+
+        Raises
+        ------
+        ConfigError
+            An unknown key or a bad value; nothing is changed then.
+        """
+        if not isinstance(message, dict) or not message:
+            raise ConfigError(f"control message {message!r} is not a non-empty JSON object")
+        unknown = sorted(set(message) - set(CONTROL_KEYS))
+        if unknown:
+            raise ConfigError(f"unknown control key(s) {unknown} (known: "
+                              f"{', '.join(CONTROL_KEYS)})")
+        partition = message.get("partition_s")
+        if partition is not None and (isinstance(partition, bool) or not isinstance(
+                partition, int | float) or not math.isfinite(partition) or partition < 0):
+            raise ConfigError(f"partition_s={partition!r} must be a non-negative number")
+        settings = {k: message[k] for k in ("delay", "loss", "order", "split") if k in message}
+        for k, v in settings.items():
+            if not isinstance(v, str | int | float) or isinstance(v, bool):
+                raise ConfigError(f"{k}={v!r} must be a spec string")
+            settings[k] = v if k == "split" else str(v)
+        changed = bool(settings) or partition is not None
+        if settings:
+            self.shaper.configure(**settings)
+        now = self.clock.wall_ns()
+        if partition is not None:
+            self.shaper.partition(float(partition), now)
+        config = self.shaper.snapshot(now)
+        if changed:
+            with self._lock:
+                self.counters["config_changes"] += 1
+            change = dict(settings)
+            if partition is not None:
+                change["partition_s"] = partition
+            self.event("config_change", json.dumps({"change": change, "config": config}))
+        return config
+
+    # -- reporting -----------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            c = dict(self.counters)
+        return {"node": "netem", "forwarded": c["forwarded"], "dropped": c["dropped"],
+                "in_flight": len(self.queue), "rejected": c["rejected"],
+                "delay_model": self.shaper.delay_spec,
+                "loss_model": self.shaper.config["loss"],
+                "partition_left_s": self.shaper.snapshot(self.clock.wall_ns())[
+                    "partition_left_s"]}
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            c = dict(self.counters)
+            per = {k: dict(v) for k, v in self.per_direction.items()}
+            err = np.asarray(self.release_error_ns, dtype=float) / 1e3
+
+        def pct(q: float) -> float | None:
+            return float(np.percentile(err, q)) if err.size else None
+
+        return c | {"in_flight": len(self.queue), "per_direction": per,
+                    "release_error_us": {"p50": pct(50), "p99": pct(99), "max": pct(100)},
+                    "config": self.shaper.snapshot()}

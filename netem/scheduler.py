@@ -1,0 +1,340 @@
+"""What the shim does to each frame, independent of the transport: the shaper and the
+release queue (docs/netem.md).
+
+`Shaper.decide(direction, frame, arrival_ns)` returns a `Decision`: dropped (loss model,
+partition) or released at a scheduled wall-clock time. Two ways to apply the round-trip model
+(`split`):
+
+- ``"rtt"`` (default): the uplink is forwarded at once and each COMMAND is released at
+  ``echo_stamp_ns + d - lead`` with ``d`` drawn from the round-trip model, where
+  ``echo_stamp_ns`` is the plant's own stamp of the sample the command answers. The RTT the
+  plant measures is then ``d`` whatever the controller waited (as long as the command reaches
+  the shim before its release time), rounded to the plant's tick: ``lead`` (half a plant tick
+  by default) centres that rounding. Needs the shim and the plant to share a clock (one
+  host, or containers on one host).
+- a fraction ``f`` in [0, 1]: `DelayModel.split(f)` gives an uplink and a downlink model
+  (gamma shapes that add up), each direction drawn on its own from its arrival time.
+
+Order (`order`): a process spec of `hil.delay.parse_process` (``independent``,
+``ar1:tau=S``, ``hold:tau=S``, ``fifo`` / ``fifo:interval=S``) or ``auto``: ``fifo`` on a
+link that keeps order (TCP), ``independent`` on one that may reorder (zenoh). ``fifo`` is fed
+a virtual clock of one nominal interval per message, so its released delays have exactly the
+model's law; a link that keeps order also never releases a frame before the one ahead of it
+in the same direction (``max(release, previous release)``), which is what distorts the other
+modes on TCP.
+
+Times are integer wall-clock nanoseconds (the plant's stamps are wall clock).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import math
+import struct
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hil import wire
+from hil.clock import Clock
+from hil.delay import (
+    DEFAULT_DELAY_SPEC,
+    DelayModel,
+    DelayProcess,
+    LossModel,
+    TraceDelay,
+    parse_delay,
+    parse_loss,
+    parse_process,
+)
+from hil.errors import ConfigError, FrameError
+
+log = logging.getLogger("netem")
+
+UPLINK, DOWNLINK = "uplink", "downlink"
+DIRECTIONS = (UPLINK, DOWNLINK)
+_SEQ = struct.Struct("<I")
+_DEFAULT_TAU_S = 0.1  # correlation time of a bare "ar1" / "hold"
+
+
+def frame_seq(frame: bytes) -> int:
+    """The sequence number in a frame's header (0 if the frame is too short to carry one)."""
+    return _SEQ.unpack_from(frame, 8)[0] if len(frame) >= 12 else 0
+
+
+def parse_split(value: str | float) -> str | float:
+    """``"rtt"`` or an uplink fraction in [0, 1]."""
+    if isinstance(value, str) and value.strip().lower() == "rtt":
+        return "rtt"
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"split {value!r} is neither 'rtt' nor an uplink fraction in "
+                          f"[0, 1]") from None
+    if not 0.0 <= f <= 1.0:
+        raise ConfigError(f"split {value!r}: the uplink fraction must be in [0, 1]")
+    return f
+
+
+@dataclass
+class Decision:
+    """What the shaper decided for one frame.
+
+    Attributes
+    ----------
+    direction : {"uplink", "downlink"}
+        uplink = plant → controller (STATE), downlink = controller → plant (COMMAND).
+    frame_seq : int
+        The frame's own sequence number.
+    arrival_ns, release_ns : int
+        When the frame reached the shim and when it is scheduled to leave (wall ns).
+    delay_s : float
+        ``(release_ns - arrival_ns) / 1e9``: the one-way delay the shim adds.
+    drawn_s : float
+        The delay drawn from the model (in "rtt" mode the round trip it aims at).
+    anchor_ns : int
+        The time the draw is added to: the arrival, or in "rtt" mode the echo stamp.
+    dropped : str
+        "" if the frame goes through, else why not ("loss", "partition").
+    """
+
+    direction: str
+    frame_seq: int
+    arrival_ns: int
+    release_ns: int
+    delay_s: float
+    drawn_s: float
+    anchor_ns: int
+    dropped: str = ""
+
+
+@dataclass
+class _Direction:
+    model: DelayModel
+    process: DelayProcess | None  # None: no delay at all (the uplink in "rtt" mode)
+    loss: Any
+    virtual_step_s: float | None  # fifo: one nominal interval per message
+    virtual_t: float = 0.0
+    last_t: float = -math.inf
+
+
+class Shaper:
+    """Per-frame decisions of the shim; thread-safe, reconfigurable while running.
+
+    Parameters
+    ----------
+    delay : str
+        Round-trip delay model spec (docs/delay-models.md).
+    loss : str
+        Loss model spec, applied to each direction on its own.
+    order : str
+        ``auto`` or a process spec (see the module docstring).
+    split : str or float
+        ``"rtt"`` or the uplink fraction.
+    keeps_order : bool
+        The transport delivers in order (TCP): never release a frame before its predecessor.
+    seed : int
+        Seeds every draw (each reconfiguration draws new, reproducible streams).
+    uplink_interval_s, downlink_interval_s : float
+        Nominal message intervals for ``fifo`` (the plant's publish interval; the controller's
+        period, or the publish interval when it answers every sample).
+    lead_s : float
+        "rtt" mode: release this much earlier than ``echo + d`` (half the plant tick centres
+        the plant's rounding of arrivals up to its next tick).
+    """
+
+    def __init__(self, delay: str = DEFAULT_DELAY_SPEC, loss: str = "none", order: str = "auto",
+                 split: str | float = "rtt", *, keeps_order: bool, seed: int = 0,
+                 uplink_interval_s: float = 0.0005, downlink_interval_s: float = 0.0005,
+                 lead_s: float = 0.0, clock: Clock | None = None) -> None:
+        self.keeps_order = keeps_order
+        self.uplink_interval_s = float(uplink_interval_s)
+        self.downlink_interval_s = float(downlink_interval_s)
+        if lead_s < 0 or not math.isfinite(lead_s):
+            raise ConfigError(f"lead {lead_s!r} s must be a non-negative number")
+        self.lead_ns = int(round(lead_s * 1e9))
+        self.clock = clock
+        self._seeds = np.random.SeedSequence(seed)
+        self._lock = threading.Lock()
+        self._last_release = dict.fromkeys(DIRECTIONS, 0)
+        self.partition_until_ns = 0
+        self._dirs: dict[str, _Direction] = {}
+        self.config: dict[str, Any] = {}
+        self.configure(delay=delay, loss=loss, order=order, split=split)
+
+    # -- configuration -------------------------------------------------------------------------
+    def _process(self, model: DelayModel, order: str, interval_s: float,
+                 seed: np.random.SeedSequence) -> tuple[DelayProcess, float | None]:
+        name = order.split(":", 1)[0].strip().lower()
+        if name == "auto":
+            name = order = "fifo" if self.keeps_order else "independent"
+            if name == "fifo" and (model.quantum > 0 or isinstance(model, TraceDelay)):
+                log.warning("netem: %s cannot be kept in order exactly (fifo needs a "
+                            "continuous model); using independent draws in order", model.spec)
+                name = order = "independent"
+        if order.strip().lower() in ("ar1", "hold"):
+            order = f"{name}:tau={_DEFAULT_TAU_S}"
+        if order.strip().lower() == "fifo":
+            order = f"fifo:interval={interval_s!r}"
+        proc = parse_process(order, model, seed)
+        step = proc.interval_s if proc.mode == "fifo" else None  # type: ignore[attr-defined]
+        return proc, step
+
+    def configure(self, *, delay: str | None = None, loss: str | None = None,
+                  order: str | None = None, split: str | float | None = None) -> dict[str, Any]:
+        """Change any of the settings (None: keep). Validates everything before changing
+        anything; returns the new `config`. Raises `ConfigError` naming a bad value."""
+        cfg = dict(self.config)
+        model = parse_delay(delay if delay is not None else cfg["delay"])
+        loss_model: LossModel = parse_loss(loss if loss is not None else cfg["loss"])
+        order = (order if order is not None else cfg["order"]).strip()
+        split = parse_split(split if split is not None else cfg["split"])
+        seeds = self._seeds.spawn(4)
+        dirs: dict[str, _Direction] = {}
+        if split == "rtt":
+            proc, step = self._process(model, order, self.downlink_interval_s, seeds[1])
+            dirs[UPLINK] = _Direction(parse_delay("const:0"), None, loss_model.process(seeds[2]),
+                                      None)
+            dirs[DOWNLINK] = _Direction(model, proc, loss_model.process(seeds[3]), step)
+        else:
+            up, down = model.split(float(split))
+            for i, (d, m, interval) in enumerate(((UPLINK, up, self.uplink_interval_s),
+                                                  (DOWNLINK, down, self.downlink_interval_s))):
+                proc, step = self._process(m, order, interval, seeds[i])
+                dirs[d] = _Direction(m, proc, loss_model.process(seeds[2 + i]), step)
+        new = {"delay": model.spec, "loss": loss_model.spec, "order": order, "split": split,
+               "uplink_delay": dirs[UPLINK].model.spec,
+               "downlink_delay": dirs[DOWNLINK].model.spec,
+               "downlink_process": dirs[DOWNLINK].process.mode  # type: ignore[union-attr]
+               if dirs[DOWNLINK].process else "none",
+               "keeps_order": self.keeps_order}
+        with self._lock:
+            self._dirs = dirs
+            self.config = new
+        return self.snapshot()
+
+    def partition(self, duration_s: float, now_ns: int) -> None:
+        """Drop every frame, both ways, for the next `duration_s` seconds."""
+        if not (math.isfinite(duration_s) and duration_s >= 0):
+            raise ConfigError(f"partition_s={duration_s!r} must be a non-negative number")
+        with self._lock:
+            self.partition_until_ns = now_ns + int(round(duration_s * 1e9))
+
+    def snapshot(self, now_ns: int | None = None) -> dict[str, Any]:
+        """The current settings (and the partition's remaining time)."""
+        with self._lock:
+            cfg = dict(self.config)
+            until = self.partition_until_ns
+        if now_ns is not None:
+            cfg["partition_left_s"] = max(0, until - now_ns) / 1e9
+        return cfg
+
+    @property
+    def delay_spec(self) -> str:
+        return str(self.config["delay"])
+
+    # -- one frame -----------------------------------------------------------------------------
+    def decide(self, direction: str, frame: bytes, arrival_ns: int) -> Decision:
+        """Decide the fate of one frame that reached the shim at `arrival_ns` (wall ns)."""
+        seq = frame_seq(frame)
+        with self._lock:
+            d = self._dirs[direction]
+            anchor = arrival_ns
+            if direction == DOWNLINK and self.config["split"] == "rtt":
+                anchor = _echo_stamp(frame, arrival_ns)
+            if d.process is None:
+                drawn = 0.0
+                target = arrival_ns
+            else:
+                if d.virtual_step_s is not None:
+                    t = d.virtual_t
+                    d.virtual_t += d.virtual_step_s
+                else:
+                    t = max(anchor / 1e9, d.last_t)
+                    d.last_t = t
+                drawn = d.process.next(t)
+                target = anchor + int(round(drawn * 1e9))
+                if anchor != arrival_ns:
+                    target -= self.lead_ns
+            lost = d.loss.next()  # drawn for every frame: the loss sequence does not shift
+            reason = ("partition" if arrival_ns < self.partition_until_ns
+                      else "loss" if lost else "")
+            release = max(target, arrival_ns)
+            if not reason and self.keeps_order:
+                release = max(release, self._last_release[direction])
+                self._last_release[direction] = release
+        return Decision(direction, seq, arrival_ns, release, (release - arrival_ns) / 1e9,
+                        drawn, anchor, reason)
+
+
+def _echo_stamp(frame: bytes, default: int) -> int:
+    """The echo stamp of a COMMAND (the plant's stamp of the sample it answers), else
+    `default` (a frame that does not decode, a HELLO, a command with no echo yet)."""
+    try:
+        f = wire.decode(frame, verify=False)
+    except FrameError:
+        return default
+    if isinstance(f, wire.Command) and f.echo_seq != 0 and 0 < f.echo_stamp_ns <= default:
+        return f.echo_stamp_ns
+    return default
+
+
+@dataclass(order=True)
+class _Item:
+    release_ns: int
+    order: int
+    decision: Decision = field(compare=False)
+    frame: bytes = field(compare=False)
+
+
+class ReleaseQueue:
+    """Frames waiting for their release time; thread-safe. `pop_due` returns them in release
+    order (ties in arrival order, so a FIFO direction stays FIFO)."""
+
+    def __init__(self) -> None:
+        self._heap: list[_Item] = []
+        self._count = itertools.count()
+        self._cond = threading.Condition(threading.Lock())
+
+    def push(self, decision: Decision, frame: bytes) -> None:
+        with self._cond:
+            heapq.heappush(self._heap, _Item(decision.release_ns, next(self._count), decision,
+                                             frame))
+            self._cond.notify()
+
+    def next_ns(self) -> int | None:
+        """Release time of the first frame, None if empty."""
+        heap = self._heap
+        return heap[0].release_ns if heap else None
+
+    def pop_due(self, now_ns: int) -> list[tuple[Decision, bytes]]:
+        out = []
+        with self._cond:
+            while self._heap and self._heap[0].release_ns <= now_ns:
+                item = heapq.heappop(self._heap)
+                out.append((item.decision, item.frame))
+        return out
+
+    def drop_direction(self, direction: str) -> list[tuple[Decision, bytes]]:
+        """Remove every frame of one direction (its peer is gone)."""
+        with self._cond:
+            gone = [(i.decision, i.frame) for i in self._heap if i.decision.direction == direction]
+            self._heap = [i for i in self._heap if i.decision.direction != direction]
+            heapq.heapify(self._heap)
+        return gone
+
+    def wait(self, timeout_s: float) -> None:
+        """Wait until something is pushed or `timeout_s` passes."""
+        with self._cond:
+            self._cond.wait(timeout_s)
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._heap)

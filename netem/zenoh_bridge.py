@@ -1,0 +1,132 @@
+"""The zenoh shim: a bridge between the plant's and the controller's key prefixes.
+
+Two zenoh sessions, opened by `hil.transport.zenoh_link.ZenohLink` (peer mode, multicast
+scouting off, explicit endpoints, CongestionControl.DROP, express, priority REAL_TIME):
+
+- towards the plant, a "controller" link on ``plant_prefix`` that connects to the plant's
+  endpoint (``--connect``): it subscribes ``{plant_prefix}/state`` and publishes
+  ``{plant_prefix}/command``;
+- towards the controller, a "plant" link on ``controller_prefix`` that listens on
+  ``--listen``: it publishes ``{controller_prefix}/state`` and subscribes
+  ``{controller_prefix}/command``.
+
+The two sessions are not connected to each other, so nothing reaches the other side except
+through the shim. A thread per direction takes arrivals off its link's queue and hands them to
+the core; one release thread sends each frame when due (zenoh samples may overtake each
+other: with independent draws they do, as on a real reordering network).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from hil.transport.zenoh_link import ZenohLink
+from netem.core import NetemCore
+from netem.scheduler import DOWNLINK, UPLINK
+
+log = logging.getLogger("netem")
+
+
+class ZenohBridge:
+    """The zenoh bridge.
+
+    Parameters
+    ----------
+    core : NetemCore
+    listen : str or list of str
+        Endpoint(s) the controller connects to (``tcp/HOST:PORT``).
+    connect : str or list of str
+        The plant's endpoint(s).
+    plant_prefix, controller_prefix : str
+        Key prefixes of the plant and of the controller; they must differ.
+    spin_ns : int
+        Spin this long before a release instead of sleeping.
+    """
+
+    def __init__(self, core: NetemCore, listen: str | list[str], connect: str | list[str], *,
+                 plant_prefix: str, controller_prefix: str, spin_ns: int = 200_000) -> None:
+        from hil.errors import ConfigError
+
+        if plant_prefix == controller_prefix:
+            raise ConfigError(f"netem: the plant and controller prefixes must differ (both "
+                              f"{plant_prefix!r}), or the two sides would talk past the shim")
+        self.core = core
+        self.spin_ns = int(spin_ns)
+        self._plant = ZenohLink("controller", connect=connect, prefix=plant_prefix)
+        try:
+            self._ctrl = ZenohLink("plant", listen=listen, prefix=controller_prefix)
+        except Exception:
+            self._plant.close()
+            raise
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.core.queue.wake()
+
+    def _receive(self, link: ZenohLink, direction: str) -> None:
+        core = self.core
+        while not self._stop.is_set():
+            frame = link.recv(0.05)
+            if frame is not None:
+                core.on_frame(direction, frame)
+
+    def _send(self, direction: str, frame: bytes) -> bool:
+        link = self._ctrl if direction == UPLINK else self._plant
+        before = link.counters.dropped
+        link.send(frame)
+        return link.counters.dropped == before
+
+    def _release(self) -> None:
+        core, clock, queue = self.core, self.core.clock, self.core.queue
+        while not self._stop.is_set():
+            nxt = queue.next_ns()
+            if nxt is None:
+                queue.wait(0.05)
+                continue
+            wait = nxt - clock.wall_ns()
+            if wait > self.spin_ns:
+                queue.wait((wait - self.spin_ns) / 1e9)  # an earlier frame may come meanwhile
+                continue
+            while clock.wall_ns() < nxt:
+                time.sleep(0)
+            core.release_due(self._send)
+
+    def run(self, duration_s: float = 0.0,
+            on_status: Callable[[dict[str, Any]], None] | None = None,
+            status_every_s: float = 0.25) -> None:
+        """Forward until `stop()` or `duration_s` (0: no limit), then close both sessions."""
+        self._threads = [
+            threading.Thread(target=self._receive, args=(self._plant, UPLINK), daemon=True,
+                             name="netem-uplink"),
+            threading.Thread(target=self._receive, args=(self._ctrl, DOWNLINK), daemon=True,
+                             name="netem-downlink"),
+            threading.Thread(target=self._release, daemon=True, name="netem-release")]
+        for t in self._threads:
+            t.start()
+        end = None if duration_s <= 0 else time.monotonic() + duration_s
+        try:
+            while not self._stop.is_set():
+                remaining = None if end is None else end - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    break
+                self._stop.wait(status_every_s if remaining is None
+                                else min(status_every_s, remaining))
+                if on_status is not None:
+                    on_status(self.core.status() | {
+                        "plant_connected": self._plant.connected,
+                        "controller_connected": self._ctrl.connected})
+        finally:
+            self.stop()
+            for t in self._threads:
+                t.join(timeout=2.0)
+            self.close()
+
+    def close(self) -> None:
+        self._plant.close()
+        self._ctrl.close()
