@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 
 from controller_node.node import ControllerNode
@@ -19,6 +18,7 @@ from hil.config import (
     status_sink,
 )
 from hil.law import ControllerConfig
+from hil.rt import StopSignals
 from hil.transport import open_link
 
 log = logging.getLogger("controller_node")
@@ -41,6 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    stop = StopSignals()  # first: a stop during start-up must not kill the node
     overrides = node_overrides(args, listen_key="link.plant_listen",
                                connect_key="link.controller_connect")
     overrides.pop("link.plant_listen")
@@ -65,8 +66,7 @@ def run(args: argparse.Namespace) -> int:
                      connect=session["link.controller_connect"] or None, **link_options(session))
     node = ControllerNode(session, link, config, clock, recorder=recorder,
                           key=session_key(session))
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: node.stop())
+    stop.attach(node.stop)
     try:
         stats = node.run(session["session.duration_s"], on_status=status_sink(args))
     finally:

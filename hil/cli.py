@@ -28,11 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
         try:
-            register = ep.load()
+            ep.load()(sub)
         except Exception as exc:  # a broken plug-in must not take every other command down
             print(f"hil: command {ep.name!r} unavailable ({ep.value}): {exc}", file=sys.stderr)
-            continue
-        register(sub)
     return parser
 
 

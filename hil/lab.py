@@ -109,19 +109,15 @@ def build_children(session: Any, out: Path, args: argparse.Namespace) -> list[Ch
             Child("controller", py + controller)]
 
 
-def _wait_listening(child: Child, endpoint: str, transport: str, timeout_s: float = 15.0) -> None:
-    """TCP: until the port accepts. zenoh: until the node's first status line."""
+def _wait_ready(child: Child, timeout_s: float = 20.0) -> None:
+    """Until the node's first status line: it is printed from the running loop, after the
+    node opened its link (listening). A TCP connect probe would not do: the plant and netem
+    take the first client that connects as their peer."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if not child.alive:
             raise ConfigError(f"{child.name} exited during start-up (see {child.log})")
-        if transport == "tcp":
-            host, port = endpoint.rsplit(":", 1)
-            with socket.socket() as s:
-                s.settimeout(0.2)
-                if s.connect_ex((host, int(port))) == 0:
-                    return
-        elif child.status:
+        if child.status:
             return
         time.sleep(0.05)
     raise ConfigError(f"{child.name} did not come up within {timeout_s:.0f} s (see {child.log})")
@@ -175,12 +171,11 @@ def run_lab(args: argparse.Namespace) -> int:
     try:
         plant, netem, controller = children
         plant.start(out, env)
-        _wait_listening(plant, plant.argv[plant.argv.index("--listen") + 1],
-                        session["link.transport"])
+        _wait_ready(plant)
         netem.start(out, env)
-        _wait_listening(netem, netem.argv[netem.argv.index("--listen") + 1],
-                        session["link.transport"])
+        _wait_ready(netem)
         controller.start(out, env)
+        _wait_ready(controller)  # the duration counts from when all three run
         t0 = time.monotonic()
         live = None
         if not args.no_live:

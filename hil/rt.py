@@ -18,6 +18,7 @@ import ctypes.util
 import logging
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from hil.clock import Clock
@@ -126,3 +127,30 @@ class Ticker:
         self._index += 1 + skipped
         self._next = deadline + self.period_ns
         return Tick(self._index, deadline, woke, skipped)
+
+
+class StopSignals:
+    """SIGINT/SIGTERM as a request to stop, from the first moment of a node's start-up.
+
+    Installed before the slow part of start-up (imports, opening links), so a `docker stop`
+    or `hil lab` stopping a node that is still starting ends it cleanly instead of killing
+    it; once the node exists, `attach(node.stop)` forwards the request (at once if it came
+    already)."""
+
+    def __init__(self) -> None:
+        import signal
+
+        self.requested = False
+        self._stop: Callable[[], None] | None = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, *_: object) -> None:
+        self.requested = True
+        if self._stop is not None:
+            self._stop()
+
+    def attach(self, stop: Callable[[], None]) -> None:
+        self._stop = stop
+        if self.requested:
+            stop()

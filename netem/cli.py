@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.clock import SystemClock
-from hil.config import add_node_arguments, load_session
+from hil.config import add_node_arguments, load_session, status_sink
 from hil.delay import netem_table, parse_delay
 from hil.errors import ConfigError
 from hil.rt import configure_realtime
@@ -35,8 +35,6 @@ DEFAULT_ZENOH = ("tcp/127.0.0.1:7448", "tcp/127.0.0.1:7447")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_node_arguments(p)
-    p.add_argument("--status", action="store_true",
-                   help="print a JSON status line to stdout every 0.25 s (for `hil lab`)")
     p.add_argument("--delay", help="round-trip delay model spec (default: the paper's gamma, "
                                    "docs/delay-models.md)")
     p.add_argument("--loss", help="loss model: none, bernoulli:p=P, gilbert:p=P,r=R[,h=H][,k=K]")
@@ -192,7 +190,7 @@ def serve(session: Any, args: argparse.Namespace) -> int:
         # a full collection does not scan numpy's, scipy's and zenoh's objects (tens of ms).
         gc.collect()
         gc.freeze()
-        shim.run(session["session.duration_s"], on_status=_print if args.status else None)
+        shim.run(session["session.duration_s"], on_status=status_sink(args))
     finally:
         if control is not None:
             control.close()

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 from typing import Any
 
@@ -18,7 +17,7 @@ from hil.config import (
     session_key,
     status_sink,
 )
-from hil.rt import configure_realtime
+from hil.rt import StopSignals, configure_realtime
 from hil.transport import open_link
 from plant_node.driver import load_driver
 from plant_node.node import PlantNode
@@ -51,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    stop = StopSignals()  # first: a stop during start-up must not kill the node
     overrides: dict[str, Any] = node_overrides(args, listen_key="link.plant_listen",
                                                connect_key="link.controller_connect")
     overrides.pop("link.controller_connect")
@@ -71,8 +71,7 @@ def run(args: argparse.Namespace) -> int:
                      listen=session["link.plant_listen"] or None, **link_options(session))
     node = PlantNode(session, link, driver, clock, recorder=recorder, key=session_key(session),
                      spin_ns=int(args.spin_us * 1e3))
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: node.stop())
+    stop.attach(node.stop)
     # After the link's and recorder's threads exist: they keep the normal policy.
     rt = configure_realtime(priority=args.rt_priority, cpu=args.cpu)
     if recorder is not None:
