@@ -14,6 +14,7 @@ largest |steady-state error|. IAE = ∫|r − y| dt over the whole record; u_pea
 valve command. A run counts as unstable when a step never settles into the 5 % band.
 
 Arrays may carry a leading run axis: y of shape (runs, n) gives one value per run.
+`per_step` lists each step's own values (start time, levels and the five step metrics).
 """
 
 from __future__ import annotations
@@ -68,7 +69,8 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
     nan = np.full(runs, np.nan)
     overshoot, rise, settle2, settle5, sse = [], [], [], [], []
     settled = np.ones(runs, dtype=bool)
-    for seg in find_steps(r, step_threshold):
+    steps = find_steps(r, step_threshold)
+    for seg in steps:
         amp = seg.after - seg.before
         ts = t[seg.start:seg.stop] - t[seg.start]
         e = (y[:, seg.start:seg.stop] - seg.before) / amp
@@ -115,9 +117,16 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
         out["u_peak"] = np.abs(u).max(axis=1)
         out["u_rms"] = np.sqrt((u**2).mean(axis=1))
     out["unstable"] = ~settled
-    out["steps"] = len(find_steps(r, step_threshold))
+    out["steps"] = len(steps)
+    per_step = [{"start_s": float(t[seg.start]), "before_m": seg.before, "after_m": seg.after,
+                 "overshoot": overshoot[k], "rise_time_s": rise[k],
+                 "settling_time_2_s": settle2[k], "settling_time_5_s": settle5[k],
+                 "steady_state_error_m": sse[k]} for k, seg in enumerate(steps)]
     if np.ndim(position) == 1:
         out = {k: (v if k == "steps" else _scalar(v[0])) for k, v in out.items()}
+        per_step = [{k: (v if isinstance(v, float) else _scalar(v[0])) for k, v in step.items()}
+                    for step in per_step]
+    out["per_step"] = per_step
     return out
 
 

@@ -1,0 +1,853 @@
+"""`hil replay`: what a recorded session says, from its MCAP file(s) alone.
+
+`analyse(paths)` reads one or more recordings (each node records its own file; a directory
+stands for every ``*.mcap`` in it), merges their topics by log time and computes:
+
+- tracking metrics per step (`hil.metrics.tracking_metrics`): the position from /plant/state,
+  the reference from /controller/reference held (zero-order) onto the /plant/state stamps, both
+  wall-clock ns of the same host; without /plant/state, the reference and the measured position
+  of /controller/command (what the controller saw, at its period);
+- RTT statistics of /link/rtt and a fitted shifted gamma with its Kolmogorov–Smirnov statistic
+  (`hil.design.rtt.fit_shifted_gamma`; the plant measures RTTs on its clock, so they are exact:
+  quantum 0 unless told otherwise);
+- the delays netem injected (/netem/delay), per direction;
+- the plant's tick timing (/plant/timing), watchdog events and rejected frames (/events; the
+  totals of rejected frames come from the nodes' final "stats" event when present, else from
+  the largest running count per reason of the "frame_rejected" events), and the recorders' own
+  drops (/recorder/stats, "recorder_drop" events);
+- on request, the fitted RTT model through the design method (`refit_design`) and the offline
+  model re-run with the recorded reference and delay sequence (`resimulate`).
+
+Missing topics give partial results: their keys are None and `warnings` says why. A file whose
+writer did not finish it raises `RecordingError` (from `hil.recording.read`), which says to run
+`hil recover`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.errors import DesignError, HilError, RecordingError
+from hil.metrics import tracking_metrics
+from hil.profiles import Profile
+from hil.recording.read import TopicTable, read_metadata, read_tables
+
+__all__ = ["HeldProfile", "RecordedSession", "ReplayReport", "analyse", "load_recordings",
+           "resolve_paths"]
+
+#: A dropped frame in the resimulation: a delay long enough never to arrive.
+NEVER_S = 1e6
+
+
+# ---- loading ---------------------------------------------------------------------------------
+
+def resolve_paths(paths: Any) -> list[Path]:
+    """Files to read: each path as given, a directory as every ``*.mcap`` in it (sorted).
+
+    Raises
+    ------
+    RecordingError
+        A path that does not exist, or a directory without ``.mcap`` files.
+    """
+    if isinstance(paths, str | Path):
+        paths = [paths]
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(p.glob("*.mcap"))
+            if not found:
+                raise RecordingError(f"directory {p} holds no .mcap recordings")
+            out.extend(found)
+        elif p.exists():
+            out.append(p)
+        else:
+            raise RecordingError(f"no such recording: {p}")
+    if not out:
+        raise RecordingError("no recording given")
+    return out
+
+
+def _decode(value: str) -> Any:
+    """A metadata value: the recorder JSON-encodes non-strings; plain strings stay strings."""
+    try:
+        return json.loads(value)
+    except ValueError:
+        return value
+
+
+@dataclass
+class RecordedSession:
+    """The recordings of one session, merged.
+
+    Attributes
+    ----------
+    paths : list of Path
+    tables : dict of str to TopicTable
+        Every topic with at least one message, the files' messages merged in log-time order.
+    metadata : dict of str to dict
+        Metadata records by name, values JSON-decoded; the first file that has a name wins.
+    file_metadata : dict of str to dict
+        The same per file (by path), as stored (strings).
+    """
+
+    paths: list[Path]
+    tables: dict[str, TopicTable]
+    metadata: dict[str, dict[str, Any]]
+    file_metadata: dict[str, dict[str, dict[str, str]]]
+
+    def table(self, topic: str) -> TopicTable | None:
+        """The topic's messages, None if no file has any."""
+        return self.tables.get(topic)
+
+    @property
+    def t0_ns(self) -> int:
+        """The time origin of the analysis: the first plant sample's stamp, else the first
+        controller message's, else the first log time."""
+        for topic in ("/plant/state", "/controller/command", "/controller/reference"):
+            tab = self.tables.get(topic)
+            if tab is not None:
+                return int(tab.publish_time_ns.min())
+        return min((int(t.log_time_ns.min()) for t in self.tables.values()), default=0)
+
+
+def _merge(topic: str, parts: list[TopicTable]) -> TopicTable:
+    if len(parts) == 1:
+        return parts[0]
+    log = np.concatenate([p.log_time_ns for p in parts])
+    order = np.argsort(log, kind="stable")
+    names = list(dict.fromkeys(name for p in parts for name in p.columns))
+
+    def column(p: TopicTable, name: str) -> np.ndarray:
+        if name in p.columns:
+            return p.columns[name]
+        return np.full(len(p), None, dtype=object)
+
+    return TopicTable(
+        topic=topic, log_time_ns=log[order],
+        publish_time_ns=np.concatenate([p.publish_time_ns for p in parts])[order],
+        sequence=np.concatenate([p.sequence for p in parts])[order],
+        columns={n: np.concatenate([column(p, n) for p in parts])[order] for n in names})
+
+
+def load_recordings(paths: Any) -> RecordedSession:
+    """Read and merge recordings (files or directories, see `resolve_paths`).
+
+    Raises
+    ------
+    RecordingError
+        A missing or unfinished file (the message says to run `hil recover`).
+    """
+    files = resolve_paths(paths)
+    per_topic: dict[str, list[TopicTable]] = {}
+    metadata: dict[str, dict[str, Any]] = {}
+    file_metadata: dict[str, dict[str, dict[str, str]]] = {}
+    for path in files:
+        meta = read_metadata(path)
+        file_metadata[str(path)] = meta
+        for name, record in meta.items():
+            metadata.setdefault(name, {k: _decode(v) for k, v in record.items()})
+        for topic, table in read_tables(path).items():
+            if len(table):
+                per_topic.setdefault(topic, []).append(table)
+    tables = {topic: _merge(topic, parts) for topic, parts in per_topic.items()}
+    return RecordedSession(files, tables, metadata, file_metadata)
+
+
+# ---- the report ------------------------------------------------------------------------------
+
+@dataclass
+class ReplayReport:
+    """What `analyse` found. Sections are None when their topics are absent (`warnings` says
+    why). `to_dict()` is the JSON of `hil replay --json`.
+
+    Attributes
+    ----------
+    files : list of str
+    topics : dict of str to int
+        Messages per topic (merged over the files).
+    duration_s : float
+        From the first to the last log time.
+    tracking, rtt, netem, timing, watchdog, rejected_frames, recorder : dict or None
+    design : dict or None
+        The controller configuration the session ran with (metadata "design").
+    refit : dict or None
+        Session and redesigned gains and margins (`refit_design=True`).
+    resimulation : dict or None
+        Model fidelity (`resimulate=True`).
+    warnings : list of str
+    session : RecordedSession
+        The data, for plots and CSV export (not in `to_dict`).
+    rtt_fit : GammaFit or None
+        The fitted RTT model (also in `rtt["fit"]`).
+    """
+
+    files: list[str]
+    topics: dict[str, int]
+    duration_s: float
+    tracking: dict[str, Any] | None = None
+    rtt: dict[str, Any] | None = None
+    netem: dict[str, Any] | None = None
+    timing: dict[str, Any] | None = None
+    watchdog: dict[str, Any] | None = None
+    rejected_frames: dict[str, Any] | None = None
+    recorder: dict[str, Any] | None = None
+    node_stats: dict[str, Any] | None = None
+    design: dict[str, Any] | None = None
+    refit: dict[str, Any] | None = None
+    resimulation: dict[str, Any] | None = None
+    warnings: list[str] = field(default_factory=list)
+    session: RecordedSession | None = field(default=None, repr=False)
+    rtt_fit: Any = field(default=None, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Nested, JSON-ready (SI units, fractions; non-finite numbers become None)."""
+        keys = ("files", "topics", "duration_s", "tracking", "rtt", "netem", "timing",
+                "watchdog", "rejected_frames", "recorder", "node_stats", "design", "refit",
+                "resimulation", "warnings")
+        return _clean({k: getattr(self, k) for k in keys})
+
+
+def _clean(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, bool | np.bool_):
+        return bool(obj)
+    if isinstance(obj, int | np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    return obj
+
+
+def _stats(x: np.ndarray, unit: str, scale: float = 1.0) -> dict[str, float | None]:
+    """mean, std, min, p50, p95, p99, max of the finite values, keys suffixed with the unit."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)] * scale
+    names = ("mean", "std", "min", "p50", "p95", "p99", "max")
+    if x.size == 0:
+        return {f"{n}_{unit}": None for n in names}
+    p50, p95, p99 = np.percentile(x, [50, 95, 99])
+    values = (x.mean(), x.std(), x.min(), p50, p95, p99, x.max())
+    return {f"{n}_{unit}": float(v) for n, v in zip(names, values, strict=True)}
+
+
+# ---- the sections ----------------------------------------------------------------------------
+
+def _reference(s: RecordedSession, warnings: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(stamps in ns, reference in m) of the controller's reference, sorted by stamp."""
+    ref = s.table("/controller/reference")
+    cmd = s.table("/controller/command")
+    if ref is not None and "reference_m" in ref.columns:
+        t, r = ref.publish_time_ns, ref["reference_m"]
+    elif cmd is not None and "reference_m" in cmd.columns:
+        warnings.append("no /controller/reference: the reference comes from "
+                        "/controller/command's reference_m")
+        t, r = cmd.publish_time_ns, cmd["reference_m"]
+    else:
+        return None
+    order = np.argsort(t, kind="stable")
+    return t[order], np.asarray(r, dtype=float)[order]
+
+
+def _tracking(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
+    reference = _reference(s, warnings)
+    if reference is None:
+        warnings.append("no reference recorded (/controller/reference, /controller/command): "
+                        "tracking metrics left out")
+        return None
+    ref_t, ref_v = reference
+    state, cmd = s.table("/plant/state"), s.table("/controller/command")
+    if state is not None:
+        stamps = state.publish_time_ns
+        y = np.asarray(state["position_m"], dtype=float)
+        period = int(np.median(np.diff(ref_t))) if len(ref_t) > 1 else 0
+        # Only while the controller ran: before its first reference there is none to track.
+        keep = (stamps >= ref_t[0]) & (stamps <= ref_t[-1] + period) & np.isfinite(y)
+        stamps, y = stamps[keep], y[keep]
+        r = ref_v[np.searchsorted(ref_t, stamps, side="right") - 1] if len(stamps) else y
+        source = "/plant/state"
+    elif cmd is not None and "measured_m" in cmd.columns:
+        warnings.append("no /plant/state: tracking uses /controller/command (the measured "
+                        "position the controller saw, at its period)")
+        order = np.argsort(cmd.publish_time_ns, kind="stable")
+        stamps = cmd.publish_time_ns[order]
+        y = np.asarray(cmd["measured_m"], dtype=float)[order]
+        r = np.asarray(cmd["reference_m"], dtype=float)[order]
+        source = "/controller/command"
+    else:
+        warnings.append("no position recorded (/plant/state, /controller/command): tracking "
+                        "metrics left out")
+        return None
+    if len(stamps) < 2:
+        warnings.append("fewer than 2 position samples while the controller ran: tracking "
+                        "metrics left out")
+        return None
+    if cmd is not None and "u" in cmd.columns:
+        u = np.asarray(cmd["u"], dtype=float)
+    elif state is not None and "valve_command" in state.columns:
+        u = np.asarray(state["valve_command"], dtype=float)
+    else:
+        u = None
+    t = (stamps - stamps[0]) * 1e-9
+    out = tracking_metrics(t, r, y, u)
+    out.update(source=source, samples=len(t), start_s=(stamps[0] - s.t0_ns) * 1e-9,
+               duration_s=float(t[-1]))
+    return out
+
+
+def _rtt(s: RecordedSession, warnings: list[str], quantum: float) -> tuple[Any, Any]:
+    tab = s.table("/link/rtt")
+    if tab is None or "rtt_s" not in tab.columns:
+        warnings.append("no /link/rtt: RTT statistics left out")
+        return None, None
+    x = np.asarray(tab["rtt_s"], dtype=float)
+    x = x[np.isfinite(x)]
+    out: dict[str, Any] = {"n": int(x.size), **_stats(x, "s")}
+    fit = None
+    try:
+        from hil.design.rtt import fit_shifted_gamma
+
+        fit = fit_shifted_gamma(x, quantum)
+    except DesignError as exc:
+        warnings.append(f"no shifted-gamma fit of the RTT: {exc}")
+    out["fit"] = None if fit is None else {
+        "shape": fit.shape, "scale": fit.scale, "loc": fit.loc, "ks": fit.ks_statistic,
+        "ks_pvalue": fit.ks_pvalue, "mean_s": fit.mean, "quantum_s": fit.quantum, "n": fit.n}
+    return out, fit
+
+
+def _netem(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
+    tab = s.table("/netem/delay")
+    if tab is None:
+        warnings.append("no /netem/delay: injected delays left out")
+        return None
+    direction = tab["direction"]
+    delay = np.asarray(tab["delay_s"], dtype=float)
+    dropped = np.asarray(tab["dropped"], dtype=bool)
+    out: dict[str, Any] = {"n": len(tab), "dropped": int(dropped.sum())}
+    for name in ("uplink", "downlink"):
+        sel = direction == name
+        n = int(sel.sum())
+        d = delay[sel & ~dropped]
+        d = d[np.isfinite(d)]
+        out[name] = {
+            "n": n, "mean_s": float(d.mean()) if d.size else None,
+            "p50_s": float(np.percentile(d, 50)) if d.size else None,
+            "p99_s": float(np.percentile(d, 99)) if d.size else None,
+            "max_s": float(d.max()) if d.size else None,
+            "dropped": int((sel & dropped).sum()),
+            "dropped_fraction": float((sel & dropped).sum() / n) if n else None}
+    return out
+
+
+def _timing(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
+    tab = s.table("/plant/timing")
+    if tab is None:
+        warnings.append("no /plant/timing: plant timing statistics left out")
+        return None
+    lat = np.asarray(tab["lateness_ns"], dtype=float) / 1e3
+    comp = np.asarray(tab["compute_ns"], dtype=float) / 1e3
+    ticks = len(tab)
+    if "overruns_total" in tab.columns:
+        overruns = int(np.nanmax(np.asarray(tab["overruns_total"], dtype=float)))
+    else:
+        overruns = int(np.asarray(tab["overrun"], dtype=bool).sum())
+    seq = np.asarray(tab["seq"], dtype=np.int64)
+    p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
+    return {
+        "ticks": ticks, "lateness_mean_us": float(lat.mean()), "lateness_p50_us": float(p50),
+        "lateness_p99_us": float(p99), "lateness_p999_us": float(p999),
+        "lateness_max_us": float(lat.max()),
+        "compute_p50_us": float(np.percentile(comp, 50)),
+        "compute_p99_us": float(np.percentile(comp, 99)), "compute_max_us": float(comp.max()),
+        "overruns": overruns, "overrun_fraction": overruns / ticks,
+        # tick numbers the file does not hold (skipped ticks, or lost messages)
+        "missing_ticks": int(seq.max() - seq.min() + 1 - len(np.unique(seq))),
+    }
+
+
+def _events(s: RecordedSession, warnings: list[str], report: ReplayReport) -> None:
+    ev = s.table("/events")
+    if ev is None:
+        warnings.append("no /events: watchdog events and rejected frames left out")
+        return
+    t0 = s.t0_ns
+    kinds, sources, details = ev["kind"], ev["source"], ev["detail"]
+    counts = np.asarray(ev["count"], dtype=float)
+    node_stats: dict[str, Any] = {}
+    last_count: dict[tuple[str, str], int] = {}
+    watchdog_events: list[dict[str, Any]] = []
+    recorder_drops = 0
+    for i, kind in enumerate(kinds):
+        source = str(sources[i])
+        if kind == "stats":
+            parsed = _decode(str(details[i]))
+            if isinstance(parsed, dict):
+                node_stats[source] = parsed
+        elif kind == "frame_rejected":
+            key = (source, str(details[i]))
+            last_count[key] = max(last_count.get(key, 0), int(counts[i]))
+        elif kind in ("watchdog_trip", "watchdog_clear"):
+            watchdog_events.append({"t_s": (int(ev.publish_time_ns[i]) - t0) * 1e-9,
+                                    "source": source, "kind": kind, "detail": details[i]})
+        elif kind == "recorder_drop":
+            recorder_drops += int(counts[i])
+    trips = sum(e["kind"] == "watchdog_trip" for e in watchdog_events)
+    stats_trips = [v.get("watchdog_trips") for v in node_stats.values()
+                   if isinstance(v.get("watchdog_trips"), int)]
+    report.watchdog = {
+        "trips": max([trips, *stats_trips]),
+        "clears": sum(e["kind"] == "watchdog_clear" for e in watchdog_events),
+        "events": watchdog_events[:100]}
+    by_source: dict[str, dict[str, int]] = {}
+    origin = "none"
+    for source, st in node_stats.items():
+        if isinstance(st.get("rejected"), dict):
+            by_source[source] = {str(k): int(v) for k, v in st["rejected"].items()}
+            origin = "stats"
+    for (source, reason), n in last_count.items():
+        if source not in by_source or not isinstance(node_stats.get(source, {}).get("rejected"),
+                                                      dict):
+            by_source.setdefault(source, {})[reason] = n
+            origin = "events" if origin == "none" else "stats+events"
+    by_reason: dict[str, int] = {}
+    for reasons in by_source.values():
+        for reason, n in reasons.items():
+            by_reason[reason] = by_reason.get(reason, 0) + n
+    report.rejected_frames = {"total": sum(by_reason.values()), "by_reason": by_reason,
+                              "by_source": by_source, "from": origin}
+    report.node_stats = node_stats or None
+    if report.recorder is not None:
+        report.recorder["drop_events"] = recorder_drops
+
+
+def _recorder(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
+    tab = s.table("/recorder/stats")
+    if tab is None:
+        warnings.append("no /recorder/stats: the recorders' drop counts are unknown")
+        return None
+    nodes: dict[str, dict[str, int]] = {}
+    failed = tab.columns.get("failed")
+    for i, node in enumerate(tab["node"]):  # log-time order: the last message per node wins
+        nodes[str(node)] = {"written": int(tab["written"][i]), "dropped": int(tab["dropped"][i]),
+                            "failed": int(failed[i]) if failed is not None
+                            and failed[i] is not None else 0}
+    dropped = sum(v["dropped"] for v in nodes.values())
+    if dropped:
+        warnings.append(f"the recorders dropped {dropped} messages (queue full): the file has "
+                        "gaps")
+    return {"nodes": nodes, "dropped": dropped, "drop_events": 0}
+
+
+# ---- design and resimulation -----------------------------------------------------------------
+
+def _controller_config(design: dict[str, Any]) -> Any:
+    from dataclasses import fields
+
+    from hil.law import ControllerConfig
+
+    known = {f.name for f in fields(ControllerConfig)}
+    return ControllerConfig(**{k: v for k, v in design.items() if k in known})
+
+
+def _margins_dict(m: Any) -> dict[str, Any]:
+    return {"gain": m.gain, "phase_deg": m.phase_deg, "crossover_rad_s": m.crossover_rad_s,
+            "delay_margin_s": m.delay_margin_s,
+            "delay_margin_worst_gain_s": m.delay_margin_worst_gain_s, "worst_gain": m.worst_gain}
+
+
+def refit_design(fit: Any, design: dict[str, Any] | None, params: Any = None) -> dict[str, Any]:
+    """Run the design method on the fitted RTT model (τ_nom its mean, τ_max its quantile) and
+    set the redesigned gains and margins beside the session's, both on the same delayed plant.
+
+    Raises
+    ------
+    DesignError
+        If the design method finds no admissible design.
+    """
+    from hil.design.loop import Loop
+    from hil.design.margins import compute_margins
+    from hil.design.plant import DelayedPlant
+    from hil.design.robust import exact_robust_stability
+    from hil.design.run import run_design
+
+    result = run_design(params=params, rtt_model=fit)
+    gain_range = result.plant.gain_range
+    plant = DelayedPlant(result.plant.num, result.plant.den, result.tau_nom)
+
+    def summary(kp: float, ki: float, kd: float, extra: dict[str, Any]) -> dict[str, Any]:
+        loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd)
+        w = loop.grid()
+        ms = float(np.max(np.abs(1.0 / (1.0 + loop.response(w)))))
+        holds, worst, _ = exact_robust_stability(loop, result.tau_max, gain_range)
+        return {"kp": kp, "ki": ki, "kd": kd, **extra, "ms": ms,
+                "margins": _margins_dict(compute_margins(loop, gain_range)),
+                "robust_to_tau_max": holds, "worst_delay_margin_s": worst}
+
+    tw = result.twodof
+    redesigned = summary(result.pid.kp, result.pid.ki, result.pid.kd,
+                         {"b": tw.b, "tau_sp": tw.tau_sp, "omega0": tw.omega0})
+    session = None
+    if design is not None and all(k in design for k in ("kp", "ki", "kd")):
+        session = summary(float(design["kp"]), float(design["ki"]), float(design["kd"]),
+                          {k: design.get(k) for k in ("b", "tau_sp", "omega0")})
+    return {"tau_nom_s": result.tau_nom, "tau_max_s": result.tau_max,
+            "tau_max_quantile": result.tau_max_quantile, "gain_range": list(gain_range),
+            "session": session, "redesigned": redesigned}
+
+
+@dataclass(frozen=True, eq=False)
+class HeldProfile(Profile):
+    """A recorded reference: each sample held until the next (zero-order hold), the first one
+    before it. Not a spec string: `spec` only names it."""
+
+    times: np.ndarray
+    positions: np.ndarray
+    name: str = "recorded"
+
+    @property
+    def spec(self) -> str:
+        return f"held:{self.name}"
+
+    def _eval(self, t: np.ndarray) -> np.ndarray:
+        idx = np.searchsorted(self.times, t, side="right") - 1
+        return self.positions[np.maximum(idx, 0)]
+
+    def bounds(self) -> tuple[float, float]:
+        return float(self.positions.min()), float(self.positions.max())
+
+
+def _sim_settings(s: RecordedSession) -> dict[str, Any]:
+    """tick_s, seed, plant, integrator, substeps from the session metadata: `hil sim --record`
+    stores its SimSettings, the nodes their session configuration."""
+    meta = s.metadata.get("session", {})
+    out: dict[str, Any] = {}
+    if isinstance(meta.get("settings"), dict):
+        out = {k: v for k, v in meta["settings"].items()
+               if k in ("tick_s", "seed", "plant", "integrator", "substeps")}
+    else:
+        plant = meta.get("plant") if isinstance(meta.get("plant"), dict) else {}
+        sess = meta.get("session") if isinstance(meta.get("session"), dict) else {}
+        out = {k: plant[k] for k in ("tick_s", "integrator", "substeps") if k in plant}
+        if "seed" in sess:
+            out["seed"] = sess["seed"]
+    return out
+
+
+def _by_seq(values: np.ndarray, seq: np.ndarray, n: int) -> np.ndarray:
+    """values[k] placed at index seq[k] − 1 (1-based sequence numbers) of an array of n."""
+    out = np.full(n, np.nan)
+    ok = (seq >= 1) & (seq <= n)
+    out[seq[ok] - 1] = values[ok]
+    return out
+
+
+def resimulate(s: RecordedSession, params: Any = None,
+               warnings: list[str] | None = None) -> dict[str, Any]:
+    """Run `hil.sim.simulate` with the recorded controller configuration, reference and delay
+    sequence, and compare its position with the recorded one (model fidelity).
+
+    Raises
+    ------
+    HilError
+        If a topic or metadata record it needs is missing.
+    """
+    from hil.sim import SimSettings, simulate
+
+    warnings = [] if warnings is None else warnings
+    state, netem = s.table("/plant/state"), s.table("/netem/delay")
+    design = s.metadata.get("design")
+    missing = [name for name, v in (("/plant/state", state), ("/netem/delay", netem),
+                                    ("metadata 'design'", design)) if v is None]
+    reference = _reference(s, [])
+    if reference is None:
+        missing.append("/controller/reference")
+    if missing:
+        raise RecordingError(f"cannot resimulate: the recording has no {', '.join(missing)}")
+    assert state is not None and netem is not None and design is not None
+    controller = _controller_config(design)
+    given = _sim_settings(s)
+    seq = np.asarray(state["seq"], dtype=np.int64)
+    if "tick_s" not in given:
+        given["tick_s"] = float(np.median(np.diff(state.publish_time_ns))) * 1e-9
+        warnings.append(f"resimulation: no tick in the session metadata, using the median "
+                        f"sample interval {given['tick_s']:.6g} s")
+    tick = float(given["tick_s"])
+    n_ticks = int(seq.max())
+    ratio = round(controller.period_s / tick)
+    n_ctrl = (n_ticks + ratio - 1) // ratio
+
+    # The channel: uplink frame_seq = the sample's seq (sample k at tick k-1), downlink
+    # frame_seq = the command's seq; a dropped frame never arrives.
+    direction = netem["direction"]
+    frame_seq = np.asarray(netem["frame_seq"], dtype=np.int64)
+    delay = np.where(np.asarray(netem["dropped"], dtype=bool), NEVER_S,
+                     np.asarray(netem["delay_s"], dtype=float))
+    channel = []
+    for name, n in (("uplink", n_ticks), ("downlink", n_ctrl)):
+        sel = direction == name
+        d = _by_seq(delay[sel], frame_seq[sel], n)
+        gap = ~np.isfinite(d)
+        if gap.all():
+            raise RecordingError(f"cannot resimulate: /netem/delay has no {name} frames")
+        if gap.any():
+            fill = float(np.median(d[~gap]))
+            warnings.append(f"resimulation: {int(gap.sum())} of {n} {name} delays not "
+                            f"recorded, set to the median {fill:.6g} s")
+            d[gap] = fill
+        channel.append(d[None, :])
+
+    # The reference on the simulation's period grid, from the first tick's stamp.
+    tick0_ns = int(state.publish_time_ns[0]) - int(seq[0] - 1) * round(tick * 1e9)
+    ref_t, ref_v = reference
+    period = controller.period_s
+    times = np.round((ref_t - tick0_ns) * 1e-9 / period) * period
+    times, first = np.unique(times, return_index=True)
+    profile = HeldProfile(times, ref_v[first], name=f"{len(times)} recorded samples")
+
+    kind = str(given.get("plant", "nonlinear"))
+    settings = SimSettings(
+        duration_s=n_ticks * tick, tick_s=tick, seed=int(given.get("seed", 0)), runs=1,
+        plant=kind,  # type: ignore[arg-type]
+        integrator=str(given.get("integrator", "semi-implicit")),
+        substeps=int(given.get("substeps", 10)))
+    tf = None
+    if kind == "linear":
+        from hil.hydraulics.linearize import linearize
+        from hil.hydraulics.params import HydraulicParams
+
+        lin = linearize(params or HydraulicParams.default())
+        tf = (lin.num, lin.den)
+    result = simulate(controller, settings, params=params, linear_tf=tf,
+                      channel=(channel[0], channel[1]), profile=profile)
+    recorded = _by_seq(np.asarray(state["position_m"], dtype=float), seq, n_ticks)
+    err = result.position[0] - recorded
+    err = err[np.isfinite(err)]
+    out: dict[str, Any] = {
+        "ticks": int(err.size), "periods": n_ctrl,
+        "position_error_max_m": float(np.abs(err).max()) if err.size else None,
+        "position_error_rms_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
+        "settings": {"tick_s": tick, "seed": settings.seed, "plant": kind,
+                     "integrator": settings.integrator, "substeps": settings.substeps}}
+    cmd = s.table("/controller/command")
+    if cmd is not None and "u" in cmd.columns:
+        cseq = np.asarray(cmd["seq"], dtype=np.int64)
+        du = result.command_u[0] - _by_seq(np.asarray(cmd["u"], dtype=float), cseq, n_ctrl)
+        du = du[np.isfinite(du)]
+        out["command_error_max"] = float(np.abs(du).max()) if du.size else None
+    return out
+
+
+# ---- the whole analysis ----------------------------------------------------------------------
+
+def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum: float = 0.0,
+            params: Any = None) -> ReplayReport:
+    """Analyse a recorded session.
+
+    Parameters
+    ----------
+    paths : path or list of paths
+        MCAP files, or directories (every ``*.mcap`` in them); their topics are merged.
+    refit : bool
+        Also run the design method on the fitted RTT model (`refit_design`; a few seconds).
+    resim : bool
+        Also re-run the offline model with the recorded reference and delays (`resimulate`).
+    rtt_quantum : float
+        Quantisation of the recorded RTTs for the fit (s); 0: exact (the plant's own clock).
+    params : HydraulicParams, optional
+        The plant for `refit` and `resim` (default the shipped set).
+
+    Returns
+    -------
+    ReplayReport
+
+    Raises
+    ------
+    RecordingError
+        A missing or unfinished file (run `hil recover`).
+    """
+    s = load_recordings(paths)
+    warnings: list[str] = []
+    counts = {topic: len(t) for topic, t in sorted(s.tables.items())}
+    if s.tables:
+        start = min(int(t.log_time_ns.min()) for t in s.tables.values())
+        end = max(int(t.log_time_ns.max()) for t in s.tables.values())
+        duration = (end - start) * 1e-9
+    else:
+        duration = 0.0
+        warnings.append("the recording holds no messages")
+    for path, meta in s.file_metadata.items():
+        if "recovery" in meta:
+            warnings.append(f"{path} was rebuilt by `hil recover`: what its writer had not "
+                            "flushed when it died is missing")
+    report = ReplayReport(files=[str(p) for p in s.paths], topics=counts, duration_s=duration,
+                          session=s)
+    report.design = s.metadata.get("design")
+    report.tracking = _tracking(s, warnings)
+    report.rtt, report.rtt_fit = _rtt(s, warnings, rtt_quantum)
+    report.netem = _netem(s, warnings)
+    report.timing = _timing(s, warnings)
+    report.recorder = _recorder(s, warnings)
+    _events(s, warnings, report)
+    if report.design is None:
+        warnings.append("no 'design' metadata: the session's controller configuration is "
+                        "unknown")
+    if refit:
+        if report.rtt_fit is None:
+            warnings.append("no RTT fit: the design cannot be refitted")
+        else:
+            try:
+                report.refit = refit_design(report.rtt_fit, report.design, params)
+            except DesignError as exc:
+                warnings.append(f"the design method failed on the fitted RTT model: {exc}")
+    if resim:
+        try:
+            report.resimulation = resimulate(s, params, warnings)
+        except HilError as exc:
+            warnings.append(str(exc))
+    report.warnings = warnings
+    return report
+
+
+# ---- export: CSV and figures -----------------------------------------------------------------
+
+def _csv_cell(value: Any) -> Any:
+    if isinstance(value, dict | list):
+        return json.dumps(value)
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return ""
+    return value
+
+
+def write_csv(s: RecordedSession, directory: str | Path) -> list[Path]:
+    """One CSV per topic (``plant_state.csv`` for /plant/state): log_time_ns, publish_time_ns,
+    then the message fields; nested values as JSON, null as an empty cell."""
+    import csv
+
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for topic, tab in sorted(s.tables.items()):
+        path = out / (topic.strip("/").replace("/", "_") + ".csv")
+        names = list(tab.columns)
+        columns = [tab.log_time_ns.tolist(), tab.publish_time_ns.tolist()]
+        for name in names:
+            col = tab.columns[name]
+            col = col.tolist()
+            if tab.columns[name].dtype == object or tab.columns[name].dtype.kind == "f":
+                col = [_csv_cell(v) for v in col]
+            columns.append(col)
+        with open(path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["log_time_ns", "publish_time_ns", *names])
+            writer.writerows(zip(*columns, strict=True))
+        paths.append(path)
+    return paths
+
+
+def write_plots(report: ReplayReport, directory: str | Path) -> list[Path]:
+    """The paper's figures from the recording: ``rtt_histogram.png`` (Fig. 4: RTT histogram in
+    0.01 s bins with the fitted gamma), ``response.png`` (Figs. 8–10: reference and position
+    with the RTT above, the control below) and ``lateness.png`` (tick lateness histogram, when
+    /plant/timing exists). Returns the files written."""
+    from hil.plots import plot_response
+
+    s = report.session
+    assert s is not None, "write_plots needs the report of analyse()"
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = s.t0_ns
+    paths: list[Path] = []
+    rtt = s.table("/link/rtt")
+    if rtt is not None:
+        paths.append(_plot_rtt(np.asarray(rtt["rtt_s"], dtype=float), report.rtt_fit,
+                               out / "rtt_histogram.png"))
+    state, cmd = s.table("/plant/state"), s.table("/controller/command")
+    reference = _reference(s, [])
+    if reference is not None and (state is not None or cmd is not None):
+        ref_t, ref_v = reference
+        if state is not None:
+            t = (state.publish_time_ns - t0) * 1e-9
+            y = np.asarray(state["position_m"], dtype=float)
+        else:
+            assert cmd is not None
+            t = (cmd.publish_time_ns - t0) * 1e-9
+            y = np.asarray(cmd["measured_m"], dtype=float)
+        r = ref_v[np.maximum(np.searchsorted(ref_t, t * 1e9 + t0, side="right") - 1, 0)]
+        u_t = u = filtered = None
+        if cmd is not None and "u" in cmd.columns:
+            u_t, u = (cmd.publish_time_ns - t0) * 1e-9, np.asarray(cmd["u"], dtype=float)
+        ref = s.table("/controller/reference")
+        if ref is not None and u_t is not None and len(ref) == len(u_t) \
+                and "filtered_reference_m" in ref.columns:
+            filtered = np.asarray(ref["filtered_reference_m"], dtype=float)
+        paths.append(plot_response(
+            out / "response.png", t, r, y,
+            rtt_t=None if rtt is None else (rtt.publish_time_ns - t0) * 1e-9,
+            rtt_s=None if rtt is None else np.asarray(rtt["rtt_s"], dtype=float),
+            u_t=u_t, u=u, filtered_reference=filtered,
+            title=f"hil replay: {', '.join(Path(p).name for p in report.files)}"))
+    timing = s.table("/plant/timing")
+    if timing is not None:
+        paths.append(_plot_lateness(np.asarray(timing["lateness_ns"], dtype=float) / 1e3,
+                                    out / "lateness.png"))
+    return paths
+
+
+def _plot_rtt(x: np.ndarray, fit: Any, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = x[np.isfinite(x)]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    top = max(0.15, float(x.max(initial=0.0)) + 0.01)
+    edges = np.arange(0.0, top + 0.01, 0.01)  # the paper's 0.01 s bins
+    ax.hist(x, bins=edges, density=True, color="tab:blue", alpha=0.6, edgecolor="white",
+            label=f"recorded RTT ({x.size} samples)")
+    if fit is not None:
+        grid = np.linspace(0.0, top, 600)
+        ax.plot(grid, fit.pdf(grid), "r", lw=1.5,
+                label=f"shifted gamma: shape {fit.shape:.3g}, scale {fit.scale * 1e3:.3g} ms, "
+                      f"loc {fit.loc * 1e3:.3g} ms (KS {fit.ks_statistic:.3f})")
+    ax.set_xlabel("RTT (s)")
+    ax.set_ylabel("density (1/s)")
+    ax.set_title("RTT distribution (paper Fig. 4)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _plot_lateness(lateness_us: np.ndarray, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.hist(lateness_us, bins=200, color="tab:purple", log=True)
+    p99 = float(np.percentile(lateness_us, 99))
+    ax.axvline(p99, color="k", ls="--", lw=1, label=f"p99 {p99:.1f} µs")
+    ax.set_xlabel("tick lateness (µs)")
+    ax.set_ylabel("ticks")
+    ax.set_title(f"plant tick lateness ({lateness_us.size} ticks)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

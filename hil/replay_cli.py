@@ -1,0 +1,154 @@
+"""`hil replay FILE...`: analyse a recorded session (docs/replay.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from hil.errors import ConfigError
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("replay", help="analyse recorded sessions (MCAP files or directories)",
+                       description=__doc__)
+    p.add_argument("paths", nargs="+", metavar="FILE",
+                   help="MCAP recordings (one per node) or directories of them; merged")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.add_argument("--plot", metavar="DIR", help="write the paper's figures (PNG) here")
+    p.add_argument("--csv", metavar="DIR", help="write one CSV per topic here")
+    p.add_argument("--refit-design", action="store_true",
+                   help="run the design method on the fitted RTT model and compare")
+    p.add_argument("--resimulate", action="store_true",
+                   help="re-run the offline model with the recorded reference and delays")
+    p.add_argument("--rtt-quantum", type=float, default=0.0,
+                   help="quantisation of the recorded RTTs for the fit (s; default 0: exact)")
+    p.add_argument("--params", help="HydraulicParams TOML for --refit-design / --resimulate")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.replay import analyse, write_csv, write_plots
+
+    if not args.rtt_quantum >= 0:
+        raise ConfigError(f"--rtt-quantum must be >= 0 s, got {args.rtt_quantum!r}")
+    params = None
+    if args.params:
+        from hil.hydraulics.params import HydraulicParams
+
+        params = HydraulicParams.load(args.params)
+    report = analyse(args.paths, refit=args.refit_design, resim=args.resimulate,
+                     rtt_quantum=args.rtt_quantum, params=params)
+    written = []
+    if args.csv:
+        written += write_csv(report.session, args.csv)  # type: ignore[arg-type]
+    if args.plot:
+        written += write_plots(report, args.plot)
+    data = report.to_dict()
+    if args.json:
+        print(json.dumps(data, indent=2))
+    else:
+        _print_report(data)
+        for path in written:
+            print(f"wrote {path}")
+    return 0
+
+
+def _fmt(value: Any, scale: float = 1.0, digits: int = 4) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int | float):
+        return f"{value * scale:.{digits}g}"
+    return str(value)
+
+
+def _print_report(d: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    console.print(f"[bold]hil replay[/bold]: {', '.join(d['files'])} "
+                  f"({d['duration_s']:.3f} s, {sum(d['topics'].values())} messages)")
+    tr = d["tracking"]
+    if tr:
+        table = Table(title=f"tracking ({tr['source']}, {tr['steps']} steps)")
+        for col in ("step at (s)", "from → to (m)", "overshoot", "rise (s)", "settle 5 % (s)",
+                    "settle 2 % (s)", "steady-state error (m)"):
+            table.add_column(col, justify="right")
+        for st in tr["per_step"]:
+            table.add_row(_fmt(st["start_s"]), f"{st['before_m']:.4g} → {st['after_m']:.4g}",
+                          _fmt(st["overshoot"]), _fmt(st["rise_time_s"]),
+                          _fmt(st["settling_time_5_s"]), _fmt(st["settling_time_2_s"]),
+                          _fmt(st["steady_state_error_m"]))
+        table.add_row("all", "", _fmt(tr["overshoot"]), _fmt(tr["rise_time_s"]),
+                      _fmt(tr["settling_time_5_s"]), _fmt(tr["settling_time_2_s"]),
+                      _fmt(tr["steady_state_error_m"]))
+        console.print(table)
+        console.print(f"IAE {_fmt(tr['iae'])} m·s, u peak {_fmt(tr.get('u_peak'))}, "
+                      f"u rms {_fmt(tr.get('u_rms'))}, unstable: {_fmt(tr['unstable'])}")
+    rtt = d["rtt"]
+    if rtt:
+        fit = rtt["fit"]
+        console.print(
+            f"RTT: n {rtt['n']}, mean {_fmt(rtt['mean_s'], 1e3)} ms, p50 "
+            f"{_fmt(rtt['p50_s'], 1e3)} ms, p99 {_fmt(rtt['p99_s'], 1e3)} ms, max "
+            f"{_fmt(rtt['max_s'], 1e3)} ms"
+            + (f"; shifted gamma shape {_fmt(fit['shape'])}, scale {_fmt(fit['scale'], 1e3)} "
+               f"ms, loc {_fmt(fit['loc'], 1e3)} ms, KS {_fmt(fit['ks'], 1, 3)} "
+               f"(p {_fmt(fit['ks_pvalue'], 1, 3)})" if fit else ""))
+    ne = d["netem"]
+    if ne:
+        for name in ("uplink", "downlink"):
+            x = ne[name]
+            console.print(f"netem {name}: n {x['n']}, mean {_fmt(x['mean_s'], 1e3)} ms, p99 "
+                          f"{_fmt(x['p99_s'], 1e3)} ms, dropped {x['dropped']}")
+    ti = d["timing"]
+    if ti:
+        console.print(f"plant timing: {ti['ticks']} ticks, lateness p50 "
+                      f"{_fmt(ti['lateness_p50_us'])} µs, p99 {_fmt(ti['lateness_p99_us'])} µs, "
+                      f"max {_fmt(ti['lateness_max_us'])} µs, compute p99 "
+                      f"{_fmt(ti['compute_p99_us'])} µs, overruns {ti['overruns']}")
+    if d["watchdog"]:
+        console.print(f"watchdog: {d['watchdog']['trips']} trips, "
+                      f"{d['watchdog']['clears']} clears")
+    if d["rejected_frames"]:
+        rf = d["rejected_frames"]
+        console.print(f"rejected frames: {rf['total']} {json.dumps(rf['by_reason'])}")
+    if d["recorder"]:
+        console.print(f"recorder drops: {d['recorder']['dropped']}")
+    if d["refit"]:
+        _print_refit(console, d["refit"])
+    rs = d["resimulation"]
+    if rs:
+        console.print(f"resimulation ({rs['ticks']} ticks): position error max "
+                      f"{_fmt(rs['position_error_max_m'])} m, rms "
+                      f"{_fmt(rs['position_error_rms_m'])} m")
+    for w in d["warnings"]:
+        console.print(f"[yellow]warning[/yellow]: {w}")
+
+
+def _print_refit(console: Any, rf: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"design: session vs refitted RTT model (τ_nom "
+                        f"{rf['tau_nom_s'] * 1e3:.2f} ms, τ_max {rf['tau_max_s'] * 1e3:.2f} ms "
+                        f"= q{rf['tau_max_quantile']:g})")
+    table.add_column("")
+    table.add_column("session", justify="right")
+    table.add_column("redesigned", justify="right")
+    rows = [("kp", "kp", 1), ("ki", "ki", 1), ("kd", "kd", 1), ("b", "b", 1),
+            ("tau_sp (s)", "tau_sp", 1), ("omega0 (rad/s)", "omega0", 1), ("Ms", "ms", 1)]
+    margins = [("gain margin", "gain", 1), ("phase margin (deg)", "phase_deg", 1),
+               ("delay margin (ms)", "delay_margin_s", 1e3),
+               ("worst-gain delay margin (ms)", "delay_margin_worst_gain_s", 1e3)]
+    sess, new = rf["session"] or {}, rf["redesigned"]
+    for label, key, scale in rows:
+        table.add_row(label, _fmt(sess.get(key), scale), _fmt(new.get(key), scale))
+    for label, key, scale in margins:
+        table.add_row(label, _fmt(sess.get("margins", {}).get(key), scale),
+                      _fmt(new["margins"].get(key), scale))
+    table.add_row("robust up to τ_max", _fmt(sess.get("robust_to_tau_max")),
+                  _fmt(new["robust_to_tau_max"]))
+    console.print(table)
