@@ -250,14 +250,16 @@ def _columns(decoded: list[dict[str, Any]]) -> dict[str, np.ndarray]:
     names = list(fields)
     if not names:
         return {}
-    try:
-        # The common case, every message has every field: transpose at C speed.
-        getter = operator.itemgetter(*names)
-        rows = list(map(getter, decoded))
-        values = list(zip(*rows, strict=True)) if len(names) > 1 else [tuple(rows)]
-    except KeyError:
-        values = [tuple(m.get(name) for m in decoded) for name in names]
-    return {name: _column(col) for name, col in zip(names, values, strict=True)}
+    columns = {}
+    for name in names:
+        # One field at a time (a C-speed map when every message has it): transposing all
+        # rows at once, zip(*rows), is twice as slow on a million messages.
+        try:
+            values = list(map(operator.itemgetter(name), decoded))
+        except KeyError:
+            values = [m.get(name) for m in decoded]
+        columns[name] = _column(values)
+    return columns
 
 
 def _chunk_records(f: IO[bytes], offset: int) -> bytes:
