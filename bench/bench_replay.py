@@ -8,12 +8,14 @@ ratio), median of `--repeat`:
 
 - baseline: the official reader's plain iteration over the same file,
   `mcap.reader.make_reader(f).iter_messages()`, without JSON decoding;
-- `analyse(path)`: reading every topic into columns, JSON decoding, merging, tracking metrics
-  per step, the RTT statistics and shifted-gamma fit, timing, events, recorder counters.
+- `analyse(path, workers=W)`: reading every topic into columns, JSON decoding, merging,
+  tracking metrics per step, the RTT statistics and shifted-gamma fit, timing, events,
+  recorder counters; W reader processes (1: all in this process).
 
 Target: analyse <= 20 s for the 10-minute session.
 
-Run: .venv/bin/python bench/bench_replay.py [--minutes 10] [--repeat 3]
+Run: .venv/bin/python bench/bench_replay.py [--minutes 10] [--repeat 3] [--workers 1,2]
+[--session FILE]   (--session: reuse a file written before, skips the ~75 s of writing)
 """
 
 from __future__ import annotations
@@ -108,37 +110,53 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0, help="session length")
     parser.add_argument("--repeat", type=int, default=3, help="timed runs of each (median)")
+    parser.add_argument("--workers", default="1,2",
+                        help="reader processes of analyse() to time, comma-separated")
+    parser.add_argument("--session", help="reuse this session file instead of writing one")
     args = parser.parse_args()
+    workers = [int(w) for w in args.workers.split(",") if w.strip()]
     with tempfile.TemporaryDirectory(prefix="bench_replay_") as tmp:
-        path = Path(tmp) / "session.mcap"
-        t = time.perf_counter()
-        n = write_session(path, args.minutes)
-        print(f"wrote {n} messages ({args.minutes:g} min at 2 kHz), "
-              f"{path.stat().st_size / 1e6:.1f} MB, in {time.perf_counter() - t:.1f} s")
-        base, ours = [], []
+        if args.session:
+            path = Path(args.session)
+        else:
+            path = Path(tmp) / "session.mcap"
+            t = time.perf_counter()
+            n = write_session(path, args.minutes)
+            print(f"wrote {n} messages ({args.minutes:g} min at 2 kHz), "
+                  f"{path.stat().st_size / 1e6:.1f} MB, in {time.perf_counter() - t:.1f} s")
+        base: list[float] = []
+        ours: dict[int, list[float]] = {w: [] for w in workers}
         for _ in range(args.repeat):
             t = time.perf_counter()
             count = plain_iteration(path)
             base.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            report = analyse(path)
-            ours.append(time.perf_counter() - t)
+            for w in workers:
+                t = time.perf_counter()
+                report = analyse(path, workers=w)
+                ours[w].append(time.perf_counter() - t)
         assert sum(report.topics.values()) == count, (report.topics, count)
-        assert report.timing is not None and report.timing["ticks"] == int(
-            args.minutes * 60 * 2000)
-        b, o = statistics.median(base), statistics.median(ours)
-        print(f"baseline: official reader, plain iter_messages (no JSON): median {b:.2f} s "
-              f"({b / count * 1e6:.2f} µs/message), runs {', '.join(f'{x:.2f}' for x in base)}")
-        print(f"analyse(): read, decode, analyse:                       median {o:.2f} s "
-              f"({o / count * 1e6:.2f} µs/message), runs {', '.join(f'{x:.2f}' for x in ours)}")
-        print(f"ratio analyse / baseline: {o / b:.2f}")
-        limit = 20.0 * args.minutes / 10.0
-        print(f"target <= {limit:.1f} s: {'met' if o <= limit else 'NOT met'}")
+        assert report.timing is not None
+        assert report.timing["ticks"] == report.topics["/plant/timing"]
+        b = statistics.median(base)
+        limit = 20.0 * count / 2_580_000
+        print(f"{count} messages; runs interleaved; medians of {args.repeat}")
+        print(f"baseline: official reader, plain iter_messages (no JSON): {b:6.2f} s "
+              f"({b / count * 1e6:.2f} µs/message)  runs {_runs(base)}")
+        for w, times in ours.items():
+            o = statistics.median(times)
+            print(f"analyse(workers={w}): read, decode, analyse:         {o:6.2f} s "
+                  f"({o / count * 1e6:.2f} µs/message)  runs {_runs(times)}  "
+                  f"ratio to baseline {o / b:.2f}  target <= {limit:.1f} s "
+                  f"{'met' if o <= limit else 'NOT met'}")
         tr = report.tracking or {}
-        print(f"(sanity: {tr.get('steps')} steps, IAE {tr.get('iae'):.4g} m·s, RTT fit shape "
-              f"{report.rtt['fit']['shape']:.3f} vs 1.73)" if report.rtt and report.rtt["fit"]
-              else "")
+        fit = (report.rtt or {}).get("fit") or {}
+        print(f"(sanity: {tr.get('steps')} steps, IAE {tr.get('iae')} m·s, RTT fit shape "
+              f"{fit.get('shape')} vs 1.73)")
     return 0
+
+
+def _runs(times: list[float]) -> str:
+    return ", ".join(f"{x:.2f}" for x in times)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,13 +38,15 @@ import numpy as np
 from hil.errors import DesignError, HilError, RecordingError
 from hil.metrics import tracking_metrics
 from hil.profiles import Profile
-from hil.recording.read import TopicTable, read_metadata, read_tables
+from hil.recording.read import TopicTable, read_metadata, read_tables, recording_info
 
 __all__ = ["HeldProfile", "RecordedSession", "ReplayReport", "analyse", "load_recordings",
            "resolve_paths"]
 
 #: A dropped frame in the resimulation: a delay long enough never to arrive.
 NEVER_S = 1e6
+#: Sessions with at least this many messages are read by several processes.
+PARALLEL_MIN_MESSAGES = 400_000
 
 
 # ---- loading ---------------------------------------------------------------------------------
@@ -135,8 +139,43 @@ def _merge(topic: str, parts: list[TopicTable]) -> TopicTable:
         columns={n: np.concatenate([column(p, n) for p in parts])[order] for n in names})
 
 
-def load_recordings(paths: Any) -> RecordedSession:
+def _read_tasks(files: list[Path], workers: int) -> tuple[list[tuple[Path, list[str] | None]],
+                                                          int]:
+    """What each reader reads: (file, topics or None for all), and the messages in all files.
+    A large file's topics are split into `workers` groups of about equal message counts."""
+    tasks: list[tuple[Path, list[str] | None]] = []
+    total = 0
+    for path in files:
+        counts = recording_info(path).message_counts
+        n_file = sum(counts.values())
+        total += n_file
+        if workers < 2 or n_file < PARALLEL_MIN_MESSAGES:
+            tasks.append((path, None))
+            continue
+        groups: list[list[str]] = [[] for _ in range(workers)]
+        load = [0] * workers
+        for topic, n in sorted(counts.items(), key=lambda item: -item[1]):
+            k = load.index(min(load))
+            groups[k].append(topic)
+            load[k] += n
+        tasks.extend((path, g) for g in groups if g)
+    return tasks, total
+
+
+def _read_task(task: tuple[Path, list[str] | None]) -> dict[str, TopicTable]:
+    return read_tables(task[0], task[1])
+
+
+def load_recordings(paths: Any, *, workers: int | None = None) -> RecordedSession:
     """Read and merge recordings (files or directories, see `resolve_paths`).
+
+    Parameters
+    ----------
+    paths : path or list of paths
+    workers : int, optional
+        Reader processes for long sessions (JSON decoding is CPU-bound; default: the number
+        of CPUs, at most 4). Sessions under `PARALLEL_MIN_MESSAGES` messages are read in this
+        process.
 
     Raises
     ------
@@ -148,11 +187,19 @@ def load_recordings(paths: Any) -> RecordedSession:
     metadata: dict[str, dict[str, Any]] = {}
     file_metadata: dict[str, dict[str, dict[str, str]]] = {}
     for path in files:
-        meta = read_metadata(path)
+        meta = read_metadata(path)  # also refuses an unfinished file, before any work
         file_metadata[str(path)] = meta
         for name, record in meta.items():
             metadata.setdefault(name, {k: _decode(v) for k, v in record.items()})
-        for topic, table in read_tables(path).items():
+    workers = min(4, os.cpu_count() or 1) if workers is None else max(1, int(workers))
+    tasks, total = _read_tasks(files, workers)
+    if workers > 1 and len(tasks) > 1 and total >= PARALLEL_MIN_MESSAGES:
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks))) as pool:
+            results = list(pool.map(_read_task, tasks))
+    else:
+        results = [_read_task(task) for task in tasks]
+    for result in results:
+        for topic, table in result.items():
             if len(table):
                 per_topic.setdefault(topic, []).append(table)
     tables = {topic: _merge(topic, parts) for topic, parts in per_topic.items()}
@@ -651,7 +698,7 @@ def resimulate(s: RecordedSession, params: Any = None,
 # ---- the whole analysis ----------------------------------------------------------------------
 
 def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum: float = 0.0,
-            params: Any = None) -> ReplayReport:
+            params: Any = None, workers: int | None = None) -> ReplayReport:
     """Analyse a recorded session.
 
     Parameters
@@ -666,6 +713,8 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
         Quantisation of the recorded RTTs for the fit (s); 0: exact (the plant's own clock).
     params : HydraulicParams, optional
         The plant for `refit` and `resim` (default the shipped set).
+    workers : int, optional
+        Reader processes for long sessions (see `load_recordings`).
 
     Returns
     -------
@@ -676,7 +725,7 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
     RecordingError
         A missing or unfinished file (run `hil recover`).
     """
-    s = load_recordings(paths)
+    s = load_recordings(paths, workers=workers)
     warnings: list[str] = []
     counts = {topic: len(t) for topic, t in sorted(s.tables.items())}
     if s.tables:
