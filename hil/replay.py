@@ -443,11 +443,12 @@ def _events(s: RecordedSession, warnings: list[str], report: ReplayReport) -> No
                 node_stats[source] = parsed
         elif kind == "frame_rejected":
             key = (source, str(details[i]))
-            last_count[key] = max(last_count.get(key, 0), int(counts[i]))
+            n = int(counts[i]) if np.isfinite(counts[i]) else 1
+            last_count[key] = max(last_count.get(key, 0), n)
         elif kind in ("watchdog_trip", "watchdog_clear"):
             watchdog_events.append({"t_s": (int(ev.publish_time_ns[i]) - t0) * 1e-9,
                                     "source": source, "kind": kind, "detail": details[i]})
-        elif kind == "recorder_drop":
+        elif kind == "recorder_drop" and np.isfinite(counts[i]):
             recorder_drops += int(counts[i])
     trips = sum(e["kind"] == "watchdog_trip" for e in watchdog_events)
     stats_trips = [v.get("watchdog_trips") for v in node_stats.values()

@@ -8,6 +8,9 @@ from typing import Any
 
 from hil.errors import ConfigError
 
+#: Steps listed in the text report (all of them are in --json).
+MAX_STEP_ROWS = 20
+
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("replay", help="analyse recorded sessions (MCAP files or directories)",
@@ -74,14 +77,18 @@ def _print_report(d: dict[str, Any]) -> None:
     tr = d["tracking"]
     if tr:
         table = Table(title=f"tracking ({tr['source']}, {tr['steps']} steps)")
-        for col in ("step at (s)", "from → to (m)", "overshoot", "rise (s)", "settle 5 % (s)",
-                    "settle 2 % (s)", "steady-state error (m)"):
+        for col in ("step (s)", "from→to (m)", "overshoot", "rise (s)", "ts 5% (s)",
+                    "ts 2% (s)", "sse (m)"):
             table.add_column(col, justify="right")
-        for st in tr["per_step"]:
-            table.add_row(_fmt(st["start_s"]), f"{st['before_m']:.4g} → {st['after_m']:.4g}",
+        shown = tr["per_step"][:MAX_STEP_ROWS]
+        for st in shown:
+            table.add_row(_fmt(st["start_s"]), f"{st['before_m']:.4g}→{st['after_m']:.4g}",
                           _fmt(st["overshoot"]), _fmt(st["rise_time_s"]),
                           _fmt(st["settling_time_5_s"]), _fmt(st["settling_time_2_s"]),
                           _fmt(st["steady_state_error_m"]))
+        if len(tr["per_step"]) > len(shown):
+            table.add_row("…", f"{len(tr['per_step']) - len(shown)} more (--json)", "", "", "",
+                          "", "")
         table.add_row("all", "", _fmt(tr["overshoot"]), _fmt(tr["rise_time_s"]),
                       _fmt(tr["settling_time_5_s"]), _fmt(tr["settling_time_2_s"]),
                       _fmt(tr["steady_state_error_m"]))

@@ -349,6 +349,22 @@ def test_unfinished_file_says_run_hil_recover(sim_const: tuple[Path, dict[str, A
     assert "no such recording" in capsys.readouterr().err
 
 
+def test_recovered_file_gives_partial_results_and_says_so(
+        sim_const: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    from hil.recording import recover
+
+    data = sim_const[0].read_bytes()
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    recover(cut, tmp_path / "fixed.mcap")
+    d = analyse(tmp_path / "fixed.mcap").to_dict()
+    assert any("hil recover" in w for w in d["warnings"])
+    # what was flushed is analysed: a prefix of the session
+    assert 0 < d["topics"]["/plant/state"] < 4000
+    assert d["rtt"]["mean_s"] == pytest.approx(0.03, abs=1e-9)
+    assert d["tracking"]["samples"] > 0
+
+
 def test_files_open_with_the_official_reader(node_session: tuple[Path, dict[str, Any]]) -> None:
     # The replayed counts are the official reader's.
     directory = node_session[0]
