@@ -533,22 +533,23 @@ def refit_design(fit: Any, design: dict[str, Any] | None, params: Any = None) ->
     gain_range = result.plant.gain_range
     plant = DelayedPlant(result.plant.num, result.plant.den, result.tau_nom)
 
-    def summary(kp: float, ki: float, kd: float, extra: dict[str, Any]) -> dict[str, Any]:
-        loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd)
-        w = loop.grid()
-        ms = float(np.max(np.abs(1.0 / (1.0 + loop.response(w)))))
-        holds, worst, _ = exact_robust_stability(loop, result.tau_max, gain_range)
-        return {"kp": kp, "ki": ki, "kd": kd, **extra, "ms": ms,
-                "margins": _margins_dict(compute_margins(loop, gain_range)),
-                "robust_to_tau_max": holds, "worst_delay_margin_s": worst}
-
     tw = result.twodof
-    redesigned = summary(result.pid.kp, result.pid.ki, result.pid.kd,
-                         {"b": tw.b, "tau_sp": tw.tau_sp, "omega0": tw.omega0})
+    redesigned = {"kp": result.pid.kp, "ki": result.pid.ki, "kd": result.pid.kd, "b": tw.b,
+                  "tau_sp": tw.tau_sp, "omega0": tw.omega0, "ms": result.pid.ms_achieved,
+                  "margins": _margins_dict(result.margins),
+                  "robust_to_tau_max": result.robust.exact_holds,
+                  "worst_delay_margin_s": result.robust.exact_worst_delay_margin_s}
     session = None
     if design is not None and all(k in design for k in ("kp", "ki", "kd")):
-        session = summary(float(design["kp"]), float(design["ki"]), float(design["kd"]),
-                          {k: design.get(k) for k in ("b", "tau_sp", "omega0")})
+        # The session's gains on the design's own loop (no Fn), as the redesign's are.
+        kp, ki, kd = (float(design[k]) for k in ("kp", "ki", "kd"))
+        loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd)
+        ms = float(np.max(np.abs(1.0 / (1.0 + loop.response(loop.grid())))))
+        holds, worst, _ = exact_robust_stability(loop, result.tau_max, gain_range)
+        session = {"kp": kp, "ki": ki, "kd": kd,
+                   **{k: design.get(k) for k in ("b", "tau_sp", "omega0")}, "ms": ms,
+                   "margins": _margins_dict(compute_margins(loop, gain_range)),
+                   "robust_to_tau_max": holds, "worst_delay_margin_s": worst}
     return {"tau_nom_s": result.tau_nom, "tau_max_s": result.tau_max,
             "tau_max_quantile": result.tau_max_quantile, "gain_range": list(gain_range),
             "session": session, "redesigned": redesigned}
