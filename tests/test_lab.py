@@ -1,0 +1,34 @@
+"""`hil lab`: three real processes over real sockets, recordings, summary.json and plots."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hil.recording.read import recording_info
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", ["zenoh", "tcp"])
+def test_lab_session_writes_recordings_summary_and_plots(tmp_path: Path,
+                                                         transport: str) -> None:
+    out = tmp_path / "lab"
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "lab", "--transport", transport,
+                        "--duration", "8", "--no-live", "--out", str(out), "--seed", "5",
+                        "--delay", "gamma:shape=2,scale=0.01,loc=0.01"],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    for node in ("plant", "netem", "controller"):
+        info = recording_info(out / f"{node}.mcap")  # finished files: they have a summary
+        assert sum(info.message_counts.values()) > 0, node
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rtt"]["n"] > 300
+    assert 0.015 < summary["rtt"]["mean_s"] < 0.06
+    assert summary["timing"]["ticks"] > 8 * 2000 * 0.9
+    assert summary["tracking"]["overshoot"] is not None
+    assert summary["netem"]["n"] > 1000
+    assert list(out.glob("*.png")), "no plots"
