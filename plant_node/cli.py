@@ -73,7 +73,9 @@ def run(args: argparse.Namespace) -> int:
                      spin_ns=int(args.spin_us * 1e3))
     stop.attach(node.stop)
     # After the link's and recorder's threads exist: they keep the normal policy.
-    rt = configure_realtime(priority=args.rt_priority, cpu=args.cpu)
+    # A 50 µs switch interval: shorter than the spin before each deadline, so the loop has the
+    # GIL back from the recorder's thread by the time the tick starts.
+    rt = configure_realtime(priority=args.rt_priority, cpu=args.cpu, switch_interval_s=5e-5)
     if recorder is not None:
         recorder.add_metadata("realtime", rt)
     log.warning("plant: %s on %s, driver %s, session id %08x", session["link.transport"],
