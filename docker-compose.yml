@@ -6,6 +6,8 @@
 #
 # Recordings: ./recordings/$HIL_SESSION/{plant,netem,controller}.mcap (finished files also
 # after `docker-compose down`: SIGTERM makes every node close its recording).
+# The controller runs HIL_DURATION s; the plant and netem, started before it, linger 30 and
+# 15 s longer (--linger), so the session ends by itself with the plant the last to stop.
 x-node: &node
   build: .
   image: hydraulic-hil:latest
@@ -24,14 +26,12 @@ services:
     <<: *node
     command: [plant, --listen, "tcp/0.0.0.0:7400", --prefix, hil/plant,
               --record, "/recordings/${HIL_SESSION:-compose}/plant.mcap",
-              --health-file, /tmp/health]
+              --health-file, /tmp/health, --linger, "30"]
     networks: [plantnet]
     cap_add: [SYS_NICE]          # SCHED_FIFO for the 2 kHz loop (logged fallback without)
-    ulimits:
-      rtprio: 99
     healthcheck:
       test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
-      interval: 2s
+      interval: 1s
       timeout: 3s
       retries: 30
       start_period: 60s
@@ -41,14 +41,14 @@ services:
     command: [netem, --listen, "tcp/0.0.0.0:7401", --connect, "tcp/plant:7400",
               --plant-prefix, hil/plant, --controller-prefix, hil/controller,
               --record, "/recordings/${HIL_SESSION:-compose}/netem.mcap",
-              --health-file, /tmp/health]
+              --health-file, /tmp/health, --linger, "15"]
     networks: [plantnet, ctrlnet]
     depends_on:
       plant:
         condition: service_healthy
     healthcheck:
       test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
-      interval: 2s
+      interval: 1s
       timeout: 3s
       retries: 30
       start_period: 60s
@@ -64,7 +64,7 @@ services:
         condition: service_healthy
     healthcheck:
       test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
-      interval: 2s
+      interval: 1s
       timeout: 3s
       retries: 30
       start_period: 60s

@@ -14,6 +14,7 @@ from hil.config import (
     link_options,
     load_session,
     node_overrides,
+    run_duration,
     session_key,
     status_sink,
 )
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
                           key=session_key(session))
     stop.attach(node.stop)
     try:
-        stats = node.run(session["session.duration_s"], on_status=status_sink(args))
+        stats = node.run(run_duration(session, args), on_status=status_sink(args))
     finally:
         link.close()
         if recorder is not None:

@@ -207,6 +207,10 @@ def add_node_arguments(parser: Any) -> None:
                         help="print a JSON status line to stdout every 0.25 s (`hil lab`)")
     parser.add_argument("--health-file", help="touch this file with every status (for "
                                               "container healthchecks)")
+    parser.add_argument("--linger", type=float, default=0.0, metavar="S",
+                        help="run S seconds longer than the session duration (when that is "
+                             "> 0): compose starts the nodes one after another and lets the "
+                             "plant and netem outlast the controller")
 
 
 def node_overrides(args: Any, *, listen_key: str, connect_key: str) -> dict[str, Any]:
@@ -253,3 +257,9 @@ def status_sink(args: Any) -> Any:
             health.write_text(json.dumps(status))
 
     return sink
+
+
+def run_duration(session: SessionConfig, args: Any) -> float:
+    """How long this node runs: the session duration plus `--linger` (0 stays 0: forever)."""
+    duration = session["session.duration_s"]
+    return duration + max(0.0, getattr(args, "linger", 0.0) or 0.0) if duration > 0 else 0.0

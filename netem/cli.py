@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.clock import SystemClock
-from hil.config import add_node_arguments, load_session, status_sink
+from hil.config import add_node_arguments, load_session, run_duration, status_sink
 from hil.delay import netem_table, parse_delay
 from hil.errors import ConfigError
 from hil.rt import configure_realtime
@@ -190,7 +190,7 @@ def serve(session: Any, args: argparse.Namespace) -> int:
         # a full collection does not scan numpy's, scipy's and zenoh's objects (tens of ms).
         gc.collect()
         gc.freeze()
-        shim.run(session["session.duration_s"], on_status=status_sink(args))
+        shim.run(run_duration(session, args), on_status=status_sink(args))
     finally:
         if control is not None:
             control.close()

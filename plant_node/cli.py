@@ -14,6 +14,7 @@ from hil.config import (
     link_options,
     load_session,
     node_overrides,
+    run_duration,
     session_key,
     status_sink,
 )
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
                 session["link.plant_listen"] or "default endpoint", session["plant.driver"],
                 node.session_id)
     try:
-        stats = node.run(session["session.duration_s"],
+        stats = node.run(run_duration(session, args),
                          on_status=status_sink(args))
     finally:
         link.close()

@@ -48,10 +48,17 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
                HIL_SEED="3", HIL_SESSION="t", HIL_RECORDINGS=str(tmp_path))
     base = [*compose, "-p", project, "-f", str(ROOT / "docker-compose.yml")]
     try:
-        up = subprocess.run([*base, "up", "--build", "--abort-on-container-exit",
-                             "--exit-code-from", "plant"], env=env, capture_output=True,
-                            text=True, timeout=1200)
+        # No abort flags: the session must end by itself (controller after HIL_DURATION, then
+        # netem and the plant, which linger), and every node must exit cleanly.
+        up = subprocess.run([*base, "up", "--build"], env=env, capture_output=True, text=True,
+                            timeout=1200)
         assert up.returncode == 0, up.stdout[-3000:] + up.stderr[-3000:]
+        ids = subprocess.run([*base, "ps", "-q"], env=env, capture_output=True, text=True,
+                             check=True).stdout.split()
+        assert len(ids) == 3
+        codes = subprocess.run(["docker", "inspect", "--format", "{{.State.ExitCode}}", *ids],
+                               capture_output=True, text=True, check=True).stdout.split()
+        assert codes == ["0", "0", "0"], up.stdout[-3000:]
     finally:
         subprocess.run([*base, "down", "--remove-orphans"], env=env, capture_output=True,
                        timeout=300)
