@@ -69,6 +69,24 @@ services:
       retries: 30
       start_period: 60s
 
+  # Optional, zenoh only: `docker-compose --profile router --profile recorder up`.
+  router:
+    <<: *node
+    profiles: [router]
+    command: [zenoh-router, --listen, "tcp/0.0.0.0:7447",
+              --connect, "tcp/plant:7400,tcp/netem:7401", --linger, "30"]
+    networks: [plantnet, ctrlnet]
+    depends_on: [plant, netem]
+
+  bus-recorder:
+    <<: *node
+    profiles: [recorder]
+    command: [record-bus, --transport, zenoh, --prefix, hil,
+              --connect, "tcp/plant:7400,tcp/netem:7401", --linger, "15",
+              --record, "/recordings/${HIL_SESSION:-compose}/bus.mcap"]
+    networks: [plantnet, ctrlnet]
+    depends_on: [plant, netem]
+
 networks:
   plantnet: {}
   ctrlnet: {}

@@ -47,6 +47,8 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
     env = dict(os.environ, HIL_TRANSPORT=transport, HIL_DURATION="14", HIL_DELAY=delay,
                HIL_SEED="3", HIL_SESSION="t", HIL_RECORDINGS=str(tmp_path))
     base = [*compose, "-p", project, "-f", str(ROOT / "docker-compose.yml")]
+    if transport == "zenoh":  # and the optional bus recorder (a compose profile)
+        base += ["--profile", "recorder"]
     try:
         # No abort flags: the session must end by itself (controller after HIL_DURATION, then
         # netem and the plant, which linger), and every node must exit cleanly.
@@ -55,10 +57,10 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
         assert up.returncode == 0, up.stdout[-3000:] + up.stderr[-3000:]
         ids = subprocess.run([*base, "ps", "-q"], env=env, capture_output=True, text=True,
                              check=True).stdout.split()
-        assert len(ids) == 3
+        assert len(ids) == (4 if transport == "zenoh" else 3)
         codes = subprocess.run(["docker", "inspect", "--format", "{{.State.ExitCode}}", *ids],
                                capture_output=True, text=True, check=True).stdout.split()
-        assert codes == ["0", "0", "0"], up.stdout[-3000:]
+        assert set(codes) == {"0"}, up.stdout[-3000:]
     finally:
         subprocess.run([*base, "down", "--remove-orphans"], env=env, capture_output=True,
                        timeout=300)
@@ -70,6 +72,9 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
         assert len(plant[topic]) > 0, topic
     assert len(ctrl["/controller/command"]) > 500
     assert len(netem["/netem/delay"]) > 1000
+    if transport == "zenoh":
+        bus = read_tables(out / "bus.mcap")
+        assert len(bus["/bus/state"]) > 1000 and len(bus["/bus/command"]) > 100
     # measured RTT against the configured model
     rtt = plant["/link/rtt"]["rtt_s"]
     assert len(rtt) > 500

@@ -64,3 +64,26 @@ def test_two_processes_track_the_square_pulse(tmp_path: Path, transport: str) ->
     assert np.all(np.abs(x[after] - 0.15) < 5e-3)       # it followed the pulse up
     assert x[active].max() < 0.15 * 1.005 + 1e-3         # without overshoot
     assert len(rtt) > 300 and np.median(rtt["rtt_s"]) < 0.02  # no injected delay here
+
+
+@pytest.mark.slow
+def test_bus_recorder_records_the_frames_of_the_peers_it_joins(tmp_path: Path) -> None:
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    plant = subprocess.Popen([sys.executable, "-m", "plant_node", "--listen", ep,
+                              "--duration", "6", "--prefix", f"bus{port}/p",
+                              "--rt-priority", "0"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    bus = subprocess.Popen([sys.executable, "-m", "hil.cli", "record-bus", "--connect", ep,
+                            "--prefix", f"bus{port}", "--duration", "3",
+                            "--record", str(tmp_path / "bus.mcap")],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = bus.communicate(timeout=60)
+    plant.wait(timeout=60)
+    assert bus.returncode == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["final"]["frames"] > 1000
+    state = read_tables(tmp_path / "bus.mcap")["/bus/state"]
+    assert len(state) > 1000
+    assert set(state["key"]) == {f"bus{port}/p/state"}
+    assert np.all(np.diff(state["seq"]) > 0)
