@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,12 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from hil.clock import SystemClock  # noqa: E402
 from hil.recording.read import read_tables  # noqa: E402
 from hil.rt import Ticker, configure_realtime  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from hil.transport import free_tcp_port  # noqa: E402
 
 
 def bare_ticker(seconds: float, spin_us: float) -> np.ndarray:
@@ -42,7 +36,7 @@ def bare_ticker(seconds: float, spin_us: float) -> np.ndarray:
 
 
 def nodes(transport: str, seconds: float, tmp: Path, spin_us: float) -> dict:
-    port = free_port()
+    port = free_tcp_port()
     ep = f"127.0.0.1:{port}" if transport == "tcp" else f"tcp/127.0.0.1:{port}"
     plant = subprocess.Popen([sys.executable, "-m", "plant_node", "--transport", transport,
                               "--listen", ep, "--duration", str(seconds + 2), "--record",

@@ -27,7 +27,7 @@ import time
 import timeit
 
 from hil import wire
-from hil.transport import open_link
+from hil.transport import free_tcp_port, open_link
 
 STATE_SIZE = wire.FRAME_SIZES[wire.FrameType.STATE]
 COMMAND_SIZE = wire.FRAME_SIZES[wire.FrameType.COMMAND]
@@ -40,10 +40,6 @@ BASELINE = {"tcp": "tcp-raw", "tcp-link": "tcp-raw", "zenoh": "zenoh-raw",
             "zenoh-link": "zenoh-raw"}
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def zenoh_config(listen: str | None, connect: str | None):
@@ -171,7 +167,7 @@ def measure(kind: str, warmup: int, samples: int) -> list[int]:
     elif kind == "zenoh-raw":
         import zenoh
 
-        ep = f"tcp/127.0.0.1:{free_port()}"
+        ep = f"tcp/127.0.0.1:{free_tcp_port()}"
         with zenoh.open(zenoh_config(ep, None)) as session:
             sub = session.declare_subscriber("bench/pong")
             pub = session.declare_publisher("bench/ping", express=True)
@@ -189,8 +185,8 @@ def measure(kind: str, warmup: int, samples: int) -> list[int]:
                     rtts.append(time.perf_counter_ns() - t0)
     else:
         transport, _, variant = kind.partition("-")
-        ep = (f"127.0.0.1:{free_port()}" if transport == "tcp"
-              else f"tcp/127.0.0.1:{free_port()}")
+        ep = (f"127.0.0.1:{free_tcp_port()}" if transport == "tcp"
+              else f"tcp/127.0.0.1:{free_tcp_port()}")
         canned = wire.State(1, time.time_ns(), 0.05).encode()
         with open_link(transport, "plant", listen=ep) as link:
             proc = spawn(kind, ep)

@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,14 +26,11 @@ from typing import Any
 
 from hil.config import load_session
 from hil.errors import ConfigError
+from hil.transport import free_tcp_port
 
 NODES = ("plant", "netem", "controller")
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass
@@ -85,7 +81,7 @@ class Child:
 def build_children(session: Any, out: Path, args: argparse.Namespace) -> list[Child]:
     py = [sys.executable, "-m"]
     transport = session["link.transport"]
-    p_plant, p_netem = free_port(), free_port()
+    p_plant, p_netem = free_tcp_port(), free_tcp_port()
     if transport == "tcp":
         plant_ep, netem_ep = f"127.0.0.1:{p_plant}", f"127.0.0.1:{p_netem}"
     else:

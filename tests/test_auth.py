@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import random
-import socket
 import struct
 import subprocess
 import sys
@@ -19,19 +18,16 @@ import pytest
 
 from hil import wire
 from hil.recording.read import read_tables
+from hil.transport import free_tcp_port
 
 KEY = "6b" * 32
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.slow
 def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -> None:
-    ep = f"127.0.0.1:{free_port()}"
+    ep = f"127.0.0.1:{free_tcp_port()}"
     plant_env = dict(os.environ, HIL_KEY=KEY)
     rogue_env = {k: v for k, v in os.environ.items() if k != "HIL_KEY"}
     plant = subprocess.Popen(
@@ -54,7 +50,7 @@ def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -
 
 
 def test_the_keyed_controller_is_obeyed(tmp_path: Path) -> None:
-    ep = f"127.0.0.1:{free_port()}"
+    ep = f"127.0.0.1:{free_tcp_port()}"
     env = dict(os.environ, HIL_KEY=KEY)
     plant = subprocess.Popen(
         [sys.executable, "-m", "plant_node", "--transport", "tcp", "--listen", ep,

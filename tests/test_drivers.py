@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -13,19 +12,16 @@ from pathlib import Path
 import pytest
 
 from hil.recording.read import read_tables
+from hil.transport import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.slow
 def test_example_driver_runs_in_a_plant_process(tmp_path: Path) -> None:
-    ep = f"127.0.0.1:{free_port()}"
+    ep = f"127.0.0.1:{free_tcp_port()}"
     env = dict(os.environ, PYTHONPATH=str(ROOT / "examples"))
     plant = subprocess.Popen(
         [sys.executable, "-m", "plant_node", "--transport", "tcp", "--listen", ep,

@@ -4,7 +4,6 @@ pulse; the position tracks the reference, asserted on the recorded files."""
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -14,17 +13,12 @@ import numpy as np
 import pytest
 
 from hil.recording.read import read_tables
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from hil.transport import free_tcp_port
 
 
 def run_pair(tmp: Path, transport: str, extra_plant: list[str] | None = None,
              extra_ctrl: list[str] | None = None) -> tuple[dict, dict]:
-    port = free_port()
+    port = free_tcp_port()
     ep = f"127.0.0.1:{port}" if transport == "tcp" else f"tcp/127.0.0.1:{port}"
     prefix = ["--prefix", f"test/e2e{port}"] if transport == "zenoh" else []
     plant = subprocess.Popen(
@@ -68,7 +62,7 @@ def test_two_processes_track_the_square_pulse(tmp_path: Path, transport: str) ->
 
 @pytest.mark.slow
 def test_bus_recorder_records_the_frames_of_the_peers_it_joins(tmp_path: Path) -> None:
-    port = free_port()
+    port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     plant = subprocess.Popen([sys.executable, "-m", "plant_node", "--listen", ep,
                               "--duration", "6", "--prefix", f"bus{port}/p",

@@ -18,15 +18,11 @@ import pytest
 
 from hil import wire
 from hil.errors import FrameError, TransportError
-from hil.transport import BUILTIN, Link, open_link
+from hil.transport import BUILTIN, Link, free_tcp_port, open_link
 
 _channel = itertools.count()
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(pred: Callable[[], bool], *links: Link, timeout_s: float = 10.0) -> bool:
@@ -100,7 +96,7 @@ class TcpHarness(Harness):
     name = "tcp"
 
     def endpoints(self) -> tuple[dict, dict]:
-        ep = f"127.0.0.1:{free_port()}"
+        ep = f"127.0.0.1:{free_tcp_port()}"
         return {"listen": ep}, {"connect": ep, "backoff_initial_s": 0.01, "backoff_max_s": 0.1}
 
     def inject(self, plant: Link, chunks: list[bytes]) -> None:
@@ -116,7 +112,7 @@ class ZenohHarness(Harness):
     name = "zenoh"
 
     def endpoints(self) -> tuple[dict, dict]:
-        ep = f"tcp/127.0.0.1:{free_port()}"
+        ep = f"tcp/127.0.0.1:{free_tcp_port()}"
         prefix = f"hil/test{next(_channel)}"
         return {"listen": ep, "prefix": prefix}, {"connect": ep, "prefix": prefix}
 

@@ -14,10 +14,12 @@ from hil.transport.base import (
     Link,
     LinkCounters,
     available,
+    free_tcp_port,
     get_link_class,
     open_link,
     parse_host_port,
 )
 
 __all__ = ["BUILTIN", "DEFAULT_PREFIX", "ENTRY_POINT_GROUP", "ROLES", "Inbox", "Link",
-           "LinkCounters", "available", "get_link_class", "open_link", "parse_host_port"]
+           "LinkCounters", "available", "free_tcp_port", "get_link_class", "open_link",
+           "parse_host_port"]

@@ -297,6 +297,15 @@ def open_link(name: str, role: str, *, listen: str | list[str] | None = None,
         raise ConfigError(f"transport {name!r}: {e}") from e
 
 
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on `host` right now (for tests, benchmarks and `hil lab`)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
 def parse_host_port(endpoint: str, *, what: str = "endpoint") -> tuple[str, int]:
     """Split ``HOST:PORT`` (``[v6addr]:PORT`` for IPv6) with a clear error.
 
