@@ -349,6 +349,22 @@ def test_unfinished_file_says_run_hil_recover(sim_const: tuple[Path, dict[str, A
     assert "no such recording" in capsys.readouterr().err
 
 
+def test_recorder_drops_are_reported(tmp_path: Path) -> None:
+    # A queue of 8 and no pause: most of the burst is dropped, counted and recorded.
+    rec = Recorder(tmp_path / "drops.mcap", node="plant", queue_size=8)
+    with rec:
+        for k in range(2000):
+            rec.write("/link/rtt", {"seq": k + 1, "stamp_ns": T0 + k, "rtt_s": 0.03,
+                                    "command_seq": k + 1}, publish_time_ns=T0 + k, sequence=k)
+    dropped = rec.stats.total_dropped
+    assert dropped > 0
+    d = analyse(tmp_path / "drops.mcap").to_dict()
+    assert d["recorder"]["dropped"] == dropped
+    assert d["recorder"]["drop_events"] == dropped
+    assert d["rtt"]["n"] == 2000 - dropped
+    assert any("dropped" in w for w in d["warnings"])
+
+
 def test_recovered_file_gives_partial_results_and_says_so(
         sim_const: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
     from hil.recording import recover
