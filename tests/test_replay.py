@@ -269,6 +269,17 @@ def test_node_files_merged_from_a_directory(node_session: tuple[Path, dict[str, 
     assert d["netem"] is None and any("/netem/delay" in w for w in d["warnings"])
 
 
+def test_reader_processes_give_the_same_report(node_session: tuple[Path, dict[str, Any]],
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    import hil.replay
+
+    one = analyse(node_session[0], workers=1).to_dict()
+    monkeypatch.setattr(hil.replay, "PARALLEL_MIN_MESSAGES", 0)  # split even small files
+    tasks, _ = hil.replay._read_tasks(sorted(node_session[0].glob("*.mcap")), 2)
+    assert len(tasks) == 4  # each file's topics in two groups
+    assert analyse(node_session[0], workers=2).to_dict() == one
+
+
 def test_gamma_fit_recovers_the_generating_model(
         node_session: tuple[Path, dict[str, Any]]) -> None:
     d = analyse(node_session[0] / "plant.mcap").to_dict()
