@@ -53,12 +53,15 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "plant_listen": "",     # endpoint the plant listens on ("" = transport default)
         "controller_connect": "",
         "prefix": "hil/session",
+        "zenoh_mode": "peer",   # peer (no router needed) | client (to a router at connect)
     },
     "netem": {
         "delay": DEFAULT_DELAY_SPEC,  # round-trip delay model (docs/delay-models.md)
         "uplink_fraction": 0.5,
         "loss": "none",
-        "order": "ar1",         # how draws keep frame order on links that cannot reorder
+        "split": "rtt",         # netem: "rtt" (round trip on the downlink, against the echo
+                                # stamp) or an uplink fraction in [0, 1] (docs/netem.md)
+        "order": "auto",        # netem: fifo on TCP, independent on zenoh, or a process spec
         "listen": "",
         "connect": "",
     },
@@ -139,7 +142,10 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
         section, _, key = dotted.partition(".")
         if section not in data or key not in data[section]:
             raise ConfigError(f"{source}: unknown configuration key {dotted!r}")
-        data[section][key] = _coerce(dotted, value, DEFAULTS[section][key])
+        try:
+            data[section][key] = _coerce(dotted, value, DEFAULTS[section][key])
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
         sources[dotted] = source
 
     if path is not None:
@@ -172,6 +178,9 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
     if data["link"]["transport"] not in {"tcp", "zenoh", "loopback"}:
         raise ConfigError(f"link.transport must be tcp or zenoh, got "
                           f"{data['link']['transport']!r}")
+    if data["link"]["zenoh_mode"] not in {"peer", "client"}:
+        raise ConfigError(f"link.zenoh_mode must be 'peer' or 'client', got "
+                          f"{data['link']['zenoh_mode']!r}")
     if data["controller"]["mode"] not in {"periodic", "every-sample"}:
         raise ConfigError(f"controller.mode must be 'periodic' or 'every-sample', got "
                           f"{data['controller']['mode']!r}")
@@ -191,18 +200,27 @@ def add_node_arguments(parser: Any) -> None:
     parser.add_argument("--duration", type=float, help="seconds to run; 0 = until stopped")
     parser.add_argument("--record", help="MCAP file to record to")
     parser.add_argument("--prefix", help="zenoh key prefix of the session")
+    parser.add_argument("--zenoh-mode", choices=["peer", "client"],
+                        help="zenoh session mode (client: to a router at --connect)")
     parser.add_argument("--seed", type=int)
+    parser.add_argument("--status", action="store_true",
+                        help="print a JSON status line to stdout every 0.25 s (`hil lab`)")
+    parser.add_argument("--health-file", help="touch this file with every status (for "
+                                              "container healthchecks)")
 
 
 def node_overrides(args: Any, *, listen_key: str, connect_key: str) -> dict[str, Any]:
     return {"link.transport": args.transport, listen_key: args.listen,
             connect_key: args.connect, "session.duration_s": args.duration,
-            "link.prefix": args.prefix, "session.seed": args.seed}
+            "link.prefix": args.prefix, "session.seed": args.seed,
+            "link.zenoh_mode": getattr(args, "zenoh_mode", None)}
 
 
 def link_options(session: SessionConfig) -> dict[str, Any]:
     """Back-end options of `hil.transport.open_link` that come from the session."""
-    return {"prefix": session["link.prefix"]} if session["link.transport"] == "zenoh" else {}
+    if session["link.transport"] != "zenoh":
+        return {}
+    return {"prefix": session["link.prefix"], "mode": session["link.zenoh_mode"]}
 
 
 def session_key(session: SessionConfig) -> bytes | None:
@@ -217,3 +235,21 @@ def session_key(session: SessionConfig) -> bytes | None:
     if len(key) < 16:
         raise ConfigError(f"session.key must be at least 16 bytes, got {len(key)}")
     return key
+
+
+def status_sink(args: Any) -> Any:
+    """The node's `on_status` callback from `--status` / `--health-file`, or None."""
+    import json
+    from pathlib import Path
+
+    if not (args.status or args.health_file):
+        return None
+    health = Path(args.health_file) if args.health_file else None
+
+    def sink(status: dict[str, Any]) -> None:
+        if args.status:
+            print(json.dumps(status), flush=True)
+        if health is not None:
+            health.write_text(json.dumps(status))
+
+    return sink
