@@ -42,9 +42,11 @@ def _get(d: dict[str, Any], dotted: str) -> Any:
 
 @pytest.fixture(scope="module")
 def sim_gamma(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
-    """`hil sim --record` over the paper's gamma RTT, and what `hil sim --json` printed."""
+    """`hil sim --record` over the paper's gamma RTT, and what `hil sim --json` printed: 7 s,
+    so that the pulse's fall (at 3.5 s) is followed by as long a segment as its rise."""
     path = tmp_path_factory.mktemp("sim") / "gamma.mcap"
-    code, out = _run(["sim", "--seed", "3", "--record", str(path), "--json"])
+    code, out = _run(["sim", "--seed", "3", "--duration", "7", "--record", str(path),
+                      "--json"])
     assert code == 0
     return path, json.loads(out)
 
@@ -71,7 +73,7 @@ def node_session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[s
     directory = tmp_path_factory.mktemp("nodes")
     n_ticks, ratio = 8000, PERIOD_NS // TICK_NS
     reference = np.where((np.arange(n_ticks // ratio) >= 50) & (np.arange(n_ticks // ratio)
-                                                               < 250), 0.15, 0.05)
+                                                               < 200), 0.15, 0.05)
     # A first-order response to the reference, 0.2 s time constant.
     position = np.empty(n_ticks)
     x = 0.05
@@ -198,7 +200,7 @@ def test_const_rtt_recording(sim_const: tuple[Path, dict[str, Any]]) -> None:
 def test_resimulation_reproduces_a_sim_recording(sim_gamma: tuple[Path, dict[str, Any]]) -> None:
     r = analyse(sim_gamma[0], resim=True).resimulation
     assert r is not None
-    assert r["ticks"] == 12000
+    assert r["ticks"] == 14000
     assert r["position_error_max_m"] < 1e-6
     assert r["command_error_max"] < 1e-9
 
@@ -261,7 +263,7 @@ def test_node_files_merged_from_a_directory(node_session: tuple[Path, dict[str, 
     # the reference (controller file) is held onto the plant's stamps (plant file)
     tr = d["tracking"]
     assert tr["source"] == "/plant/state" and tr["steps"] == 2
-    assert [s["start_s"] for s in tr["per_step"]] == pytest.approx([0.5, 2.5])
+    assert [s["start_s"] for s in tr["per_step"]] == pytest.approx([0.5, 2.0])
     assert tr["overshoot"] == 0.0
     # first order, 0.2 s: 5 % band after 3 time constants, 10-90 % rise 2.2 time constants
     assert tr["settling_time_5_s"] == pytest.approx(0.6, abs=0.002)
