@@ -632,8 +632,21 @@ def resimulate(s: RecordedSession, params: Any = None,
         warnings.append(f"resimulation: no tick in the session metadata, using the median "
                         f"sample interval {given['tick_s']:.6g} s")
     tick = float(given["tick_s"])
-    n_ticks = int(seq.max())
     ratio = round(controller.period_s / tick)
+    # The simulation starts with the controller's first period (the nodes may start apart:
+    # the plant idles until commands come) and ends with its last.
+    ref_t, ref_v = reference
+    cmd = s.table("/controller/command")
+    ctrl_t = cmd.publish_time_ns if cmd is not None else ref_t
+    # Where the controller's first and last periods fall among the plant's ticks: by the
+    # plant's stamps, since a late plant (overruns) is behind its nominal tick times.
+    at = np.minimum(np.searchsorted(state.publish_time_ns, [ctrl_t.min(), ctrl_t.max()]),
+                    len(seq) - 1)
+    offset = int(seq[at[0]]) - 1
+    n_ticks = min(int(seq.max()) - offset, int(seq[at[1]]) - offset + ratio)
+    if n_ticks < ratio:
+        raise RecordingError("cannot resimulate: the plant recorded less than one controller "
+                             "period while the controller ran")
     n_ctrl = (n_ticks + ratio - 1) // ratio
 
     # The channel: uplink frame_seq = the sample's seq (sample k at tick k-1), downlink
@@ -643,9 +656,9 @@ def resimulate(s: RecordedSession, params: Any = None,
     delay = np.where(np.asarray(netem["dropped"], dtype=bool), NEVER_S,
                      np.asarray(netem["delay_s"], dtype=float))
     channel = []
-    for name, n in (("uplink", n_ticks), ("downlink", n_ctrl)):
+    for name, n, shift in (("uplink", n_ticks, offset), ("downlink", n_ctrl, 0)):
         sel = direction == name
-        d = _by_seq(delay[sel], frame_seq[sel], n)
+        d = _by_seq(delay[sel], frame_seq[sel] - shift, n)
         gap = ~np.isfinite(d)
         if gap.all():
             raise RecordingError(f"cannot resimulate: /netem/delay has no {name} frames")
@@ -656,11 +669,9 @@ def resimulate(s: RecordedSession, params: Any = None,
             d[gap] = fill
         channel.append(d[None, :])
 
-    # The reference on the simulation's period grid, from the first tick's stamp.
-    tick0_ns = int(state.publish_time_ns[0]) - int(seq[0] - 1) * round(tick * 1e9)
-    ref_t, ref_v = reference
+    # The reference on the simulation's period grid, from its first period.
     period = controller.period_s
-    times = np.round((ref_t - tick0_ns) * 1e-9 / period) * period
+    times = np.round((ref_t - int(ctrl_t.min())) * 1e-9 / period) * period
     times, first = np.unique(times, return_index=True)
     profile = HeldProfile(times, ref_v[first], name=f"{len(times)} recorded samples")
 
@@ -679,16 +690,15 @@ def resimulate(s: RecordedSession, params: Any = None,
         tf = (lin.num, lin.den)
     result = simulate(controller, settings, params=params, linear_tf=tf,
                       channel=(channel[0], channel[1]), profile=profile)
-    recorded = _by_seq(np.asarray(state["position_m"], dtype=float), seq, n_ticks)
+    recorded = _by_seq(np.asarray(state["position_m"], dtype=float), seq - offset, n_ticks)
     err = result.position[0] - recorded
     err = err[np.isfinite(err)]
     out: dict[str, Any] = {
-        "ticks": int(err.size), "periods": n_ctrl,
+        "ticks": int(err.size), "periods": n_ctrl, "start_s": offset * tick,
         "position_error_max_m": float(np.abs(err).max()) if err.size else None,
         "position_error_rms_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
         "settings": {"tick_s": tick, "seed": settings.seed, "plant": kind,
                      "integrator": settings.integrator, "substeps": settings.substeps}}
-    cmd = s.table("/controller/command")
     if cmd is not None and "u" in cmd.columns:
         cseq = np.asarray(cmd["seq"], dtype=np.int64)
         du = result.command_u[0] - _by_seq(np.asarray(cmd["u"], dtype=float), cseq, n_ctrl)

@@ -214,6 +214,33 @@ def test_resimulation_uses_the_recorded_delays(sim_gamma: tuple[Path, dict[str, 
     assert r["position_error_max_m"] > 1e-4
 
 
+def test_resimulation_starts_with_the_controller(
+        sim_gamma: tuple[Path, dict[str, Any]]) -> None:
+    # The same session with the plant started 0.5 s before the controller: 1000 idle samples
+    # first, every later sample (and its uplink frame) numbered 1000 higher.
+    from hil.recording.read import TopicTable
+
+    s = load_recordings(sim_gamma[0])
+    st, pad = s.tables["/plant/state"], 1000
+    cols = {}
+    for name, col in st.columns.items():
+        first = col[:1].repeat(pad)
+        cols[name] = np.concatenate([first, col])
+    cols["seq"] = np.arange(1, len(st) + pad + 1)
+    cols["position_m"][:pad] = st.columns["position_m"][0]
+    stamps = np.concatenate([st.publish_time_ns[0] - np.arange(pad, 0, -1) * TICK_NS,
+                             st.publish_time_ns])
+    s.tables["/plant/state"] = TopicTable("/plant/state", stamps, stamps, cols["seq"], cols)
+    net = s.tables["/netem/delay"]
+    up = net.columns["direction"] == "uplink"
+    net.columns["frame_seq"] = np.where(up, net.columns["frame_seq"] + pad,
+                                        net.columns["frame_seq"])
+    r = resimulate(s)
+    assert r["start_s"] == pytest.approx(0.5)
+    assert r["ticks"] == 14000
+    assert r["position_error_max_m"] < 1e-6
+
+
 def test_refit_design_prints_both_designs(sim_gamma: tuple[Path, dict[str, Any]]) -> None:
     code, out = _run(["replay", str(sim_gamma[0]), "--refit-design", "--json"])
     assert code == 0
