@@ -221,6 +221,8 @@ class ReplayReport:
     duration_s : float
         From the first to the last log time.
     tracking, rtt, netem, timing, watchdog, rejected_frames, recorder : dict or None
+    node_stats : dict or None
+        Each node's final "stats" event (by source), as the node wrote it.
     design : dict or None
         The controller configuration the session ran with (metadata "design").
     refit : dict or None
@@ -276,10 +278,10 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
-def _stats(x: np.ndarray, unit: str, scale: float = 1.0) -> dict[str, float | None]:
+def _stats(x: np.ndarray, unit: str) -> dict[str, float | None]:
     """mean, std, min, p50, p95, p99, max of the finite values, keys suffixed with the unit."""
     x = np.asarray(x, dtype=float)
-    x = x[np.isfinite(x)] * scale
+    x = x[np.isfinite(x)]
     names = ("mean", "std", "min", "p50", "p95", "p99", "max")
     if x.size == 0:
         return {f"{n}_{unit}": None for n in names}
