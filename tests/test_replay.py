@@ -42,9 +42,11 @@ def _get(d: dict[str, Any], dotted: str) -> Any:
 
 @pytest.fixture(scope="module")
 def sim_gamma(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
-    """`hil sim --record` over the paper's gamma RTT, and what `hil sim --json` printed."""
+    """`hil sim --record` over the paper's gamma RTT, and what `hil sim --json` printed: 7 s,
+    so that the pulse's fall (at 3.5 s) is followed by as long a segment as its rise."""
     path = tmp_path_factory.mktemp("sim") / "gamma.mcap"
-    code, out = _run(["sim", "--seed", "3", "--record", str(path), "--json"])
+    code, out = _run(["sim", "--seed", "3", "--duration", "7", "--record", str(path),
+                      "--json"])
     assert code == 0
     return path, json.loads(out)
 
@@ -71,7 +73,7 @@ def node_session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[s
     directory = tmp_path_factory.mktemp("nodes")
     n_ticks, ratio = 8000, PERIOD_NS // TICK_NS
     reference = np.where((np.arange(n_ticks // ratio) >= 50) & (np.arange(n_ticks // ratio)
-                                                               < 250), 0.15, 0.05)
+                                                               < 200), 0.15, 0.05)
     # A first-order response to the reference, 0.2 s time constant.
     position = np.empty(n_ticks)
     x = 0.05
@@ -198,7 +200,7 @@ def test_const_rtt_recording(sim_const: tuple[Path, dict[str, Any]]) -> None:
 def test_resimulation_reproduces_a_sim_recording(sim_gamma: tuple[Path, dict[str, Any]]) -> None:
     r = analyse(sim_gamma[0], resim=True).resimulation
     assert r is not None
-    assert r["ticks"] == 12000
+    assert r["ticks"] == 14000
     assert r["position_error_max_m"] < 1e-6
     assert r["command_error_max"] < 1e-9
 
@@ -210,6 +212,33 @@ def test_resimulation_uses_the_recorded_delays(sim_gamma: tuple[Path, dict[str, 
     net.columns["delay_s"] = net.columns["delay_s"] * 2.0
     r = resimulate(s)
     assert r["position_error_max_m"] > 1e-4
+
+
+def test_resimulation_starts_with_the_controller(
+        sim_gamma: tuple[Path, dict[str, Any]]) -> None:
+    # The same session with the plant started 0.5 s before the controller: 1000 idle samples
+    # first, every later sample (and its uplink frame) numbered 1000 higher.
+    from hil.recording.read import TopicTable
+
+    s = load_recordings(sim_gamma[0])
+    st, pad = s.tables["/plant/state"], 1000
+    cols = {}
+    for name, col in st.columns.items():
+        first = col[:1].repeat(pad)
+        cols[name] = np.concatenate([first, col])
+    cols["seq"] = np.arange(1, len(st) + pad + 1)
+    cols["position_m"][:pad] = st.columns["position_m"][0]
+    stamps = np.concatenate([st.publish_time_ns[0] - np.arange(pad, 0, -1) * TICK_NS,
+                             st.publish_time_ns])
+    s.tables["/plant/state"] = TopicTable("/plant/state", stamps, stamps, cols["seq"], cols)
+    net = s.tables["/netem/delay"]
+    up = net.columns["direction"] == "uplink"
+    net.columns["frame_seq"] = np.where(up, net.columns["frame_seq"] + pad,
+                                        net.columns["frame_seq"])
+    r = resimulate(s)
+    assert r["start_s"] == pytest.approx(0.5)
+    assert r["ticks"] == 14000
+    assert r["position_error_max_m"] < 1e-6
 
 
 def test_refit_design_prints_both_designs(sim_gamma: tuple[Path, dict[str, Any]]) -> None:
@@ -261,12 +290,23 @@ def test_node_files_merged_from_a_directory(node_session: tuple[Path, dict[str, 
     # the reference (controller file) is held onto the plant's stamps (plant file)
     tr = d["tracking"]
     assert tr["source"] == "/plant/state" and tr["steps"] == 2
-    assert [s["start_s"] for s in tr["per_step"]] == pytest.approx([0.5, 2.5])
+    assert [s["start_s"] for s in tr["per_step"]] == pytest.approx([0.5, 2.0])
     assert tr["overshoot"] == 0.0
     # first order, 0.2 s: 5 % band after 3 time constants, 10-90 % rise 2.2 time constants
     assert tr["settling_time_5_s"] == pytest.approx(0.6, abs=0.002)
     assert tr["rise_time_s"] == pytest.approx(0.2 * np.log(9), abs=0.002)
     assert d["netem"] is None and any("/netem/delay" in w for w in d["warnings"])
+
+
+def test_reader_processes_give_the_same_report(node_session: tuple[Path, dict[str, Any]],
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    import hil.replay
+
+    one = analyse(node_session[0], workers=1).to_dict()
+    monkeypatch.setattr(hil.replay, "PARALLEL_MIN_MESSAGES", 0)  # split even small files
+    tasks, _ = hil.replay._read_tasks(sorted(node_session[0].glob("*.mcap")), 2)
+    assert len(tasks) == 4  # each file's topics in two groups
+    assert analyse(node_session[0], workers=2).to_dict() == one
 
 
 def test_gamma_fit_recovers_the_generating_model(
@@ -347,6 +387,22 @@ def test_unfinished_file_says_run_hil_recover(sim_const: tuple[Path, dict[str, A
     assert "hil recover" in err and str(cut) in err
     assert main(["replay", str(tmp_path / "missing.mcap")]) == 2
     assert "no such recording" in capsys.readouterr().err
+
+
+def test_recorder_drops_are_reported(tmp_path: Path) -> None:
+    # A queue of 8 and no pause: most of the burst is dropped, counted and recorded.
+    rec = Recorder(tmp_path / "drops.mcap", node="plant", queue_size=8)
+    with rec:
+        for k in range(2000):
+            rec.write("/link/rtt", {"seq": k + 1, "stamp_ns": T0 + k, "rtt_s": 0.03,
+                                    "command_seq": k + 1}, publish_time_ns=T0 + k, sequence=k)
+    dropped = rec.stats.total_dropped
+    assert dropped > 0
+    d = analyse(tmp_path / "drops.mcap").to_dict()
+    assert d["recorder"]["dropped"] == dropped
+    assert d["recorder"]["drop_events"] == dropped
+    assert d["rtt"]["n"] == 2000 - dropped
+    assert any("dropped" in w for w in d["warnings"])
 
 
 def test_recovered_file_gives_partial_results_and_says_so(
