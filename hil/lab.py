@@ -65,7 +65,9 @@ class Child:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
-    def stop(self, timeout_s: float = 10.0) -> int | None:
+    def stop(self, timeout_s: float = 30.0) -> int | None:
+        """SIGTERM, then wait: a node finishes its recording before it exits, which takes a
+        while on a loaded machine. SIGKILL only after `timeout_s`."""
         if self.proc is None:
             return None
         if self.proc.poll() is None:

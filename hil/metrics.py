@@ -43,8 +43,8 @@ class StepSegment:
 def find_steps(reference: np.ndarray, step_threshold: float = 1e-3) -> list[StepSegment]:
     """Segments of a (1-D) reference that start with a jump larger than the threshold.
 
-    A last segment cut short by the end of the record (shorter than every segment before it)
-    is left out: it had no time to settle, which says nothing about the loop."""
+    A last segment cut short by the end of the record (shorter than half of every segment
+    before it) is left out: it had no time to settle, which says nothing about the loop."""
     r = np.asarray(reference, dtype=float)
     jumps = np.flatnonzero(np.abs(np.diff(r)) > step_threshold) + 1
     segments = []
@@ -53,7 +53,7 @@ def find_steps(reference: np.ndarray, step_threshold: float = 1e-3) -> list[Step
         segments.append(StepSegment(int(start), stop, float(r[start - 1]), float(r[start])))
     if len(segments) >= 2:
         last = segments[-1]
-        if last.stop - last.start < min(g.stop - g.start for g in segments[:-1]):
+        if 2 * (last.stop - last.start) < min(g.stop - g.start for g in segments[:-1]):
             segments.pop()
     return segments
 
