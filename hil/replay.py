@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from hil.errors import DesignError, HilError, RecordingError
+from hil.jsonsafe import json_safe
 from hil.metrics import tracking_metrics
 from hil.profiles import Profile
 from hil.recording.read import TopicTable, read_metadata, read_tables, recording_info
@@ -259,23 +260,9 @@ class ReplayReport:
         keys = ("files", "topics", "duration_s", "tracking", "rtt", "netem", "timing",
                 "watchdog", "rejected_frames", "recorder", "node_stats", "design", "refit",
                 "resimulation", "warnings")
-        return _clean({k: getattr(self, k) for k in keys})
+        return json_safe({k: getattr(self, k) for k in keys})
 
 
-def _clean(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.ndarray):
-        return _clean(obj.tolist())
-    return obj
 
 
 def _stats(x: np.ndarray, unit: str) -> dict[str, float | None]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from hil.design.rtt import GammaFit
 from hil.design.twodof import StepResponse, TwoDof
 from hil.errors import ConfigError
 from hil.hydraulics.linearize import Linearisation
+from hil.jsonsafe import json_safe
 
 
 @dataclass(frozen=True)
@@ -130,7 +130,7 @@ class DesignResult:
         r = self.robust
         p = self.pid
         tw = self.twodof
-        return _clean({
+        return json_safe({
             "version": __version__,
             "plant": plant,
             "delay": {
@@ -243,16 +243,3 @@ def _num(v: float) -> str:
     return repr(float(v))
 
 
-def _clean(obj: Any) -> Any:
-    """Plain floats/ints/bools; non-finite numbers as None (JSON has no inf/nan)."""
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    return obj
