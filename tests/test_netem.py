@@ -335,9 +335,9 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
 # -- zenoh ---------------------------------------------------------------------------------------
 
 def test_zenoh_bridge_delays_and_forwards() -> None:
+    from hil.transport import free_tcp_port as free_port
     from hil.transport.base import DEFAULT_PREFIX  # noqa: F401  (zenoh imported lazily)
     from netem.zenoh_bridge import ZenohBridge
-    from tests.test_transport_contract import free_port
 
     p_plant, p_netem = free_port(), free_port()
     tag = f"test/netem{p_plant}"
@@ -388,7 +388,7 @@ def test_export_tc_matches_hil_delay(tmp_path: Path) -> None:
 
 
 def test_cli_status_control_and_clean_stop(tmp_path: Path) -> None:
-    from tests.test_transport_contract import free_port
+    from hil.transport import free_tcp_port as free_port
 
     plant = open_link("tcp", "plant", listen="127.0.0.1:0")
     port, control = free_port(), free_port()

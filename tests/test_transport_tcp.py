@@ -6,8 +6,9 @@ import random
 import socket
 
 import pytest
-from test_transport_contract import command, free_port, state, wait_until
+from test_transport_contract import command, state, wait_until
 
+from hil.transport import free_tcp_port as free_port
 from hil.transport import open_link
 
 

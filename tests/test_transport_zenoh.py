@@ -7,9 +7,10 @@ import sys
 import threading
 
 import pytest
-from test_transport_contract import ZenohHarness, free_port, state, wait_until
+from test_transport_contract import ZenohHarness, state, wait_until
 
 from hil import wire
+from hil.transport import free_tcp_port as free_port
 from hil.transport import open_link
 
 
