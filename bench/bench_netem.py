@@ -6,12 +6,18 @@ For each transport, in one run of this script:
    (2,000 round trips/s): the KS distance of the RTTs the plant measured (its /link/rtt
    topic) from the model's CDF, and the shim's release error (actual - scheduled release,
    from its /netem/delay topic);
+   These sessions run longer (--model-seconds): an in-order path at 2 kHz decorrelates only
+   over ~40 round trips, so the same KS noise needs more of them (docs/netem.md), and a loaded
+   host slows the controller's answers; the first 10,000 are reported too, and next to each KS the median a perfect sampler shows at that
+   count (independent draws for zenoh, the exact in-order path for tcp);
 2. `const:0` through the shim and 3. a direct plant <-> controller connection: the shim's own
    added latency (RTT medians and means, ratio and difference).
 
     .venv/bin/python bench/bench_netem.py [--seconds 6] [--transport tcp zenoh]
 
-About 10 s per session, six sessions. Prints a table and one JSON line.
+About 10 s per session (30 s for the model sessions), six sessions, plus 2 s measuring
+how late a sleeping real-time thread wakes on this host (the floor of any release error).
+Prints one line per transport and one JSON line.
 """
 
 from __future__ import annotations
@@ -64,7 +70,8 @@ def _stop(proc: subprocess.Popen[str]) -> str:
     return out
 
 
-def session(tmp: Path, transport: str, delay: str | None, seconds: float) -> dict:
+def session(tmp: Path, transport: str, delay: str | None, seconds: float,
+            netem_args: tuple[str, ...] = ()) -> dict:
     """One session; `delay` None means a direct connection (no shim)."""
     py = [sys.executable, "-m"]
     p_plant, p_netem = free_port(), free_port()
@@ -86,7 +93,7 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float) -> dic
                       "--connect", _ep(transport, p_plant), "--duration", "0", "--seed", "1",
                       "--record", str(tmp / "netem.mcap"), "--delay", delay,
                       "--plant-prefix", f"{tag}/plant", "--controller-prefix",
-                      f"{tag}/controller"],
+                      f"{tag}/controller", *netem_args],
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             _wait_port(p_netem)
             target = p_netem
@@ -112,14 +119,57 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float) -> dic
     return out
 
 
+def host_wakeup_latency_us(seconds: float = 2.0) -> dict[str, float]:
+    """How late a thread sleeping 0.5 ms wakes on this host (SCHED_FIFO when permitted)."""
+    code = (
+        "import os, time, json\n"
+        "try:\n os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))\n"
+        "except OSError:\n pass\n"
+        f"end = time.monotonic() + {seconds}; lat = []\n"
+        "while time.monotonic() < end:\n"
+        " t = time.monotonic_ns(); time.sleep(0.0005)\n"
+        " lat.append((time.monotonic_ns() - t - 500000) / 1e3)\n"
+        "print(json.dumps(lat))\n")
+    lat = np.array(json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True,
+                                             text=True, check=True).stdout))
+    return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+            "max": float(lat.max())}
+
+
+def ideal_ks(model, n: int, *, ordered: bool, seeds: int = 20) -> float:
+    """Median KS distance of `n` perfect draws: independent, or the exact in-order (fifo)
+    path at the 2 kHz publish interval."""
+    from hil.delay import make_process
+
+    out = []
+    for seed in range(seeds):
+        rng = np.random.default_rng(seed)
+        if ordered:
+            path = make_process(model, "fifo", seed=rng, interval_s=0.0005).sample_path(
+                np.arange(n) * 0.0005)
+        else:
+            path = model.sample(rng, n)
+        out.append(stats.kstest(path, model.cdf).statistic)
+    return float(np.median(out))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=6.0, help="controller run per session")
+    ap.add_argument("--seconds", type=float, default=5.0,
+                    help="controller run of the zero-delay and direct sessions")
+    ap.add_argument("--model-seconds", type=float, default=25.0,
+                    help="controller run of the model sessions: at least 10,000 round trips "
+                         "when the loaded host lets the controller answer only ~500/s, and an "
+                         "in-order path needs more for the same KS noise (docs/netem.md)")
     ap.add_argument("--transport", nargs="+", default=["tcp", "zenoh"])
     args = ap.parse_args()
     model = parse_delay(DEFAULT_DELAY_SPEC)
-    results = {}
+    floor = host_wakeup_latency_us()
+    print(f"host: a SCHED_FIFO thread sleeping 0.5 ms wakes late by p50 {floor['p50']:.0f} us, "
+          f"p99 {floor['p99']:.0f} us, max {floor['max']:.0f} us (the floor of any release "
+          f"error here)", flush=True)
+    results: dict = {"host_wakeup_latency_us": floor}
     with tempfile.TemporaryDirectory() as d:
         for transport in args.transport:
             runs = {}
@@ -127,15 +177,19 @@ def main() -> int:
                                 ("direct", None)):
                 tmp = Path(d) / f"{transport}-{name}"
                 tmp.mkdir()
-                runs[name] = session(tmp, transport, delay, args.seconds)
+                secs = args.model_seconds if name == "model" else args.seconds
+                runs[name] = session(tmp, transport, delay, secs)
             rtt = runs["model"]["rtt_s"]
             ks = stats.kstest(rtt, model.cdf)
+            ideal = ideal_ks(model, rtt.size, ordered=transport == "tcp")
+            first = stats.kstest(rtt[:10_000], model.cdf).statistic
             err = runs["model"]["release_error_us"]
             down = err[runs["model"]["downlink"]]
             zero, direct = runs["zero"]["rtt_s"], runs["direct"]["rtt_s"]
             r = {
                 "round_trips": int(rtt.size), "ks": float(ks.statistic),
-                "ks_pvalue": float(ks.pvalue),
+                "ks_pvalue": float(ks.pvalue), "ks_first_10000": float(first),
+                "ks_perfect_sampler_median": ideal,
                 "rtt_mean_ms": float(rtt.mean() * 1e3), "model_mean_ms": model.mean() * 1e3,
                 "rtt_p99_ms": float(np.percentile(rtt, 99) * 1e3),
                 "model_p99_ms": float(model.ppf(0.99)) * 1e3,
@@ -156,7 +210,9 @@ def main() -> int:
                                        - r["direct_rtt_ms"]["mean"]) * 1e3}
             results[transport] = r
             print(f"{transport}: {r['round_trips']} round trips, KS {r['ks']:.4f} "
-                  f"(p {r['ks_pvalue']:.2g}); RTT mean {r['rtt_mean_ms']:.2f} ms "
+                  f"(first 10,000: {first:.4f}; a perfect "
+                  f"{'in-order ' if transport == 'tcp' else ''}"
+                  f"sampler: median {ideal:.4f}); RTT mean {r['rtt_mean_ms']:.2f} ms "
                   f"(model {r['model_mean_ms']:.2f}), p99 {r['rtt_p99_ms']:.2f} ms "
                   f"(model {r['model_p99_ms']:.2f}); release error p50 "
                   f"{r['release_error_us']['p50']:.1f} us, p99 "

@@ -70,11 +70,13 @@ class ZenohBridge:
         self.core.queue.wake()
 
     def _receive(self, link: ZenohLink, direction: str) -> None:
-        core = self.core
+        core, clock = self.core, self.core.clock
         while not self._stop.is_set():
             frame = link.recv(0.05)
             if frame is not None:
-                core.on_frame(direction, frame)
+                d = core.on_frame(direction, frame)
+                if not d.dropped and d.release_ns <= clock.wall_ns():
+                    core.release_due(self._send)  # due already: no hand-off to the releaser
 
     def _send(self, direction: str, frame: bytes) -> bool:
         link = self._ctrl if direction == UPLINK else self._plant
