@@ -6,14 +6,15 @@ For each transport, in one run of this script:
    (2,000 round trips/s): the KS distance of the RTTs the plant measured (its /link/rtt
    topic) from the model's CDF, and the shim's release error (actual - scheduled release,
    from its /netem/delay topic);
-   These sessions run longer (--model-seconds): an in-order path at 2 kHz decorrelates only
-   over ~40 round trips, so the same KS noise needs more of them (docs/netem.md), and a loaded
-   host slows the controller's answers; the first 10,000 are reported too, and next to each KS the median a perfect sampler shows at that
-   count (independent draws for zenoh, the exact in-order path for tcp);
+   these sessions run longer (--model-seconds): an in-order path at 2 kHz decorrelates
+   only over ~40 round trips, so the same KS noise needs more of them (docs/netem.md), and a
+   loaded host slows the controller's answers. The first 10,000 are reported too, and next
+   to each KS the median a perfect sampler shows at that count (independent draws for zenoh,
+   the exact in-order path for tcp);
 2. `const:0` through the shim and 3. a direct plant <-> controller connection: the shim's own
    added latency (RTT medians and means, ratio and difference).
 
-    .venv/bin/python bench/bench_netem.py [--seconds 6] [--transport tcp zenoh]
+    .venv/bin/python bench/bench_netem.py [--model-seconds 25] [--seconds 5] [--transport tcp zenoh]
 
 About 10 s per session (30 s for the model sessions), six sessions, plus 2 s measuring
 how late a sleeping real-time thread wakes on this host (the floor of any release error).
