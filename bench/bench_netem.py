@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import signal
 import socket
 import subprocess
@@ -67,14 +68,33 @@ def _stop(proc: subprocess.Popen[str]) -> str:
         proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
     if proc.returncode != 0:
-        raise RuntimeError(f"{proc.args[2]} exited {proc.returncode}: {err[-2000:]}")
+        raise RuntimeError(f"{proc.args} exited {proc.returncode}: {err[-2000:]}")
     return out
+
+
+def realtime_prefix(priority: int = 30) -> list[str]:
+    """``chrt -f PRIORITY`` when this host permits SCHED_FIFO, else nothing.
+
+    The bench runs the plant and the controller under it: on this 2-core host they share the
+    CPUs with netem and with other work, while in the paper each is its own computer; without
+    it the controller's and zenoh's ordinary threads wait for a CPU for milliseconds, and a
+    command that reaches netem after its release time makes the RTT longer than the draw.
+    The plant's loop still raises itself to 50, netem to 40.
+    """
+    chrt = shutil.which("chrt")
+    if chrt and subprocess.run([chrt, "-f", str(priority), "true"],
+                               capture_output=True).returncode == 0:
+        return [chrt, "-f", str(priority)]
+    return []
+
+
+RT = realtime_prefix()
 
 
 def session(tmp: Path, transport: str, delay: str | None, seconds: float,
             netem_args: tuple[str, ...] = ()) -> dict:
     """One session; `delay` None means a direct connection (no shim)."""
-    py = [sys.executable, "-m"]
+    py = [*RT, sys.executable, "-m"]
     p_plant, p_netem = free_port(), free_port()
     tag = f"bench/netem{p_plant}"
     plant_prefix = ["--prefix", f"{tag}/plant"] if transport == "zenoh" else []

@@ -18,6 +18,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -87,24 +88,30 @@ def export_tc(spec: str, path: str) -> int:
 
 
 def _realtime_threads(priority: int) -> str:
-    """Give every thread of this process the forwarding thread's SCHED_FIFO priority.
+    """Give the other threads of this process (recorder, zenoh) SCHED_FIFO ``priority - 10``.
 
-    The recorder's and zenoh's threads run Python code: one preempted by an ordinary process
-    while it holds the GIL would stall the forwarding thread for a whole time slice (priority
-    inversion, tens of ms on a loaded host). Their work is bounded by the message rate.
+    They run Python code: one preempted by an ordinary process while it holds the GIL would
+    stall the forwarding thread for a whole time slice (priority inversion, tens of ms on a
+    loaded host). Below the forwarding thread, so a long chunk compression never keeps it
+    off a CPU; it still gets the GIL back within the switch interval. Threads started later
+    by the forwarding thread inherit its own priority.
     """
+    low = max(1, priority - 10)
+    me = threading.get_native_id()
     done = 0
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError as e:
         return f"not available ({e})"
     for tid in tids:
+        if tid == me:
+            continue
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(low))
             done += 1
         except (OSError, AttributeError):
             continue
-    return f"SCHED_FIFO {priority} on {done} of {len(tids)}"
+    return f"SCHED_FIFO {low} on {done} of {len(tids) - 1} other threads"
 
 
 def run(args: argparse.Namespace) -> int:
