@@ -40,7 +40,7 @@ from scipy import stats
 from hil.delay import DEFAULT_DELAY_SPEC, parse_delay
 from hil.recording.read import read_tables
 
-WARMUP_S = 0.5  # RTTs of the first half second (process start-up) are left out
+WARMUP_S = 1.0  # the first second of round trips (the controller process starting) is left out
 
 
 def free_port() -> int:
@@ -129,13 +129,20 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float,
         netem_out = _stop(netem) if netem is not None else ""
     rtt = read_tables(tmp / "plant.mcap", "/link/rtt")["/link/rtt"]
     t = rtt["stamp_ns"]
-    keep = t >= t[0] + int(WARMUP_S * 1e9) if len(t) else np.zeros(0, bool)
-    out = {"rtt_s": rtt["rtt_s"][keep]}
+    start = t[0] + int(WARMUP_S * 1e9) if len(t) else 0
+    out = {"rtt_s": rtt["rtt_s"][t >= start]}
     if netem is not None:
         table = read_tables(tmp / "netem.mcap", "/netem/delay")["/netem/delay"]
-        fwd = ~table["dropped"]
+        fwd = ~table["dropped"] & (table["arrival_ns"] >= start)
         out["release_error_us"] = (table["release_ns"][fwd] - table["scheduled_ns"][fwd]) / 1e3
+        down = fwd & (table["direction"] == "downlink")
         out["downlink"] = table["direction"][fwd] == "downlink"
+        # what netem aimed at (rtt mode: the draw), and how often a command reached netem only
+        # after its release time (then the plant measures more than the draw)
+        out["drawn_s"] = table["drawn_s"][down]
+        lead_ns = 250_000
+        out["late_at_shim"] = float(np.mean(table["arrival_ns"][down] > table["anchor_ns"][down]
+                                            + table["drawn_s"][down] * 1e9 - lead_ns))
         out["final"] = json.loads(netem_out.strip().splitlines()[-1])["final"]
     return out
 
@@ -219,6 +226,9 @@ def main() -> int:
                                      "downlink_p99": float(np.percentile(down, 99)),
                                      "max": float(err.max())},
                 "netem_dropped": runs["model"]["final"]["dropped"],
+                "ks_of_netem_draws": float(stats.kstest(runs["model"]["drawn_s"],
+                                                        model.cdf).statistic),
+                "commands_late_at_shim": runs["model"]["late_at_shim"],
                 "zero_delay_rtt_ms": {"median": float(np.median(zero) * 1e3),
                                       "mean": float(zero.mean() * 1e3), "n": int(zero.size)},
                 "direct_rtt_ms": {"median": float(np.median(direct) * 1e3),
@@ -235,7 +245,9 @@ def main() -> int:
                   f"{'in-order ' if transport == 'tcp' else ''}"
                   f"sampler: median {ideal:.4f}); RTT mean {r['rtt_mean_ms']:.2f} ms "
                   f"(model {r['model_mean_ms']:.2f}), p99 {r['rtt_p99_ms']:.2f} ms "
-                  f"(model {r['model_p99_ms']:.2f}); release error p50 "
+                  f"(model {r['model_p99_ms']:.2f}); netem's own draws KS "
+                  f"{r['ks_of_netem_draws']:.4f}, commands that reached netem after their "
+                  f"release time {r['commands_late_at_shim']:.4f}; release error p50 "
                   f"{r['release_error_us']['p50']:.1f} us, p99 "
                   f"{r['release_error_us']['p99']:.1f} us; zero-delay RTT median/mean "
                   f"{r['zero_delay_rtt_ms']['median']:.3f}/{r['zero_delay_rtt_ms']['mean']:.3f}"
