@@ -57,7 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rt-priority", type=int, default=40,
                    help="SCHED_FIFO priority of the forwarding thread when permitted (0: do "
                         "not ask; the plant asks 50)")
-    p.add_argument("--spin-us", type=float, default=200.0,
+    p.add_argument("--spin-us", type=float, default=100.0,
                    help="busy-wait this long before each release instead of sleeping")
     p.add_argument("--export-tc", metavar="FILE",
                    help="write the delay model as a tc netem distribution table and exit")
