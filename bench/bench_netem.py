@@ -147,16 +147,21 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float,
     return out
 
 
-def host_wakeup_latency_us(seconds: float = 2.0) -> dict[str, float]:
-    """How late a thread sleeping 0.5 ms wakes on this host (SCHED_FIFO when permitted)."""
+def host_wakeup_latency_us(seconds: float = 3.0) -> dict[str, float]:
+    """The host's floor for per-message release errors: a SCHED_FIFO thread (when permitted)
+    that sleeps to absolute deadlines every 0.25 ms (netem's 4,000 frames/s) and notes, for
+    every deadline, how late it got there. A stall of the host makes every deadline inside it
+    late, as it does for netem's frames, so its p99 compares with netem's."""
     code = (
         "import os, time, json\n"
         "try:\n os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))\n"
         "except OSError:\n pass\n"
-        f"end = time.monotonic() + {seconds}; lat = []\n"
-        "while time.monotonic() < end:\n"
-        " t = time.monotonic_ns(); time.sleep(0.0005)\n"
-        " lat.append((time.monotonic_ns() - t - 500000) / 1e3)\n"
+        f"t = time.monotonic_ns(); end = t + {int(seconds * 1e9)}; lat = []\n"
+        "while t < end:\n"
+        " t += 250000\n"
+        " r = t - time.monotonic_ns()\n"
+        " if r > 0: time.sleep(r / 1e9)\n"
+        " lat.append((time.monotonic_ns() - t) / 1e3)\n"
         "print(json.dumps(lat))\n")
     lat = np.array(json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True,
                                              text=True, check=True).stdout))
@@ -194,9 +199,9 @@ def main() -> int:
     args = ap.parse_args()
     model = parse_delay(DEFAULT_DELAY_SPEC)
     floor = host_wakeup_latency_us()
-    print(f"host: a SCHED_FIFO thread sleeping 0.5 ms wakes late by p50 {floor['p50']:.0f} us, "
-          f"p99 {floor['p99']:.0f} us, max {floor['max']:.0f} us (the floor of any release "
-          f"error here)", flush=True)
+    print(f"host: a SCHED_FIFO thread sleeping to deadlines every 0.25 ms reaches them late by "
+          f"p50 {floor['p50']:.0f} us, p99 {floor['p99']:.0f} us, max {floor['max']:.0f} us "
+          f"(the floor of the release error here)", flush=True)
     results: dict = {"host_wakeup_latency_us": floor}
     with tempfile.TemporaryDirectory() as d:
         for transport in args.transport:
