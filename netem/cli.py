@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
 
 def serve(session: Any, args: argparse.Namespace) -> int:
     from netem.core import NetemCore
-    from netem.scheduler import Shaper
+    from netem.scheduler import Shaper, parse_split
 
     transport = session["link.transport"]
     if transport not in ("tcp", "zenoh"):
@@ -146,7 +146,7 @@ def serve(session: Any, args: argparse.Namespace) -> int:
     tick = session["plant.tick_s"]
     publish = tick * session["plant.publish_every"]
     periodic = session["controller.mode"] == "periodic"
-    split = session["netem.split"]
+    split = parse_split(session["netem.split"])
     clock = SystemClock()
     shaper = Shaper(session["netem.delay"], session["netem.loss"], session["netem.order"],
                     split, keeps_order=transport == "tcp", seed=session["session.seed"],
@@ -154,7 +154,7 @@ def serve(session: Any, args: argparse.Namespace) -> int:
                     # "rtt" anchors on echo stamps, at least one publish interval apart
                     downlink_interval_s=session["controller.period_s"]
                     if periodic and split != "rtt" else publish,
-                    lead_s=tick / 2 if args.lead is None else args.lead, clock=clock)
+                    lead_s=tick / 2 if args.lead is None else args.lead)
     recorder = None
     if args.record:
         from hil.recording.recorder import Recorder

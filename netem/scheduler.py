@@ -40,7 +40,6 @@ from typing import Any
 import numpy as np
 
 from hil import wire
-from hil.clock import Clock
 from hil.delay import (
     DEFAULT_DELAY_SPEC,
     DelayModel,
@@ -150,14 +149,13 @@ class Shaper:
     def __init__(self, delay: str = DEFAULT_DELAY_SPEC, loss: str = "none", order: str = "auto",
                  split: str | float = "rtt", *, keeps_order: bool, seed: int = 0,
                  uplink_interval_s: float = 0.0005, downlink_interval_s: float = 0.0005,
-                 lead_s: float = 0.0, clock: Clock | None = None) -> None:
+                 lead_s: float = 0.0) -> None:
         self.keeps_order = keeps_order
         self.uplink_interval_s = float(uplink_interval_s)
         self.downlink_interval_s = float(downlink_interval_s)
         if lead_s < 0 or not math.isfinite(lead_s):
             raise ConfigError(f"lead {lead_s!r} s must be a non-negative number")
         self.lead_ns = int(round(lead_s * 1e9))
-        self.clock = clock
         self._seeds = np.random.SeedSequence(seed)
         self._lock = threading.Lock()
         self._last_release = dict.fromkeys(DIRECTIONS, 0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -39,6 +40,12 @@ def state(seq: int, stamp_ns: int = T0) -> bytes:
 def command(seq: int, echo_seq: int = 0, echo_stamp_ns: int = 0) -> bytes:
     return wire.Command(seq=seq, stamp_ns=T0, u=0.1, echo_seq=echo_seq,
                         echo_stamp_ns=echo_stamp_ns, session=7).encode()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def rtt_mode_round_trips(shaper: Shaper, n: int, gap_ns: int = 500_000,
@@ -310,8 +317,6 @@ def test_tcp_round_trip_follows_the_model(tcp_shim) -> None:
 
 
 def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
-    import socket
-
     plant, ctrl, proxy, core = tcp_shim
     ctrl._sock.sendall(b"\x00garbage HL\xff\xff nonsense" * 20)
     ctrl.send(command(1))
@@ -335,9 +340,7 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
 # -- zenoh ---------------------------------------------------------------------------------------
 
 def test_zenoh_bridge_delays_and_forwards() -> None:
-    from hil.transport.base import DEFAULT_PREFIX  # noqa: F401  (zenoh imported lazily)
     from netem.zenoh_bridge import ZenohBridge
-    from tests.test_transport_contract import free_port
 
     p_plant, p_netem = free_port(), free_port()
     tag = f"test/netem{p_plant}"
@@ -388,8 +391,6 @@ def test_export_tc_matches_hil_delay(tmp_path: Path) -> None:
 
 
 def test_cli_status_control_and_clean_stop(tmp_path: Path) -> None:
-    from tests.test_transport_contract import free_port
-
     plant = open_link("tcp", "plant", listen="127.0.0.1:0")
     port, control = free_port(), free_port()
     proc = subprocess.Popen(
