@@ -11,9 +11,10 @@ scouting off, explicit endpoints, CongestionControl.DROP, express, priority REAL
   ``{controller_prefix}/command``.
 
 The two sessions are not connected to each other, so nothing reaches the other side except
-through the shim. A thread per direction takes arrivals off its link's queue and hands them to
-the core; one release thread sends each frame when due (zenoh samples may overtake each
-other: with independent draws they do, as on a real reordering network).
+through the shim. Arrivals are handed to the core on zenoh's own thread (`ZenohLink(on_frame=...)`),
+which sends a frame that is due already at once; one release thread sends the others at their
+time (zenoh samples may overtake each other: with independent draws they do, as on a real
+reordering network).
 """
 
 from __future__ import annotations
@@ -56,27 +57,32 @@ class ZenohBridge:
                               f"{plant_prefix!r}), or the two sides would talk past the shim")
         self.core = core
         self.spin_ns = int(spin_ns)
-        self._plant = ZenohLink("controller", connect=connect, prefix=plant_prefix)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._plant = ZenohLink("controller", connect=connect, prefix=plant_prefix,
+                                on_frame=lambda f: self._arrived(UPLINK, f))
         try:
-            self._ctrl = ZenohLink("plant", listen=listen, prefix=controller_prefix)
+            self._ctrl = ZenohLink("plant", listen=listen, prefix=controller_prefix,
+                                   on_frame=lambda f: self._arrived(DOWNLINK, f))
         except Exception:
             self._plant.close()
             raise
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
 
     def stop(self) -> None:
         self._stop.set()
         self.core.queue.wake()
 
-    def _receive(self, link: ZenohLink, direction: str) -> None:
-        core, clock = self.core, self.core.clock
-        while not self._stop.is_set():
-            frame = link.recv(0.05)
-            if frame is not None:
-                d = core.on_frame(direction, frame)
-                if not d.dropped and d.release_ns <= clock.wall_ns():
-                    core.release_due(self._send)  # due already: no hand-off to the releaser
+    def _arrived(self, direction: str, frame: bytes) -> None:
+        """A sample arrived (on zenoh's thread): decide; send it now if it is due already."""
+        if self._stop.is_set():
+            return
+        core = self.core
+        try:
+            d = core.on_frame(direction, frame)
+            if not d.dropped and d.release_ns <= core.clock.wall_ns():
+                core.release_due(self._send)  # no hand-off to the release thread
+        except Exception:  # never into zenoh's thread: log it, the shim goes on
+            log.exception("netem: %s frame could not be handled", direction)
 
     def _send(self, direction: str, frame: bytes) -> bool:
         link = self._ctrl if direction == UPLINK else self._plant
@@ -103,12 +109,8 @@ class ZenohBridge:
             on_status: Callable[[dict[str, Any]], None] | None = None,
             status_every_s: float = 0.25) -> None:
         """Forward until `stop()` or `duration_s` (0: no limit), then close both sessions."""
-        self._threads = [
-            threading.Thread(target=self._receive, args=(self._plant, UPLINK), daemon=True,
-                             name="netem-uplink"),
-            threading.Thread(target=self._receive, args=(self._ctrl, DOWNLINK), daemon=True,
-                             name="netem-downlink"),
-            threading.Thread(target=self._release, daemon=True, name="netem-release")]
+        self._threads = [threading.Thread(target=self._release, daemon=True,
+                                          name="netem-release")]
         for t in self._threads:
             t.start()
         end = None if duration_s <= 0 else time.monotonic() + duration_s

@@ -21,11 +21,13 @@ import logging
 import re
 import threading
 import weakref
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import zenoh
 
-from hil.errors import ConfigError, TransportError
+from hil import wire
+from hil.errors import ConfigError, FrameError, TransportError
 from hil.transport.base import DEFAULT_PREFIX, Inbox, Link
 
 log = logging.getLogger(__name__)
@@ -70,6 +72,10 @@ class ZenohLink(Link):
         "block" until there is room (lossless, for bulk transfers, never for the loop).
     config : str, optional
         A zenoh JSON5 configuration file to start from; the settings above override it.
+    on_frame : callable, optional
+        Called with each well-framed arrival on zenoh's thread instead of queueing it (`recv`
+        then returns nothing): for a relay that must not wait for a thread hand-off (netem).
+        It must be quick and must not raise.
     """
 
     name: ClassVar[str] = "zenoh"
@@ -78,7 +84,8 @@ class ZenohLink(Link):
                  connect: str | list[str] | None = None, mode: str = "peer",
                  prefix: str = DEFAULT_PREFIX, newest_only: bool = False,
                  queue_size: int = 4096, congestion_control: str = "drop",
-                 config: str | None = None, **options: Any):
+                 config: str | None = None, on_frame: Callable[[bytes], None] | None = None,
+                 **options: Any):
         if options:
             raise ConfigError(f"zenoh link: unknown option(s) {sorted(options)}")
         super().__init__(role)
@@ -133,7 +140,7 @@ class ZenohLink(Link):
                 congestion_control=getattr(zenoh.CongestionControl, congestion_control.upper()),
                 priority=zenoh.Priority.REAL_TIME, express=True,
                 reliability=zenoh.Reliability.RELIABLE)
-            put = self._inbox.put
+            put = self._inbox.put if on_frame is None else self._direct(on_frame)
             # Tiny callback: copy the payload out and queue it; zenoh runs it on its own
             # Python thread (indirect), which measured faster than on the network thread.
             self._sub = self._session.declare_subscriber(
@@ -145,6 +152,20 @@ class ZenohLink(Link):
             raise TransportError(f"zenoh link could not declare {self.out_key} / "
                                  f"{self.in_key}: {e}") from e
         _open_links.add(self)
+
+    def _direct(self, on_frame: Callable[[bytes], None]) -> Callable[[bytes], None]:
+        counters = self.counters
+
+        def put(frame: bytes) -> None:
+            try:
+                wire.check_framing(frame)
+            except FrameError:
+                counters.rejected += 1
+                return
+            counters.received += 1
+            on_frame(frame)
+
+        return put
 
     def _on_matching(self, status: Any) -> None:
         if status.matching:
