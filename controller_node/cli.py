@@ -5,13 +5,21 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 
 from controller_node.node import ControllerNode
 from hil.clock import SystemClock
-from hil.config import add_node_arguments, link_options, load_session, node_overrides, session_key
+from hil.config import (
+    add_node_arguments,
+    link_options,
+    load_session,
+    node_overrides,
+    run_duration,
+    session_key,
+    status_sink,
+)
 from hil.law import ControllerConfig
+from hil.rt import StopSignals
 from hil.transport import open_link
 
 log = logging.getLogger("controller_node")
@@ -24,8 +32,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=["periodic", "every-sample"])
     p.add_argument("--profile", help="reference profile spec (docs/delay-models.md)")
     p.add_argument("--stats-json", help="write the run's statistics to this file")
-    p.add_argument("--status", action="store_true",
-                   help="print a JSON status line to stdout every 0.25 s (for `hil lab`)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -36,6 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    stop = StopSignals()  # first: a stop during start-up must not kill the node
     overrides = node_overrides(args, listen_key="link.plant_listen",
                                connect_key="link.controller_connect")
     overrides.pop("link.plant_listen")
@@ -60,11 +67,9 @@ def run(args: argparse.Namespace) -> int:
                      connect=session["link.controller_connect"] or None, **link_options(session))
     node = ControllerNode(session, link, config, clock, recorder=recorder,
                           key=session_key(session))
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: node.stop())
+    stop.attach(node.stop)
     try:
-        stats = node.run(session["session.duration_s"], on_status=(
-            (lambda st: print(json.dumps(st), flush=True)) if args.status else None))
+        stats = node.run(run_duration(session, args), on_status=status_sink(args))
     finally:
         link.close()
         if recorder is not None:

@@ -5,13 +5,20 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 from typing import Any
 
 from hil.clock import SystemClock
-from hil.config import add_node_arguments, link_options, load_session, node_overrides, session_key
-from hil.rt import configure_realtime
+from hil.config import (
+    add_node_arguments,
+    link_options,
+    load_session,
+    node_overrides,
+    run_duration,
+    session_key,
+    status_sink,
+)
+from hil.rt import StopSignals, configure_realtime
 from hil.transport import open_link
 from plant_node.driver import load_driver
 from plant_node.node import PlantNode
@@ -34,8 +41,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spin-us", type=float, default=100.0,
                    help="busy-wait this long before each deadline instead of sleeping")
     p.add_argument("--stats-json", help="write the run's statistics to this file")
-    p.add_argument("--status", action="store_true",
-                   help="print a JSON status line to stdout every 0.25 s (for `hil lab`)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -46,6 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
+    stop = StopSignals()  # first: a stop during start-up must not kill the node
     overrides: dict[str, Any] = node_overrides(args, listen_key="link.plant_listen",
                                                connect_key="link.controller_connect")
     overrides.pop("link.controller_connect")
@@ -66,18 +72,19 @@ def run(args: argparse.Namespace) -> int:
                      listen=session["link.plant_listen"] or None, **link_options(session))
     node = PlantNode(session, link, driver, clock, recorder=recorder, key=session_key(session),
                      spin_ns=int(args.spin_us * 1e3))
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: node.stop())
+    stop.attach(node.stop)
     # After the link's and recorder's threads exist: they keep the normal policy.
-    rt = configure_realtime(priority=args.rt_priority, cpu=args.cpu)
+    # A 50 µs switch interval: shorter than the spin before each deadline, so the loop has the
+    # GIL back from the recorder's thread by the time the tick starts.
+    rt = configure_realtime(priority=args.rt_priority, cpu=args.cpu, switch_interval_s=5e-5)
     if recorder is not None:
         recorder.add_metadata("realtime", rt)
     log.warning("plant: %s on %s, driver %s, session id %08x", session["link.transport"],
                 session["link.plant_listen"] or "default endpoint", session["plant.driver"],
                 node.session_id)
     try:
-        stats = node.run(session["session.duration_s"],
-                         on_status=_print_status if args.status else None)
+        stats = node.run(run_duration(session, args),
+                         on_status=status_sink(args))
     finally:
         link.close()
         driver.close()
@@ -90,10 +97,6 @@ def run(args: argparse.Namespace) -> int:
             f.write(text)
     print(text)
     return 0
-
-
-def _print_status(status: dict[str, Any]) -> None:
-    print(json.dumps(status), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

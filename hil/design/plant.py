@@ -26,7 +26,8 @@ class DelayedPlant:
     ------
     DesignError
         Empty, non-finite or all-zero coefficients, an improper plant, a negative delay,
-        poles on the imaginary axis other than at the origin, or a negative gain.
+        poles on the imaginary axis other than at the origin, or a reversed sign (negative at
+        both low and high frequency).
     """
 
     num: tuple[float, ...]
@@ -60,11 +61,12 @@ class DelayedPlant:
             raise DesignError(
                 f"the plant has pole(s) on the imaginary axis at {np.round(on_axis, 6).tolist()}"
                 " (other than integrators at s = 0): not supported")
-        # Sign of the gain: of the lowest-order terms, num(0) / (den / s^n)(0).
-        if num[-1] / rest[-1] < 0:
+        # Sign: the design searches positive gains. Negative both at low frequency (num(0) over
+        # den/s^n at 0) and at high frequency (leading coefficients) is a reversed plant.
+        if num[-1] / rest[-1] < 0 and num[0] / den[0] < 0:
             raise DesignError(
-                "the plant has a negative gain (num(0)/den(0) < 0): flip the sign of the input "
-                "so that a positive control action moves the output up")
+                "the plant has a negative gain: flip the sign of the input so that a positive "
+                "control action moves the output up")
         object.__setattr__(self, "num", tuple(float(c) for c in num))
         object.__setattr__(self, "den", tuple(float(c) for c in den))
         object.__setattr__(self, "delay", float(self.delay))
@@ -101,6 +103,15 @@ class DelayedPlant:
         if self.delay > 0:
             out = np.append(out, 1.0 / self.delay)
         return out
+
+    def resonances(self, max_damping: float = 0.7) -> np.ndarray:
+        """Magnitudes of the complex poles and zeros with damping below `max_damping`: where
+        the frequency response turns fast and grids need more points."""
+        rest = np.trim_zeros(np.asarray(self.den), "b")
+        roots = np.concatenate([np.roots(rest), np.roots(self.num)])
+        roots = roots[(roots.imag > 0) & (np.abs(roots) > 0)]
+        damping = -roots.real / np.abs(roots)
+        return np.abs(roots[damping < max_damping])
 
     def phase_crossover(self) -> float | None:
         """Lowest frequency where the phase of P(iω) reaches −180°, or None if it never does."""

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from hil.design.discrete import discrete_loop_ms
 from hil.design.loop import Loop
 from hil.design.margins import compute_margins
 from hil.design.pid import design_pid
@@ -15,7 +16,6 @@ from hil.design.plant import DelayedPlant
 from hil.design.result import DesignResult, PlantSummary, PlotData, RobustSummary
 from hil.design.robust import (
     UNCERTAINTY_DELAYS,
-    exact_robust_stability,
     robust_check,
     theta_range,
     uncertainty_bound,
@@ -25,6 +25,7 @@ from hil.design.twodof import FILTER_N, design_two_dof
 from hil.errors import DesignError
 from hil.hydraulics.linearize import linearize
 from hil.hydraulics.params import HydraulicParams
+from hil.law import ControllerConfig
 
 #: The paper's claim to check: robust stability up to τ_max = 0.11 s.
 PAPER_TAU_MAX = 0.11
@@ -41,7 +42,7 @@ def run_design(*, params: HydraulicParams | None = None,
                uncertainty_delay: str = "excess",
                gain_range: tuple[float, float] | None = None, omega0: float | None = None,
                filter_n: int = FILTER_N, b: float | None = None,
-               overlap: float | None = None) -> DesignResult:
+               overlap: float | None = None, period_s: float = 0.01) -> DesignResult:
     """Design the robust 2DOF PID for a plant.
 
     Parameters
@@ -82,6 +83,8 @@ def run_design(*, params: HydraulicParams | None = None,
     overlap : float, optional
         δ of the inverse dead-zone for the controller (default: params.overlap, or the shipped
         set's for a transfer-function plant).
+    period_s : float
+        The controller period the discrete loop's Ms is reported for (`hil.design.discrete`).
 
     Raises
     ------
@@ -138,14 +141,19 @@ def run_design(*, params: HydraulicParams | None = None,
     pid = design_pid(plant, ms, pi_only=pi_only, kd_max=kd_max)
     loop = Loop(plant=plant, kp=pid.kp, ki=pid.ki, kd=pid.kd)
     margins = compute_margins(loop, (lo_g, hi_g))
-    robust = _robust(loop, tau_nom, rtt.loc, tau_max, (lo_g, hi_g), uncertainty_delay)
+    robust = _robust(loop, tau_nom, rtt.loc, tau_max, (lo_g, hi_g), uncertainty_delay,
+                     margins.delay_margin_worst_gain_s, margins.worst_gain)
     twodof, step, step_raw = design_two_dof(plant, pid.kp, pid.ki, pid.kd, omega0=omega0,
                                             n=filter_n, b=b)
     summary = PlantSummary(num=plant.num, den=plant.den, delay=plant.delay, source=source,
                            gain_range=(lo_g, hi_g), gain_range_source=range_source,
                            linearisation=lin)
+    law = ControllerConfig(kp=pid.kp, ki=pid.ki, kd=pid.kd, omega0=twodof.omega0,
+                           n=twodof.n, b=twodof.b, tau_sp=twodof.tau_sp, overlap=float(overlap),
+                           period_s=period_s)
+    discrete = discrete_loop_ms(plant, law)
     return DesignResult(
-        plant=summary, rtt=rtt, tau_nom=tau_nom, tau_max=tau_max,
+        plant=summary, rtt=rtt, tau_nom=tau_nom, tau_max=tau_max, discrete=discrete,
         tau_max_quantile=tau_max_quantile, pid=pid, margins=margins, robust=robust,
         twodof=twodof, overlap=float(overlap), runtime_s=time.perf_counter() - start,
         plots=PlotData(rtt_samples=None if rtt_samples is None else np.asarray(rtt_samples),
@@ -154,7 +162,11 @@ def run_design(*, params: HydraulicParams | None = None,
 
 
 def _robust(loop: Loop, tau_nom: float, tau_min: float, tau_max: float,
-            gain_range: tuple[float, float], mode: str) -> RobustSummary:
+            gain_range: tuple[float, float], mode: str, worst: float,
+            worst_g: float) -> RobustSummary:
+    """The small-gain test for both readings; the exact verdict from the worst delay margin
+    over the gain range (`compute_margins`): stable for all k and all τ in [0, τ_max] iff it
+    exceeds τ_max."""
     other_mode = "total" if mode == "excess" else "excess"
     primary = robust_check(loop, mode, tau_nom, tau_min, tau_max, gain_range)
     other = robust_check(loop, other_mode, tau_nom, tau_min, tau_max, gain_range)
@@ -162,7 +174,7 @@ def _robust(loop: Loop, tau_nom: float, tau_min: float, tau_max: float,
     lw = loop.response(w)
     t = np.abs(lw / (1.0 + lw))
     bound = uncertainty_bound(w, gain_range, theta_range(mode, tau_nom, tau_min, tau_max))
-    holds, worst, worst_g = exact_robust_stability(loop, tau_max, gain_range)
+    holds = bool(worst > tau_max)
     claim: dict[str, object] = {"tau_max": PAPER_TAU_MAX}
     for m in UNCERTAINTY_DELAYS:
         c = robust_check(loop, m, tau_nom, min(tau_min, PAPER_TAU_MAX), PAPER_TAU_MAX,
