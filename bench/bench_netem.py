@@ -39,14 +39,9 @@ from scipy import stats
 
 from hil.delay import DEFAULT_DELAY_SPEC, parse_delay
 from hil.recording.read import read_tables
+from hil.transport import free_tcp_port
 
 WARMUP_S = 1.0  # the first second of round trips (the controller process starting) is left out
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _ep(transport: str, port: int) -> str:
@@ -95,7 +90,7 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float,
             netem_args: tuple[str, ...] = ()) -> dict:
     """One session; `delay` None means a direct connection (no shim)."""
     py = [*RT, sys.executable, "-m"]
-    p_plant, p_netem = free_port(), free_port()
+    p_plant, p_netem = free_tcp_port(), free_tcp_port()
     tag = f"bench/netem{p_plant}"
     plant_prefix = ["--prefix", f"{tag}/plant"] if transport == "zenoh" else []
     ctrl_prefix = (["--prefix", f"{tag}/controller" if delay is not None else f"{tag}/plant"]

@@ -23,7 +23,7 @@ from hil.delay import DEFAULT_DELAY_SPEC, netem_table, parse_delay
 from hil.errors import ConfigError
 from hil.recording import Recorder
 from hil.recording.read import read_tables
-from hil.transport import open_link
+from hil.transport import free_tcp_port, open_link
 from netem.control import ControlServer, send_control
 from netem.core import NetemCore
 from netem.scheduler import DOWNLINK, UPLINK, Shaper, parse_split
@@ -40,12 +40,6 @@ def state(seq: int, stamp_ns: int = T0) -> bytes:
 def command(seq: int, echo_seq: int = 0, echo_stamp_ns: int = 0) -> bytes:
     return wire.Command(seq=seq, stamp_ns=T0, u=0.1, echo_seq=echo_seq,
                         echo_stamp_ns=echo_stamp_ns, session=7).encode()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def rtt_mode_round_trips(shaper: Shaper, n: int, gap_ns: int = 500_000,
@@ -342,7 +336,7 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
 def test_zenoh_bridge_delays_and_forwards() -> None:
     from netem.zenoh_bridge import ZenohBridge
 
-    p_plant, p_netem = free_port(), free_port()
+    p_plant, p_netem = free_tcp_port(), free_tcp_port()
     tag = f"test/netem{p_plant}"
     plant = open_link("zenoh", "plant", listen=f"tcp/127.0.0.1:{p_plant}", prefix=f"{tag}/p")
     core = NetemCore(Shaper("const:0.04", split=0.5, keeps_order=False))
@@ -392,7 +386,7 @@ def test_export_tc_matches_hil_delay(tmp_path: Path) -> None:
 
 def test_cli_status_control_and_clean_stop(tmp_path: Path) -> None:
     plant = open_link("tcp", "plant", listen="127.0.0.1:0")
-    port, control = free_port(), free_port()
+    port, control = free_tcp_port(), free_tcp_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "netem", "--transport", "tcp", "--listen", f"127.0.0.1:{port}",
          "--connect", plant.local_endpoint, "--duration", "0", "--status", "--rt-priority",

@@ -28,6 +28,7 @@ import re
 import threading
 import time
 import weakref
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import zenoh
@@ -136,6 +137,10 @@ class ZenohLink(Link):
         "block" until there is room (lossless, for bulk transfers, never for the loop).
     config : str, optional
         A zenoh JSON5 configuration file to start from; the settings above override it.
+    on_frame : callable, optional
+        Called with each well-framed arrival on zenoh's thread instead of queueing it (`recv`
+        then returns nothing): for a relay that must not wait for a thread hand-off (netem).
+        It must be quick and must not raise.
     """
 
     name: ClassVar[str] = "zenoh"
@@ -144,7 +149,8 @@ class ZenohLink(Link):
                  connect: str | list[str] | None = None, mode: str = "peer",
                  prefix: str = DEFAULT_PREFIX, newest_only: bool = False,
                  queue_size: int = 4096, congestion_control: str = "drop",
-                 config: str | None = None, **options: Any):
+                 config: str | None = None, on_frame: Callable[[bytes], None] | None = None,
+                 **options: Any):
         if options:
             raise ConfigError(f"zenoh link: unknown option(s) {sorted(options)}")
         super().__init__(role)
@@ -206,8 +212,10 @@ class ZenohLink(Link):
                 congestion_control=getattr(zenoh.CongestionControl, congestion_control.upper()),
                 priority=zenoh.Priority.REAL_TIME, express=True,
                 reliability=zenoh.Reliability.RELIABLE)
-            self._sub = self._session.declare_subscriber(
-                self.in_key, zenoh.handlers.RingChannel(self._capacity))
+            self._on_frame = on_frame
+            handler = zenoh.handlers.RingChannel(self._capacity) if on_frame is None else \
+                zenoh.handlers.Callback(self._deliver)
+            self._sub = self._session.declare_subscriber(self.in_key, handler)
             # a ring: a FIFO that nobody drains would block zenoh's thread when full
             self._matching = self._pub.declare_matching_listener(zenoh.handlers.RingChannel(16))
         except Exception as e:
@@ -261,6 +269,12 @@ class ZenohLink(Link):
         self.counters.received += 1
         return data
 
+    def _deliver(self, sample: Any) -> None:
+        """`on_frame` mode: hand each frame over on zenoh's thread."""
+        frame = self._take(sample)
+        if frame is not None and self._on_frame is not None:
+            self._on_frame(frame)
+
     def _newest(self, frame: bytes) -> bytes:
         """With newest_only, skip to the newest frame already queued (counting the rest)."""
         if self._newest_only:
@@ -272,6 +286,10 @@ class ZenohLink(Link):
         return frame
 
     def _recv(self, timeout_s: float | None) -> bytes | None:
+        if self._on_frame is not None:  # every frame went to on_frame
+            if timeout_s:
+                time.sleep(timeout_s)
+            return None
         sub = self._sub
         self._drain_matching()
         while (sample := sub.try_recv()) is not None:
