@@ -125,7 +125,7 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float,
     rtt = read_tables(tmp / "plant.mcap", "/link/rtt")["/link/rtt"]
     t = rtt["stamp_ns"]
     start = t[0] + int(WARMUP_S * 1e9) if len(t) else 0
-    out = {"rtt_s": rtt["rtt_s"][t >= start]}
+    out = {"rtt_s": rtt["rtt_s"][t >= start], "rtt_command_seq": rtt["command_seq"][t >= start]}
     if netem is not None:
         table = read_tables(tmp / "netem.mcap", "/netem/delay")["/netem/delay"]
         fwd = ~table["dropped"] & (table["arrival_ns"] >= start)
@@ -135,6 +135,11 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float,
         # what netem aimed at (rtt mode: the draw), and how often a command reached netem only
         # after its release time (then the plant measures more than the draw)
         out["drawn_s"] = table["drawn_s"][down]
+        # per command: what the plant measured minus what netem drew (stalls, transit, tick)
+        drawn = dict(zip(table["frame_seq"][down].tolist(), out["drawn_s"].tolist(),
+                         strict=True))
+        out["excess_s"] = np.array([r - drawn[c] for r, c in zip(
+            out["rtt_s"].tolist(), out["rtt_command_seq"].tolist(), strict=True) if c in drawn])
         lead_ns = 250_000
         out["late_at_shim"] = float(np.mean(table["arrival_ns"][down] > table["anchor_ns"][down]
                                             + table["drawn_s"][down] * 1e9 - lead_ns))
@@ -229,6 +234,9 @@ def main() -> int:
                 "ks_of_netem_draws": float(stats.kstest(runs["model"]["drawn_s"],
                                                         model.cdf).statistic),
                 "commands_late_at_shim": runs["model"]["late_at_shim"],
+                "measured_minus_drawn_ms": {
+                    f"p{q}": float(np.percentile(runs["model"]["excess_s"], q) * 1e3)
+                    for q in (10, 50, 90, 99)},
                 "zero_delay_rtt_ms": {"median": float(np.median(zero) * 1e3),
                                       "mean": float(zero.mean() * 1e3), "n": int(zero.size)},
                 "direct_rtt_ms": {"median": float(np.median(direct) * 1e3),
@@ -247,7 +255,9 @@ def main() -> int:
                   f"(model {r['model_mean_ms']:.2f}), p99 {r['rtt_p99_ms']:.2f} ms "
                   f"(model {r['model_p99_ms']:.2f}); netem's own draws KS "
                   f"{r['ks_of_netem_draws']:.4f}, commands that reached netem after their "
-                  f"release time {r['commands_late_at_shim']:.4f}; release error p50 "
+                  f"release time {r['commands_late_at_shim']:.4f}; measured - drawn p50 "
+                  f"{r['measured_minus_drawn_ms']['p50']:.2f} ms, p99 "
+                  f"{r['measured_minus_drawn_ms']['p99']:.2f} ms; release error p50 "
                   f"{r['release_error_us']['p50']:.1f} us, p99 "
                   f"{r['release_error_us']['p99']:.1f} us; zero-delay RTT median/mean "
                   f"{r['zero_delay_rtt_ms']['median']:.3f}/{r['zero_delay_rtt_ms']['mean']:.3f}"
