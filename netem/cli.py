@@ -16,8 +16,8 @@ import gc
 import json
 import logging
 import os
-import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from hil.clock import SystemClock
 from hil.config import add_node_arguments, load_session, run_duration, status_sink
 from hil.delay import netem_table, parse_delay
 from hil.errors import ConfigError
-from hil.rt import configure_realtime
+from hil.rt import StopSignals, configure_realtime
 
 log = logging.getLogger("netem")
 
@@ -54,7 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rt-priority", type=int, default=40,
                    help="SCHED_FIFO priority of the forwarding thread when permitted (0: do "
                         "not ask; the plant asks 50)")
-    p.add_argument("--spin-us", type=float, default=200.0,
+    p.add_argument("--spin-us", type=float, default=100.0,
                    help="busy-wait this long before each release instead of sleeping")
     p.add_argument("--export-tc", metavar="FILE",
                    help="write the delay model as a tc netem distribution table and exit")
@@ -85,27 +85,34 @@ def export_tc(spec: str, path: str) -> int:
 
 
 def _realtime_threads(priority: int) -> str:
-    """Give every thread of this process the forwarding thread's SCHED_FIFO priority.
+    """Give the other threads of this process (recorder, zenoh) SCHED_FIFO ``priority - 10``.
 
-    The recorder's and zenoh's threads run Python code: one preempted by an ordinary process
-    while it holds the GIL would stall the forwarding thread for a whole time slice (priority
-    inversion, tens of ms on a loaded host). Their work is bounded by the message rate.
+    They run Python code: one preempted by an ordinary process while it holds the GIL would
+    stall the forwarding thread for a whole time slice (priority inversion, tens of ms on a
+    loaded host). Below the forwarding thread, so a long chunk compression never keeps it
+    off a CPU; it still gets the GIL back within the switch interval. Threads started later
+    by the forwarding thread inherit its own priority.
     """
+    low = max(1, priority - 10)
+    me = threading.get_native_id()
     done = 0
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError as e:
         return f"not available ({e})"
     for tid in tids:
+        if tid == me:
+            continue
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(low))
             done += 1
         except (OSError, AttributeError):
             continue
-    return f"SCHED_FIFO {priority} on {done} of {len(tids)}"
+    return f"SCHED_FIFO {low} on {done} of {len(tids) - 1} other threads"
 
 
 def run(args: argparse.Namespace) -> int:
+    stop = StopSignals()  # first: a stop during start-up must not kill the shim
     if args.send_control:
         from netem.control import send_control
 
@@ -124,12 +131,12 @@ def run(args: argparse.Namespace) -> int:
         "netem.listen": args.listen, "netem.connect": args.connect})
     if args.export_tc:
         return export_tc(session["netem.delay"], args.export_tc)
-    return serve(session, args)
+    return serve(session, args, stop)
 
 
-def serve(session: Any, args: argparse.Namespace) -> int:
+def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
     from netem.core import NetemCore
-    from netem.scheduler import Shaper
+    from netem.scheduler import Shaper, parse_split
 
     transport = session["link.transport"]
     if transport not in ("tcp", "zenoh"):
@@ -137,15 +144,16 @@ def serve(session: Any, args: argparse.Namespace) -> int:
     tick = session["plant.tick_s"]
     publish = tick * session["plant.publish_every"]
     periodic = session["controller.mode"] == "periodic"
-    split = session["netem.split"]
+    split = parse_split(session["netem.split"])
     clock = SystemClock()
     shaper = Shaper(session["netem.delay"], session["netem.loss"], session["netem.order"],
                     split, keeps_order=transport == "tcp", seed=session["session.seed"],
                     uplink_interval_s=publish,
-                    # "rtt" anchors on echo stamps, at least one publish interval apart
-                    downlink_interval_s=session["controller.period_s"]
-                    if periodic and split != "rtt" else publish,
-                    lead_s=tick / 2 if args.lead is None else args.lead, clock=clock)
+                    # One command per controller period (its echo stamps one period apart,
+                    # in rtt mode too), or one per sample in every-sample mode.
+                    downlink_interval_s=session["controller.period_s"] if periodic
+                    else publish,
+                    lead_s=tick / 2 if args.lead is None else args.lead)
     recorder = None
     if args.record:
         from hil.recording.recorder import Recorder
@@ -175,8 +183,7 @@ def serve(session: Any, args: argparse.Namespace) -> int:
             from netem.control import ControlServer
 
             control = ControlServer(core, args.control).start()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: shim.stop())
+        stop.attach(shim.stop)
         rt = configure_realtime(priority=args.rt_priority, switch_interval_s=0.0002)
         if args.rt_priority > 0:
             rt["threads"] = _realtime_threads(args.rt_priority)

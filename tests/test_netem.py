@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -22,7 +23,7 @@ from hil.delay import DEFAULT_DELAY_SPEC, netem_table, parse_delay
 from hil.errors import ConfigError
 from hil.recording import Recorder
 from hil.recording.read import read_tables
-from hil.transport import open_link
+from hil.transport import free_tcp_port, open_link
 from netem.control import ControlServer, send_control
 from netem.core import NetemCore
 from netem.scheduler import DOWNLINK, UPLINK, Shaper, parse_split
@@ -310,8 +311,6 @@ def test_tcp_round_trip_follows_the_model(tcp_shim) -> None:
 
 
 def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
-    import socket
-
     plant, ctrl, proxy, core = tcp_shim
     ctrl._sock.sendall(b"\x00garbage HL\xff\xff nonsense" * 20)
     ctrl.send(command(1))
@@ -335,11 +334,9 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
 # -- zenoh ---------------------------------------------------------------------------------------
 
 def test_zenoh_bridge_delays_and_forwards() -> None:
-    from hil.transport import free_tcp_port as free_port
-    from hil.transport.base import DEFAULT_PREFIX  # noqa: F401  (zenoh imported lazily)
     from netem.zenoh_bridge import ZenohBridge
 
-    p_plant, p_netem = free_port(), free_port()
+    p_plant, p_netem = free_tcp_port(), free_tcp_port()
     tag = f"test/netem{p_plant}"
     plant = open_link("zenoh", "plant", listen=f"tcp/127.0.0.1:{p_plant}", prefix=f"{tag}/p")
     core = NetemCore(Shaper("const:0.04", split=0.5, keeps_order=False))
@@ -388,10 +385,8 @@ def test_export_tc_matches_hil_delay(tmp_path: Path) -> None:
 
 
 def test_cli_status_control_and_clean_stop(tmp_path: Path) -> None:
-    from hil.transport import free_tcp_port as free_port
-
     plant = open_link("tcp", "plant", listen="127.0.0.1:0")
-    port, control = free_port(), free_port()
+    port, control = free_tcp_port(), free_tcp_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "netem", "--transport", "tcp", "--listen", f"127.0.0.1:{port}",
          "--connect", plant.local_endpoint, "--duration", "0", "--status", "--rt-priority",
