@@ -5,8 +5,9 @@
 - `hil record-bus`: subscribes to every key under a prefix and records each wire frame it
   sees (decoded, tag not verified) to MCAP: /bus/state and /bus/command, with the zenoh key.
   It is passive: it never publishes. zenoh peers do not relay for each other, so it sees what
-  the peers it connects to publish: connected to the plant and to netem, both directions of
-  the plant's side of the link (the controller's own frames are in its own recording).
+  the sessions it connects to publish: connected to the plant and to netem's controller-side
+  endpoint (compose), the STATE stream on both sides of netem; the commands travel on
+  sessions it cannot reach (they are in the controller's and netem's own recordings).
 """
 
 from __future__ import annotations

@@ -12,6 +12,7 @@ import itertools
 import socket
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -49,31 +50,32 @@ def command(seq: int) -> bytes:
 GARBAGE = b"\x00\x01garbage that is not a frame\xff" * 4
 
 
-class Harness:
+class Harness(ABC):
     name = ""
 
+    @abstractmethod
     def endpoints(self) -> tuple[dict, dict]:
-        raise NotImplementedError
+        """Keyword arguments of `open_link` for the plant's and the controller's end."""
 
     def __init__(self) -> None:
         self.plant_kw, self.controller_kw = self.endpoints()
         self.opened: list[Link] = []
 
-    def open(self, role: str) -> Link:
+    def open(self, role: str, **options: object) -> Link:
         link = open_link(self.name, role, **(self.plant_kw if role == "plant"
-                                             else self.controller_kw))
+                                             else self.controller_kw), **options)
         self.opened.append(link)
         return link
 
-    def pair(self) -> tuple[Link, Link]:
-        plant = self.open("plant")
-        controller = self.open("controller")
+    def pair(self, **options: object) -> tuple[Link, Link]:
+        plant = self.open("plant", **options)
+        controller = self.open("controller", **options)
         assert wait_until(lambda: plant.connected and controller.connected, plant, controller)
         return plant, controller
 
+    @abstractmethod
     def inject(self, plant: Link, chunks: list[bytes]) -> None:
         """Deliver raw byte chunks to the plant's end as a rogue peer would."""
-        raise NotImplementedError
 
     def close_all(self) -> None:
         for link in self.opened:
@@ -158,7 +160,10 @@ def harness(request) -> Iterator[Harness]:
 
 
 def test_frames_arrive_intact_and_in_order(harness: Harness) -> None:
-    plant, controller = harness.pair()
+    # zenoh's loop QoS drops under congestion by design (a loaded CI box can trigger it);
+    # integrity and order are checked with its lossless setting.
+    plant, controller = harness.pair(**({"congestion_control": "block"}
+                                        if harness.name == "zenoh" else {}))
     states = [state(i) for i in range(1, 201)]
     commands = [command(i) for i in range(1, 201)]
     got_states, got_commands = [], []
