@@ -208,11 +208,34 @@ def run_lab(args: argparse.Namespace) -> int:
                               "--plot", str(out)], capture_output=True, text=True)
     if summary.returncode == 0:
         (out / "summary.json").write_text(summary.stdout)
-        print(summary.stdout)
+        _print_summary(json.loads(summary.stdout), out)
     else:
         print(f"hil lab: replay failed: {summary.stderr.strip()}", file=sys.stderr)
     bad = failure or summary.returncode or any(v not in (0, None) for v in codes.values())
     return 1 if bad else 0
+
+
+def _print_summary(report: dict[str, Any], out: Path) -> None:
+    """The headline figures; everything is in summary.json."""
+    def get(*path: str) -> Any:
+        node: Any = report
+        for key in path:
+            node = node.get(key) if isinstance(node, dict) else None
+        return node
+
+    def f(v: Any, scale: float = 1.0, unit: str = "") -> str:
+        return "-" if v is None else f"{v * scale:.3g}{unit}"
+
+    print(f"tracking: overshoot {f(get('tracking', 'overshoot'), 100, ' %')}, settling (5 %) "
+          f"{f(get('tracking', 'settling_time_5_s'), 1, ' s')}, IAE "
+          f"{f(get('tracking', 'iae'), 1, ' m s')}")
+    print(f"RTT: n {get('rtt', 'n')}, mean {f(get('rtt', 'mean_s'), 1e3, ' ms')}, p99 "
+          f"{f(get('rtt', 'p99_s'), 1e3, ' ms')}; gamma fit shape "
+          f"{f(get('rtt', 'fit', 'shape'))}, KS {f(get('rtt', 'fit', 'ks'))}")
+    print(f"plant: {get('timing', 'ticks')} ticks, lateness p99 "
+          f"{f(get('timing', 'lateness_p99_us'), 1, ' µs')}, overruns "
+          f"{get('timing', 'overruns')}, watchdog trips {get('watchdog', 'trips')}")
+    print(f"summary.json and plots in {out}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -1,0 +1,94 @@
+"""Soak: a long `hil lab` session with the memory of every node sampled (issue 8).
+
+Runs `hil lab --duration S` (default 600 s), samples the resident memory of the plant, netem
+and controller processes every 10 s from /proc, and at the end reads the plant's recording:
+memory growth from the first minute to the end (target <= 5 %), ticks per second in the
+first and the last minute (no drift), and whether /plant/state is complete (gap-free seq,
+one sample per tick). Run: `python bench/bench_soak.py [--duration 600] [--transport zenoh]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hil.recording.read import read_tables  # noqa: E402
+
+NODES = {"plant_node": "plant", "netem": "netem", "controller_node": "controller"}
+
+
+def rss_kib(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def children(parent: int) -> dict[str, int]:
+    out = subprocess.run(["ps", "-o", "pid=,args=", "--ppid", str(parent)], capture_output=True,
+                         text=True).stdout
+    found = {}
+    for line in out.splitlines():
+        pid, _, args = line.strip().partition(" ")
+        for module, name in NODES.items():
+            if f"-m {module}" in args:
+                found[name] = int(pid)
+    return found
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=600.0)
+    ap.add_argument("--transport", choices=["zenoh", "tcp"], default="zenoh")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "soak"
+        lab = subprocess.Popen([sys.executable, "-m", "hil.cli", "lab", "--transport",
+                                args.transport, "--duration", str(args.duration), "--no-live",
+                                "--out", str(out)], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+        samples: dict[str, list[tuple[float, int]]] = {n: [] for n in NODES.values()}
+        t0 = time.monotonic()
+        while lab.poll() is None:
+            now = time.monotonic() - t0
+            for name, pid in children(lab.pid).items():
+                kib = rss_kib(pid)
+                if kib is not None:
+                    samples[name].append((now, kib))
+            time.sleep(10.0)
+        state = read_tables(out / "plant.mcap", "/plant/state")["/plant/state"]
+        print(f"lab exit code {lab.returncode}; {args.duration:g} s over {args.transport}")
+        for name, series in samples.items():
+            if len(series) < 8:
+                print(f"{name}: too few samples ({len(series)})")
+                continue
+            t = np.array([s[0] for s in series])
+            m = np.array([s[1] for s in series], dtype=float)
+            warm = m[t >= 60][0] if (t >= 60).any() else m[0]
+            print(f"{name:>10}: RSS {warm / 1024:.1f} MiB after the first minute -> "
+                  f"{m[-1] / 1024:.1f} MiB at the end: growth {m[-1] / warm - 1:+.1%} "
+                  f"(target <= +5 %)")
+        stamps = state["stamp_ns"].astype(np.int64)
+        seq = state["seq"]
+        span = (stamps[-1] - stamps[0]) / 1e9
+        first = np.sum(stamps < stamps[0] + 60e9) / 60.0
+        last = np.sum(stamps > stamps[-1] - 60e9) / 60.0
+        gaps = int(np.sum(np.diff(seq) != 1))
+        print(f"/plant/state: {len(seq)} samples over {span:.0f} s, seq gaps {gaps}; "
+              f"ticks/s first minute {first:.1f}, last minute {last:.1f} (2000 nominal)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
