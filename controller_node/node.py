@@ -26,7 +26,7 @@ from hil.config import SessionConfig
 from hil.errors import ConfigError, FrameVersionError
 from hil.law import ControllerConfig, TwoDofPid
 from hil.profiles import parse_profile
-from hil.rt import Ticker
+from hil.rt import Histogram, Ticker
 from hil.transport import Link
 
 log = logging.getLogger("controller_node")
@@ -40,14 +40,13 @@ class ControllerStats:
     samples: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     restarts: int = 0
-    lateness_ns: list[int] = field(default_factory=list)
+    lateness: Histogram = field(default_factory=Histogram)  # fixed memory
 
     def summary(self) -> dict[str, Any]:
-        lat = np.asarray(self.lateness_ns, dtype=float) / 1e3
         return {"periods": self.periods, "commands": self.commands, "held": self.held,
                 "samples": self.samples, "rejected": self.rejected,
                 "plant_sessions": self.restarts,
-                "lateness_us_p99": float(np.percentile(lat, 99)) if lat.size else None}
+                "lateness_us_p99": self.lateness.percentile_us(99)}
 
 
 class ControllerNode:
@@ -128,7 +127,7 @@ class ControllerNode:
     def step(self, lateness_ns: int = 0) -> None:
         """Run the law once on the newest sample (if there is a usable one) and send."""
         self.stats.periods += 1
-        self.stats.lateness_ns.append(lateness_ns)
+        self.stats.lateness.add(lateness_ns)
         sample = self._sample
         now = self.clock.monotonic_ns()
         if sample is None or now - self._sample_ns > self.stale_ns:

@@ -154,3 +154,50 @@ class StopSignals:
         self._stop = stop
         if self.requested:
             stop()
+
+
+class Histogram:
+    """Counts of non-negative durations (ns) in fixed memory, for a loop's statistics.
+
+    1 µs bins up to 10 ms, 1 ms bins up to 10 s, one overflow bin: a node that runs for days
+    keeps 160 kB instead of a list per tick. Percentiles are exact to the bin; the mean and the
+    maximum are exact. `add` costs a few tens of nanoseconds.
+    """
+
+    _FINE = 10_000       # 1 µs bins below 10 ms
+    _COARSE = 10_000     # then 1 ms bins below 10 s
+
+    def __init__(self) -> None:
+        self.bins = [0] * (self._FINE + self._COARSE + 1)
+        self.count = 0
+        self.total_ns = 0
+        self.max_ns = 0
+
+    def add(self, ns: int) -> None:
+        us = ns // 1000 if ns > 0 else 0
+        i = us if us < self._FINE else min(self._FINE + (us - self._FINE) // 1000,
+                                           self._FINE + self._COARSE)
+        self.bins[i] += 1
+        self.count += 1
+        self.total_ns += ns
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def percentile_us(self, q: float) -> float | None:
+        """The q-th percentile (0..100) in µs: the upper edge of its bin, or None if empty."""
+        if not self.count:
+            return None
+        if q >= 100:
+            return self.max_ns / 1e3
+        rank = q / 100 * self.count
+        seen = 0
+        for i, n in enumerate(self.bins):
+            seen += n
+            if seen > rank:
+                return float(i + 1) if i < self._FINE else \
+                    float(self._FINE + (i - self._FINE + 1) * 1000)
+        return self.max_ns / 1e3
+
+    @property
+    def mean_ns(self) -> float | None:
+        return self.total_ns / self.count if self.count else None

@@ -13,21 +13,18 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
 from hil.clock import Clock, SystemClock
 from hil.errors import ConfigError
+from hil.rt import Histogram
 from netem.scheduler import DIRECTIONS, Decision, ReleaseQueue, Shaper
 
 log = logging.getLogger("netem")
 
 Send = Callable[[str, bytes], bool]
 CONTROL_KEYS = ("delay", "loss", "order", "split", "partition_s", "get")
-_ERRORS_KEPT = 1 << 20
 
 
 def wait_until_wall(clock: Clock, t_ns: int, spin_ns: int) -> None:
@@ -60,7 +57,7 @@ class NetemCore:
                                          "partitioned": 0, "undeliverable": 0, "rejected": 0,
                                          "config_changes": 0}
         self.per_direction = {d: {"forwarded": 0, "dropped": 0} for d in DIRECTIONS}
-        self.release_error_ns: deque[int] = deque(maxlen=_ERRORS_KEPT)
+        self.release_error = Histogram()  # fixed memory; every release is in the recording
         self._lock = threading.Lock()
         self._record_seq = 0
         self._event_seq = 0
@@ -93,7 +90,7 @@ class NetemCore:
                 with self._lock:
                     self.counters["forwarded"] += 1
                     self.per_direction[d.direction]["forwarded"] += 1
-                    self.release_error_ns.append(t - d.release_ns)
+                    self.release_error.add(t - d.release_ns)
                 self._record(d, t, False, "")
             else:
                 self._dropped(d, "undeliverable")
@@ -191,10 +188,10 @@ class NetemCore:
         with self._lock:
             c = dict(self.counters)
             per = {k: dict(v) for k, v in self.per_direction.items()}
-            err = np.asarray(self.release_error_ns, dtype=float) / 1e3
+            err = self.release_error
 
         def pct(q: float) -> float | None:
-            return float(np.percentile(err, q)) if err.size else None
+            return err.percentile_us(q)
 
         return c | {"in_flight": len(self.queue), "per_direction": per,
                     "release_error_us": {"p50": pct(50), "p99": pct(99), "max": pct(100)},

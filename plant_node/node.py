@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import random
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +26,7 @@ from hil import wire
 from hil.clock import Clock
 from hil.config import SessionConfig
 from hil.errors import FrameVersionError
-from hil.rt import Ticker
+from hil.rt import Histogram, Ticker
 from hil.transport import Link
 from plant_node.driver import PlantDriver
 
@@ -40,27 +40,25 @@ class PlantStats:
     ticks: int = 0
     overruns: int = 0
     skipped: int = 0
-    lateness_ns: list[int] = field(default_factory=list)
-    compute_ns: list[int] = field(default_factory=list)
+    # Fixed memory however long the node runs (the per-tick values are in the recording).
+    lateness: Histogram = field(default_factory=Histogram)
+    compute: Histogram = field(default_factory=Histogram)
+    rtt: Histogram = field(default_factory=Histogram)
+    recent_lateness_ns: deque[int] = field(default_factory=lambda: deque(maxlen=2000))
+    last_rtt_s: float | None = None
     commands: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
-    rtt_s: list[float] = field(default_factory=list)
     watchdog_trips: int = 0
 
     def summary(self) -> dict[str, Any]:
-        lat = np.asarray(self.lateness_ns, dtype=float) / 1e3
-        comp = np.asarray(self.compute_ns, dtype=float) / 1e3
-
-        def pct(a: np.ndarray, q: float) -> float | None:
-            return float(np.percentile(a, q)) if a.size else None
-
+        lat, comp = self.lateness, self.compute
         return {"ticks": self.ticks, "overruns": self.overruns, "skipped": self.skipped,
-                "lateness_us": {"p50": pct(lat, 50), "p99": pct(lat, 99),
-                                "p99.9": pct(lat, 99.9), "max": pct(lat, 100)},
-                "compute_us": {"p50": pct(comp, 50), "p99": pct(comp, 99)},
+                "lateness_us": {"p50": lat.percentile_us(50), "p99": lat.percentile_us(99),
+                                "p99.9": lat.percentile_us(99.9), "max": lat.percentile_us(100)},
+                "compute_us": {"p50": comp.percentile_us(50), "p99": comp.percentile_us(99)},
                 "commands": self.commands, "rejected": dict(self.rejected),
-                "rtt_n": len(self.rtt_s),
-                "rtt_mean_s": float(np.mean(self.rtt_s)) if self.rtt_s else None,
+                "rtt_n": self.rtt.count,
+                "rtt_mean_s": self.rtt.mean_ns / 1e9 if self.rtt.count else None,
                 "watchdog_trips": self.watchdog_trips}
 
 
@@ -135,14 +133,14 @@ class PlantNode:
     def status(self) -> dict[str, Any]:
         """A snapshot for a live view: cheap, from the counters the loop keeps anyway."""
         s = self.stats
-        recent = np.asarray(s.lateness_ns[-2000:], dtype=float)
-        rtts = s.rtt_s[-1000:]
+        recent = np.asarray(s.recent_lateness_ns, dtype=float)
+        p99_rtt = s.rtt.percentile_us(99)
         return {"node": "plant", "ticks": s.ticks, "position_m": self._last_position,
                 "valve": self._u, "watchdog": self._tripped, "overruns": s.overruns,
                 "lateness_p99_us": float(np.percentile(recent, 99)) / 1e3 if recent.size
                 else None,
-                "rtt_s": rtts[-1] if rtts else None,
-                "rtt_p99_s": float(np.percentile(rtts, 99)) if rtts else None,
+                "rtt_s": s.last_rtt_s,
+                "rtt_p99_s": p99_rtt / 1e6 if p99_rtt is not None else None,
                 "rejected": sum(s.rejected.values()),
                 "recorder_dropped": self.recorder.stats.total_dropped if self.recorder
                 else 0}
@@ -197,8 +195,9 @@ class PlantNode:
                 self._event("overrun", f"tick {t.index}: {compute / 1e3:.0f} us compute, "
                                        f"{t.lateness_ns / 1e3:.0f} us late, {t.skipped} "
                                        f"skipped", n)
-        stats.lateness_ns.append(t.lateness_ns)
-        stats.compute_ns.append(compute)
+        stats.lateness.add(t.lateness_ns)
+        stats.compute.add(compute)
+        stats.recent_lateness_ns.append(t.lateness_ns)
         self._record("/plant/timing", {
             "seq": seq, "stamp_ns": now_wall, "lateness_ns": t.lateness_ns,
             "compute_ns": compute, "overrun": bool(overrun or t.skipped),
@@ -229,7 +228,8 @@ class PlantNode:
                        and self._stamps[frame.echo_seq % _RING] == frame.echo_stamp_ns)
             if echo_ok:
                 rtt = (now_wall - frame.echo_stamp_ns) / 1e9
-                self.stats.rtt_s.append(rtt)
+                self.stats.rtt.add(now_wall - frame.echo_stamp_ns)
+                self.stats.last_rtt_s = rtt
                 self._record("/link/rtt", {"seq": frame.echo_seq, "stamp_ns": now_wall,
                                            "rtt_s": rtt, "command_seq": frame.seq},
                              now_wall, frame.seq)

@@ -77,3 +77,24 @@ def test_ticker_keeps_absolute_deadlines_and_skips_missed_ones() -> None:
     assert late.skipped == 2 and late.deadline_ns == 2_000_000 and late.lateness_ns == 200_000
     assert ticker.wait().deadline_ns == 2_500_000  # back on the original grid, no drift
     assert ticker.skipped_total == 2
+
+
+def test_histogram_percentiles_mean_and_max_in_fixed_memory() -> None:
+    import numpy as np
+
+    from hil.rt import Histogram
+
+    rng = np.random.default_rng(2)
+    values = np.concatenate([rng.integers(0, 9_000_000, 20_000),     # below 10 ms: 1 µs bins
+                             rng.integers(10_000_000, 2_000_000_000, 500)])
+    h = Histogram()
+    for v in values:
+        h.add(int(v))
+    assert h.count == len(values) and h.max_ns == values.max()
+    assert h.mean_ns == values.mean()
+    ordered = np.sort(values)
+    for q in (50, 90, 99, 99.9):
+        exact_ns = ordered[int(q / 100 * len(values))]  # the order statistic at that rank
+        step_ns = 1_000 if exact_ns < 10_000_000 else 1_000_000
+        assert 0 <= h.percentile_us(q) * 1e3 - exact_ns <= step_ns  # its bin's upper edge
+    assert len(h.bins) == 20_001 and Histogram().percentile_us(50) is None

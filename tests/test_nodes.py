@@ -47,9 +47,9 @@ def test_the_loop_tracks_the_reference_and_every_command_gives_an_rtt() -> None:
     x = plant.driver.cylinder.state.position
     assert x == pytest.approx(0.05, abs=2e-3)  # back at the low level after the pulse
     assert plant.stats.commands == ctrl.stats.commands
-    assert len(plant.stats.rtt_s) == ctrl.stats.commands
+    assert plant.stats.rtt.count == ctrl.stats.commands
     # no network delay: the command sent after tick i is seen at tick i + 1, one tick later
-    np.testing.assert_allclose(plant.stats.rtt_s, 5e-4, atol=1e-12)
+    assert plant.stats.rtt.mean_ns == 500_000 and plant.stats.rtt.max_ns == 500_000
     assert plant.stats.watchdog_trips == 0 and not plant._tripped
     assert plant.stats.overruns == 0
 
