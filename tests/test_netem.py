@@ -249,6 +249,9 @@ def test_tcp_frames_pass_intact_and_in_order(tcp_shim) -> None:
     for f in downs:
         ctrl.send(f)
     assert [f for f, _ in _collect(plant, 300)] == downs
+    deadline = time.monotonic() + 5.0  # the forwarding thread counts right after it sends
+    while core.counters["forwarded"] < 600 and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert core.counters["forwarded"] == 600
 
 
