@@ -198,6 +198,7 @@ def run_lab(args: argparse.Namespace) -> int:
             if live is not None:
                 live.update(_view(children, time.monotonic() - t0, duration))
                 live.stop()
+                print()
     finally:
         codes = {c.name: c.stop() for c in children}  # plant first: see the module docstring
     if failure:
