@@ -45,6 +45,7 @@ class PlantStats:
     compute: Histogram = field(default_factory=Histogram)
     rtt: Histogram = field(default_factory=Histogram)
     recent_lateness_ns: deque[int] = field(default_factory=lambda: deque(maxlen=2000))
+    recent_rtt_s: deque[float] = field(default_factory=lambda: deque(maxlen=1000))
     last_rtt_s: float | None = None
     commands: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
@@ -133,14 +134,16 @@ class PlantNode:
     def status(self) -> dict[str, Any]:
         """A snapshot for a live view: cheap, from the counters the loop keeps anyway."""
         s = self.stats
+        # From the short recent windows: this runs inside the tick loop, and a whole-run
+        # histogram's percentile walks 20,000 bins in Python (about a millisecond).
         recent = np.asarray(s.recent_lateness_ns, dtype=float)
-        p99_rtt = s.rtt.percentile_us(99)
+        rtts = np.asarray(s.recent_rtt_s, dtype=float)
         return {"node": "plant", "ticks": s.ticks, "position_m": self._last_position,
                 "valve": self._u, "watchdog": self._tripped, "overruns": s.overruns,
                 "lateness_p99_us": float(np.percentile(recent, 99)) / 1e3 if recent.size
                 else None,
                 "rtt_s": s.last_rtt_s,
-                "rtt_p99_s": p99_rtt / 1e6 if p99_rtt is not None else None,
+                "rtt_p99_s": float(np.percentile(rtts, 99)) if rtts.size else None,
                 "rejected": sum(s.rejected.values()),
                 "recorder_dropped": self.recorder.stats.total_dropped if self.recorder
                 else 0}
@@ -230,6 +233,7 @@ class PlantNode:
                 rtt = (now_wall - frame.echo_stamp_ns) / 1e9
                 self.stats.rtt.add(now_wall - frame.echo_stamp_ns)
                 self.stats.last_rtt_s = rtt
+                self.stats.recent_rtt_s.append(rtt)
                 self._record("/link/rtt", {"seq": frame.echo_seq, "stamp_ns": now_wall,
                                            "rtt_s": rtt, "command_seq": frame.seq},
                              now_wall, frame.seq)
