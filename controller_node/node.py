@@ -66,6 +66,7 @@ class ControllerNode:
         self._sample_ns = 0          # monotonic time the newest sample arrived
         self._used_seq = 0           # seq of the sample the last update used
         self._seq = 0
+        self._seq_hello = 0
         self._start_ns: int | None = None
         self._stop = False
 
@@ -178,7 +179,7 @@ class ControllerNode:
 
     def hello(self) -> None:
         """Announce ourselves; the plant answers with its HELLO (protocol.md)."""
-        self._seq_hello = getattr(self, "_seq_hello", 0) + 1
+        self._seq_hello += 1
         period = int(round(self.config.period_s * 1e9))
         self.link.send(wire.Hello(seq=self._seq_hello, stamp_ns=self.clock.wall_ns(),
                                   role=wire.ROLE_CONTROLLER, period_ns=period,
