@@ -8,6 +8,13 @@ No sample for `controller.stale_s` (plant gone, link partitioned): the integrato
 command is sent; the plant's watchdog then closes the valve. When samples return, the law goes
 on from where it held. The first sample (and the first after a plant restart, seen as a new
 session id) starts the law bumplessly from the valve opening the plant reports.
+
+One controller drives the plant at a time (docs/protocol.md, "Who drives the plant"): each
+run has a random `controller_id`, and every STATE names the owner. While another controller
+owns the plant this one is on standby: it logs that it was refused, keeps its law tracking the
+opening the valve applies (so it starts bumplessly), and keeps sending, so that it takes over
+when the owner lapses. The same holds after it lapsed itself (stopped, partitioned): it claims
+the plant again from the closed valve, not from where its law was.
 """
 
 from __future__ import annotations
@@ -40,12 +47,13 @@ class ControllerStats:
     samples: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
     restarts: int = 0
+    standby: int = 0  # periods another controller owned the plant
     lateness: Histogram = field(default_factory=Histogram)  # fixed memory
 
     def summary(self) -> dict[str, Any]:
         return {"periods": self.periods, "commands": self.commands, "held": self.held,
                 "samples": self.samples, "rejected": self.rejected,
-                "plant_sessions": self.restarts,
+                "plant_sessions": self.restarts, "standby": self.standby,
                 "lateness_us_p99": self.lateness.percentile_us(99)}
 
 
@@ -69,6 +77,10 @@ class ControllerNode:
         self._seq_hello = 0
         self._start_ns: int | None = None
         self._stop = False
+        self.controller_id = random.SystemRandom().randrange(1, 1 << 32)
+        self._standby = False
+        self._arbitrated = False  # this plant session has named an owner
+        self._event_seq = 0
 
     def stop(self) -> None:
         self._stop = True
@@ -102,6 +114,7 @@ class ControllerNode:
             return False  # older than what we have (a reordering link)
         if frame.session != self._plant_session:
             self._plant_session = frame.session
+            self._arbitrated = False
             self.stats.restarts += 1
             self._restart(frame)
         self._sample = frame
@@ -109,16 +122,52 @@ class ControllerNode:
         return True
 
     def _restart(self, first: wire.State) -> None:
-        """Bumpless (re)start on a plant session's first sample: the law's output starts at
-        the opening the valve is at now."""
-        u = first.valve_applied or 0.0
-        delta = self.config.overlap
-        opening = float(np.sign(u) * max(abs(u) - delta, 0.0)) if delta else u
+        """Bumpless (re)start on a plant session's first sample."""
         if self._start_ns is None:
             self._start_ns = self.clock.monotonic_ns()
-        self.law.reset(self.reference_now(), first.position_m, u0=opening)
+        self._track(first)
         log.warning("controller: plant session %08x, starting at x = %.4f m",
                     first.session, first.position_m)
+
+    def _track(self, sample: wire.State) -> None:
+        """Put the law at rest where the plant is: its output is the opening the valve
+        applies now (the inverse dead-zone's input for it)."""
+        u = sample.valve_applied or 0.0
+        delta = self.config.overlap
+        opening = float(np.sign(u) * max(abs(u) - delta, 0.0)) if delta else u
+        self.law.reset(self.reference_now(), sample.position_m, u0=opening)
+
+    def _event(self, kind: str, detail: str) -> None:
+        self._event_seq += 1
+        stamp = self.clock.wall_ns()
+        self._record("/events", {"seq": self._event_seq, "stamp_ns": stamp,
+                                 "source": "controller", "kind": kind, "detail": detail,
+                                 "count": 1}, stamp, self._event_seq)
+
+    def _ownership(self, sample: wire.State) -> None:
+        """Stand by (law tracking the valve, commands sent to claim) whenever an arbitrating
+        plant names another owner or none; log each change."""
+        if sample.owner:
+            self._arbitrated = True  # a plant that never names an owner does not arbitrate
+        standby = self._arbitrated and sample.owner != self.controller_id
+        if standby:
+            self.stats.standby += 1
+            self._track(sample)
+        if standby == self._standby:
+            return
+        self._standby = standby
+        if not standby:
+            detail = f"controller {self.controller_id:08x} drives the plant"
+            kind = "owner"
+        elif sample.owner:
+            detail = (f"refused: the plant is driven by controller {sample.owner:08x}; "
+                      f"standing by as {self.controller_id:08x}")
+            kind = "controller_refused"
+        else:
+            detail = f"the plant was released; {self.controller_id:08x} claims it"
+            kind = "owner_released"
+        log.warning("controller: %s", detail)
+        self._event(kind, detail)
 
     def reference_now(self) -> float:
         start = self._start_ns if self._start_ns is not None else self.clock.monotonic_ns()
@@ -135,6 +184,7 @@ class ControllerNode:
             self.stats.held += 1
             return
         fresh = sample.seq != self._used_seq
+        self._ownership(sample)
         r = self.reference_now()
         out = self.law.update(r, sample.position_m, fresh=fresh)
         self._used_seq = sample.seq
@@ -142,7 +192,8 @@ class ControllerNode:
         stamp = self.clock.wall_ns()
         u = float(out.u)
         cmd = wire.Command(seq=self._seq, stamp_ns=stamp, u=u, echo_seq=sample.seq,
-                           echo_stamp_ns=sample.stamp_ns, session=sample.session)
+                           echo_stamp_ns=sample.stamp_ns, session=sample.session,
+                           controller_id=self.controller_id)
         self.link.send(cmd.encode(self.key))
         self.stats.commands += 1
         self._record("/controller/command", {
@@ -169,13 +220,8 @@ class ControllerNode:
         try:
             return self._run(duration_s, on_status, int(status_every_s * 1e9))
         finally:
-            if self.recorder is not None:
-                stamp = self.clock.wall_ns()
-                self.recorder.write("/events", {
-                    "seq": 1, "stamp_ns": stamp, "source": "controller", "kind": "stats",
-                    "detail": json.dumps(self.stats.summary()
-                                         | {"link": self.link.counters.as_dict()}),
-                    "count": 1}, publish_time_ns=stamp, sequence=1)
+            self._event("stats", json.dumps(self.stats.summary()
+                                            | {"link": self.link.counters.as_dict()}))
 
     def hello(self) -> None:
         """Announce ourselves; the plant answers with its HELLO (protocol.md)."""

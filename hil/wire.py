@@ -98,9 +98,9 @@ _HEADER = (("magic", "2s"), ("version", "B"), ("type", "B"), ("length", "H"), ("
 _TRAILER = (("tag", f"{TAG_SIZE}s"), ("crc32", "I"))
 _BODIES = {
     FrameType.STATE: (("position_m", "d"), ("status", "I"), ("applied_seq", "I"),
-                      ("channels", "I"), ("reserved", "I"), ("velocity_m_s", "d"),
+                      ("channels", "I"), ("owner", "I"), ("velocity_m_s", "d"),
                       ("load_pressure_pa", "d"), ("spool", "d"), ("valve_applied", "d")),
-    FrameType.COMMAND: (("u", "d"), ("echo_seq", "I"), ("reserved", "I"),
+    FrameType.COMMAND: (("u", "d"), ("echo_seq", "I"), ("controller_id", "I"),
                         ("echo_stamp_ns", "q")),
     FrameType.HELLO: (("role", "B"), ("proto_min", "B"), ("proto_max", "B"), ("reserved", "B"),
                       ("period_ns", "I"), ("nonce", "Q")),
@@ -262,6 +262,9 @@ class State:
         as NaN with its channel bit clear). `spool` and `valve_applied` lie in [-1, 1].
     session : int
         Session id (docs/protocol.md, "Session start").
+    owner : int
+        `controller_id` of the controller whose commands the plant applies (0: none; a
+        target that does not arbitrate sends 0). docs/protocol.md, "Who drives the plant".
     """
 
     seq: int
@@ -274,6 +277,7 @@ class State:
     spool: float | None = None
     valve_applied: float | None = None
     session: int = 0
+    owner: int = 0
 
     TYPE: ClassVar[FrameType] = FrameType.STATE
     SIZE: ClassVar[int] = FRAME_SIZES[FrameType.STATE]
@@ -285,6 +289,7 @@ class State:
         if self.status & ~STATUS_ALL or self.status < 0:
             raise FrameValueError(f"status={self.status:#x} has bits outside {STATUS_ALL:#x}")
         _u32("applied_seq", self.applied_seq)
+        _u32("owner", self.owner)
         channels = 0
         values = []
         for name, bit in _OPTIONAL:
@@ -301,7 +306,8 @@ class State:
             _unit("valve_applied", self.valve_applied)
         signed = _SIGNED[FrameType.STATE].pack(
             MAGIC, VERSION, FrameType.STATE, self.SIZE, _flags(key), self.seq, self.session,
-            self.stamp_ns, self.position_m, self.status, self.applied_seq, channels, 0, *values)
+            self.stamp_ns, self.position_m, self.status, self.applied_seq, channels, self.owner,
+            *values)
         return _seal(signed, key)
 
     @classmethod
@@ -328,6 +334,9 @@ class Command:
         subtracts `echo_stamp_ns` from its own clock for the round trip: no clock sync needed.
     session : int
         Session id the plant announced.
+    controller_id : int
+        Who sends it: random, non-zero, fixed for one controller run. The plant applies the
+        commands of one controller at a time (docs/protocol.md, "Who drives the plant").
     """
 
     seq: int
@@ -336,6 +345,7 @@ class Command:
     echo_seq: int = 0
     echo_stamp_ns: int = 0
     session: int = 0
+    controller_id: int = 1
 
     TYPE: ClassVar[FrameType] = FrameType.COMMAND
     SIZE: ClassVar[int] = FRAME_SIZES[FrameType.COMMAND]
@@ -345,9 +355,10 @@ class Command:
         _common(self.seq, self.session, self.stamp_ns)
         _unit("u", self.u)
         _check_echo(self.echo_seq, self.echo_stamp_ns)
+        _controller_id(self.controller_id)
         signed = _SIGNED[FrameType.COMMAND].pack(
             MAGIC, VERSION, FrameType.COMMAND, self.SIZE, _flags(key), self.seq, self.session,
-            self.stamp_ns, self.u, self.echo_seq, 0, self.echo_stamp_ns)
+            self.stamp_ns, self.u, self.echo_seq, self.controller_id, self.echo_stamp_ns)
         return _seal(signed, key)
 
     @classmethod
@@ -358,6 +369,12 @@ class Command:
         if not isinstance(frame, cls):
             raise FrameTypeError(f"expected a COMMAND frame, got {type(frame).__name__.upper()}")
         return frame
+
+
+def _controller_id(cid: int) -> None:
+    _u32("controller_id", cid)
+    if cid == 0:
+        raise FrameValueError("controller_id=0 is reserved for 'none'")
 
 
 def _check_echo(echo_seq: int, echo_stamp_ns: int) -> None:
@@ -539,10 +556,8 @@ def _opt(name: str, present: int, v: float) -> float | None:
 
 
 def _state_from(f: tuple) -> State:
-    (_, _, _, _, _, seq, sess, stamp, pos, status, applied, channels, reserved,
+    (_, _, _, _, _, seq, sess, stamp, pos, status, applied, channels, owner,
      vel, pres, spool, valve, _, _) = f
-    if reserved:
-        raise FrameFlagsError(f"reserved STATE field is {reserved:#x}, must be 0")
     if status & ~STATUS_ALL:
         raise FrameFlagsError(f"unknown status bits {status & ~STATUS_ALL:#x}")
     if channels & ~CHANNEL_ALL:
@@ -557,16 +572,15 @@ def _state_from(f: tuple) -> State:
         raise FrameValueError(f"spool={spool!r} outside [-{U_MAX}, {U_MAX}]")
     if valve is not None and not -U_MAX <= valve <= U_MAX:
         raise FrameValueError(f"valve_applied={valve!r} outside [-{U_MAX}, {U_MAX}]")
-    return State(seq, stamp, pos, status, applied, vel, pres, spool, valve, sess)
+    return State(seq, stamp, pos, status, applied, vel, pres, spool, valve, sess, owner)
 
 
 def _command_from(f: tuple) -> Command:
-    (_, _, _, _, _, seq, sess, stamp, u, echo_seq, reserved, echo_stamp, _, _) = f
-    if reserved:
-        raise FrameFlagsError(f"reserved COMMAND field is {reserved:#x}, must be 0")
+    (_, _, _, _, _, seq, sess, stamp, u, echo_seq, cid, echo_stamp, _, _) = f
     _unit("u", u)
     _check_echo(echo_seq, echo_stamp)
-    return Command(seq, stamp, u, echo_seq, echo_stamp, sess)
+    _controller_id(cid)
+    return Command(seq, stamp, u, echo_seq, echo_stamp, sess, cid)
 
 
 def _hello_from(f: tuple) -> Hello:

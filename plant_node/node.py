@@ -6,9 +6,14 @@ driver, write the valve command to it, publish the sample, and record. Recording
 (hil.recording); the file work happens on the recorder's thread.
 
 Commands that never reach the valve, each counted by reason: undecodable frames (hil.wire), an
-echo of a sample this plant never sent or sent too long ago (stale), and commands older than
-the newest one applied. The watchdog closes the valve when no valid command arrived for
-`plant.watchdog_s`, and opens it again when commands return.
+echo of a sample this plant never sent or sent too long ago (stale), commands of a controller
+other than the one driving the plant (not_owner), and commands older than the newest one
+applied. The watchdog closes the valve when no valid command arrived for `plant.watchdog_s`,
+and opens it again when commands return.
+
+One controller drives the plant at a time (docs/protocol.md, "Who drives the plant"): the first
+valid command makes its `controller_id` the owner; the owner's lapse (the watchdog tripping)
+frees the plant for the next one. A second controller is refused, counted and logged.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ class PlantStats:
     commands: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
     watchdog_trips: int = 0
+    owners: int = 0  # how many times a controller took the plant over
 
     def summary(self) -> dict[str, Any]:
         lat, comp = self.lateness, self.compute
@@ -60,7 +66,7 @@ class PlantStats:
                 "commands": self.commands, "rejected": dict(self.rejected),
                 "rtt_n": self.rtt.count,
                 "rtt_mean_s": self.rtt.mean_ns / 1e9 if self.rtt.count else None,
-                "watchdog_trips": self.watchdog_trips}
+                "watchdog_trips": self.watchdog_trips, "owners": self.owners}
 
 
 class PlantNode:
@@ -92,6 +98,9 @@ class PlantNode:
         self._last_position = float("nan")
         self._hello_seq = 0
         self._versions_seen: set[int] = set()
+        self._owner = 0  # controller_id whose commands the valve applies (0: none)
+        self._refused: set[int] = set()  # ids already logged as refused (bounded)
+        self._free_since = 0  # seq of the first sample that showed the plant free (0: start)
 
     # -- recording helpers --------------------------------------------------------------------
     def _record(self, topic: str, message: dict[str, Any], stamp_ns: int, seq: int) -> None:
@@ -101,8 +110,8 @@ class PlantNode:
     def _event(self, kind: str, detail: str, count: int = 1) -> None:
         self._event_seq += 1
         stamp = self.clock.wall_ns()
-        (log.warning if kind in {"watchdog_trip", "overrun"} else log.info)("%s: %s", kind,
-                                                                              detail)
+        warn = kind in {"watchdog_trip", "overrun", "controller_refused"}
+        (log.warning if warn else log.info)("%s: %s", kind, detail)
         self._record("/events", {"seq": self._event_seq, "stamp_ns": stamp, "source": "plant",
                                  "kind": kind, "detail": detail, "count": count},
                      stamp, self._event_seq)
@@ -164,6 +173,10 @@ class PlantNode:
                 self._event("watchdog_trip", f"no valid command for "
                                              f"{(t.woke_ns - self._last_valid_ns) / 1e6:.1f} ms")
             self._u = 0.0
+            if self._owner:
+                self._event("owner_released", f"controller {self._owner:08x} lapsed")
+                self._owner = 0
+                self._free_since = wire.next_seq(self._seq)  # this tick's sample says so
         if self._tripped:
             status |= wire.STATUS_WATCHDOG
         reading = self.driver.read(t.woke_ns, self.period_ns)
@@ -179,7 +192,7 @@ class PlantNode:
                                velocity_m_s=reading.velocity_m_s,
                                load_pressure_pa=reading.load_pressure_pa,
                                spool=reading.spool, valve_applied=self._u,
-                               session=self.session_id)
+                               session=self.session_id, owner=self._owner)
             self.link.send(frame.encode(self.key))
         self._record("/plant/state", {
             "seq": seq, "stamp_ns": now_wall, "position_m": reading.position_m,
@@ -243,6 +256,9 @@ class PlantNode:
             if not echo_ok or now_wall - frame.echo_stamp_ns > self.stale_ns:
                 self._reject("stale")
                 continue
+            if frame.controller_id != self._owner and not self._claim(frame.controller_id,
+                                                                      frame.echo_seq):
+                continue
             if self._cmd_seq and not wire.seq_newer(frame.seq, self._cmd_seq):
                 self._reject("out_of_order")
                 continue
@@ -255,6 +271,30 @@ class PlantNode:
             if self._tripped:
                 self._tripped = False
                 self._event("watchdog_clear", f"commands resumed (seq {newest.seq})")
+
+    def _claim(self, controller_id: int, echo_seq: int) -> bool:
+        """A valid command from a controller that is not the owner: it takes the plant over
+        if nobody drives it and it answers a sample that showed the plant free, else it is
+        refused (counted, and logged once per controller)."""
+        if not self._owner:
+            if self._free_since and echo_seq != self._free_since and \
+                    not wire.seq_newer(echo_seq, self._free_since):
+                # Computed before the controller could see the valve closed: it would start
+                # from the old opening, not bumplessly from the safe state.
+                self._reject("early_claim")
+                return False
+            self._owner, self._cmd_seq = controller_id, 0  # its own sequence starts afresh
+            self.stats.owners += 1
+            self._event("owner", f"controller {controller_id:08x} drives the plant")
+            return True
+        if controller_id not in self._refused:
+            if len(self._refused) >= 1024:
+                self._refused.clear()
+            self._refused.add(controller_id)
+            self._event("controller_refused", f"controller {controller_id:08x}: the plant is "
+                                              f"driven by {self._owner:08x}")
+        self._reject("not_owner")
+        return False
 
     def _hello(self) -> None:
         self._hello_seq = wire.next_seq(self._hello_seq)

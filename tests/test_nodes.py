@@ -73,7 +73,8 @@ def test_malformed_stale_and_foreign_commands_never_reach_the_valve() -> None:
     run(plant, ctrl, 2000)
     u_before = plant._u
     seq = plant._seq
-    good_echo = dict(echo_seq=seq, echo_stamp_ns=int(plant._stamps[seq % len(plant._stamps)]))
+    good_echo = dict(echo_seq=seq, echo_stamp_ns=int(plant._stamps[seq % len(plant._stamps)]),
+                     controller_id=ctrl.controller_id)
     bad = [
         wire.Command(seq=10_000, stamp_ns=1, u=1.0, echo_seq=seq, echo_stamp_ns=123,
                      session=plant.session_id),  # echoes a stamp this plant never sent
@@ -82,6 +83,8 @@ def test_malformed_stale_and_foreign_commands_never_reach_the_valve() -> None:
                      **good_echo),  # another session
         wire.Command(seq=1, stamp_ns=1, u=-1.0, session=plant.session_id,
                      **good_echo),  # older than the applied command
+        wire.Command(seq=10_003, stamp_ns=1, u=1.0, session=plant.session_id,
+                     **(good_echo | {"controller_id": ctrl.controller_id ^ 1})),  # not the owner
     ]
     for frame in bad:
         ctrl_link.send(frame.encode())
@@ -93,7 +96,46 @@ def test_malformed_stale_and_foreign_commands_never_reach_the_valve() -> None:
     assert plant.stats.rejected["stale"] == 1
     assert plant.stats.rejected["session"] == 2
     assert plant.stats.rejected["out_of_order"] == 1
+    assert plant.stats.rejected["not_owner"] == 1
     assert plant.stats.rejected["crc"] == 1
+
+
+def test_one_controller_drives_a_second_stands_by_and_takes_over_when_the_first_lapses() -> None:
+    session, clock, plant, first, plant_link, ctrl_link = make_pair()
+    run(plant, first, 2000)
+    assert plant._owner == first.controller_id and plant.stats.owners == 1
+    # A second controller on the same link: it sees the plant owned by the first
+    second = ControllerNode(session, ctrl_link, ControllerConfig.load(None), clock)
+    second.hello()
+    u_owner = plant._u
+    for _ in range(4):  # both controllers answer the same samples
+        for _ in range(20):
+            plant.tick()
+            clock.advance(0.0005)
+        sample = ctrl_link.recv_latest()
+        first._take(sample)
+        second._take(sample)
+        first.step()
+        second.step()
+    assert second._standby and second.stats.standby == 4
+    assert plant._owner == first.controller_id
+    assert plant.stats.rejected["not_owner"] >= 3
+    assert plant._u != 0.0 and abs(plant._u - u_owner) < 0.2  # the first one still drives
+    # The first goes silent: the watchdog releases the plant and the second takes it over
+    first_u = None
+    for _ in range(30):
+        for _ in range(20):
+            plant.tick()
+            clock.advance(0.0005)
+            if first_u is None and plant._owner == second.controller_id:
+                first_u = plant._u
+        second._take(ctrl_link.recv_latest())
+        second.step()
+    assert plant.stats.watchdog_trips == 1 and plant.stats.owners == 2
+    assert plant._owner == second.controller_id and not second._standby
+    assert not plant._tripped
+    # bumpless: its law tracked the valve while standing by, and the valve was closed
+    assert first_u is not None and abs(first_u) < 0.01
 
 
 def test_controller_holds_when_samples_stop_and_restarts_bumplessly_on_a_new_plant() -> None:

@@ -40,10 +40,10 @@ status = st.integers(0, wire.STATUS_ALL).map(lambda s: s & wire.STATUS_ALL)
 states = st.builds(
     wire.State, seq=u32, stamp_ns=stamp, position_m=finite, status=status, applied_seq=u32_0,
     velocity_m_s=st.none() | finite, load_pressure_pa=st.none() | finite,
-    spool=st.none() | unit, valve_applied=st.none() | unit, session=u32_0)
+    spool=st.none() | unit, valve_applied=st.none() | unit, session=u32_0, owner=u32_0)
 commands = st.one_of(
     st.builds(wire.Command, seq=u32, stamp_ns=stamp, u=unit, echo_seq=u32, echo_stamp_ns=stamp,
-              session=u32_0),
+              session=u32_0, controller_id=u32),
     st.builds(wire.Command, seq=u32, stamp_ns=stamp, u=unit, session=u32_0))
 hellos = st.builds(
     wire.Hello, seq=u32, stamp_ns=stamp, role=st.sampled_from([wire.ROLE_PLANT,
@@ -193,7 +193,6 @@ GOOD = STATE.encode()
     (patch(GOOD, 24, "d", -math.inf), FrameValueError),
     (patch(GOOD, 32, "I", 1 << 7), FrameFlagsError),
     (patch(GOOD, 40, "I", 1 << 5), FrameFlagsError),
-    (patch(GOOD, 44, "I", 1), FrameFlagsError),
     (patch(GOOD, 48, "d", math.inf), FrameValueError),  # present channel must be finite
     (patch(patch(GOOD, 40, "I", 0), 48, "d", 0.5), FrameValueError),  # absent must be NaN
     (patch(GOOD, 64, "d", 1.5), FrameValueError),
@@ -215,12 +214,23 @@ CMD = wire.Command(9, 1_700_000_000_000_000_001, -0.25, 7, 1_700_000_000_000_000
     (24, "d", 1.5, FrameValueError),
     (24, "d", math.nan, FrameValueError),
     (24, "d", math.inf, FrameValueError),
-    (36, "I", 3, FrameFlagsError),
+    (36, "I", 0, FrameValueError),  # controller_id 0 means "none": not a sender
     (40, "q", -1, FrameValueError),
 ])
 def test_malformed_command_is_rejected(offset, fmt, value, error) -> None:
     with pytest.raises(error):
         wire.decode(patch(CMD.encode(), offset, fmt, value))
+
+
+def test_owner_and_controller_id_travel() -> None:
+    cmd = wire.Command(9, 5, 0.5, controller_id=0xC0FFEE01)
+    assert wire.decode(cmd.encode()).controller_id == 0xC0FFEE01
+    state = wire.State(1, 5, 0.1, owner=0xC0FFEE01)
+    assert wire.decode(state.encode()).owner == 0xC0FFEE01
+    with pytest.raises(FrameValueError):
+        wire.Command(9, 5, 0.5, controller_id=0).encode()
+    with pytest.raises(FrameValueError):
+        wire.State(1, 5, 0.1, owner=1 << 32).encode()
 
 
 def test_command_echo_without_seq_is_rejected() -> None:

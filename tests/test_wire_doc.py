@@ -17,16 +17,18 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 KEY = bytes(range(32))  # the doc's example key: 00 01 02 ... 1f
 STAMP = 1_760_000_000_123_456_789
 SESSION = 0x5EED0001
+CONTROLLER = 0xC0DE0042
 
 EXAMPLES: dict[str, tuple[wire.Frame, bytes | None]] = {
     "state": (wire.State(seq=1234, stamp_ns=STAMP, position_m=0.1, status=0, applied_seq=617,
                          velocity_m_s=0.05, load_pressure_pa=2.5e6, spool=0.25,
-                         valve_applied=0.3, session=SESSION), None),
+                         valve_applied=0.3, session=SESSION, owner=CONTROLLER), None),
     "state-target": (wire.State(seq=1235, stamp_ns=STAMP + 500_000, position_m=0.1,
                                 status=wire.STATUS_WATCHDOG, applied_seq=617,
                                 session=SESSION), None),
     "command": (wire.Command(seq=618, stamp_ns=STAMP + 2_100_000, u=-0.125, echo_seq=1234,
-                             echo_stamp_ns=STAMP, session=SESSION), KEY),
+                             echo_stamp_ns=STAMP, session=SESSION, controller_id=CONTROLLER),
+                 KEY),
     "hello": (wire.Hello(seq=1, stamp_ns=STAMP - 1_000_000_000, role=wire.ROLE_PLANT,
                          period_ns=500_000, nonce=0x0123456789ABCDEF, session=SESSION), None),
 }
@@ -49,7 +51,7 @@ def dump(name: str) -> str:
             (v,) = struct.unpack(fmt, raw)
             value = f"{v!r}" if ctype == "double" else (
                 f"{v:#x}" if field in ("flags", "status", "channels", "session", "nonce",
-                                       "crc32") else str(v))
+                                       "owner", "controller_id", "crc32") else str(v))
         hex_bytes = " ".join(f"{b:02x}" for b in raw)
         if len(raw) > 8:
             hex_bytes = " ".join(f"{b:02x}" for b in raw[:8]) + "\n" + " " * 6 + " ".join(
