@@ -16,18 +16,40 @@ x-node: &node
     HIL_DURATION: ${HIL_DURATION:-30}
     HIL_DELAY: ${HIL_DELAY:-gamma:shape=2,scale=0.01,loc=0.01}
     HIL_SEED: ${HIL_SEED:-0}
-    HIL_KEY: ${HIL_KEY:-}
   volumes:
     - ${HIL_RECORDINGS:-./recordings}:/recordings
   stop_grace_period: 15s
 
 services:
+  # The session key (docs/protocol.md, Authentication): $HIL_KEY if given, else a fresh random
+  # one, into a volume that only the plant and the controller mount; netem needs none.
+  keygen:
+    image: hydraulic-hil:latest
+    build: .
+    entrypoint: [python, -c, "import os, secrets; k = os.environ.get('HIL_KEY') or secrets.token_hex(32); f = os.open('/keys/session.key', os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600); os.write(f, k.encode()); os.close(f)"]
+    environment:
+      HIL_KEY: ${HIL_KEY:-}
+    volumes: [keys:/keys]
+    network_mode: none
+
   plant:
     <<: *node
     command: [plant, --listen, "tcp/0.0.0.0:7400", --prefix, hil/plant,
               --record, "/recordings/${HIL_SESSION:-compose}/plant.mcap",
               --health-file, /tmp/health, --linger, "30"]
     networks: [plantnet]
+    environment: &keyed
+      HIL_TRANSPORT: ${HIL_TRANSPORT:-zenoh}
+      HIL_DURATION: ${HIL_DURATION:-30}
+      HIL_DELAY: ${HIL_DELAY:-gamma:shape=2,scale=0.01,loc=0.01}
+      HIL_SEED: ${HIL_SEED:-0}
+      HIL_KEY_FILE: /keys/session.key
+    volumes:
+      - ${HIL_RECORDINGS:-./recordings}:/recordings
+      - keys:/keys:ro
+    depends_on:
+      keygen:
+        condition: service_completed_successfully
     cap_add: [SYS_NICE]          # SCHED_FIFO for the 2 kHz loop (logged fallback without)
     healthcheck:
       test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
@@ -59,6 +81,10 @@ services:
               --record, "/recordings/${HIL_SESSION:-compose}/controller.mcap",
               --health-file, /tmp/health]
     networks: [ctrlnet]
+    environment: *keyed
+    volumes:
+      - ${HIL_RECORDINGS:-./recordings}:/recordings
+      - keys:/keys:ro
     depends_on:
       netem:
         condition: service_healthy
@@ -90,3 +116,6 @@ services:
 networks:
   plantnet: {}
   ctrlnet: {}
+
+volumes:
+  keys: {}

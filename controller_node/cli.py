@@ -49,6 +49,12 @@ def run(args: argparse.Namespace) -> int:
     overrides.update({"controller.design": args.design, "controller.period_s": args.period,
                       "controller.mode": args.mode, "controller.profile": args.profile})
     session = load_session(args.config, overrides=overrides)
+    key = session_key(session)
+    if key is None:
+        log.warning("controller: no session key, commands are not authenticated "
+                    "(docs/protocol.md, Authentication)")
+    else:
+        log.warning("controller: frames signed and verified with the session key")
     # Every-sample mode runs the law at the plant's publish interval: discretise for that.
     period = session["controller.period_s"] if session["controller.mode"] == "periodic" else \
         session["plant.tick_s"] * session["plant.publish_every"]
@@ -66,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     link = open_link(session["link.transport"], "controller",
                      connect=session["link.controller_connect"] or None, **link_options(session))
     node = ControllerNode(session, link, config, clock, recorder=recorder,
-                          key=session_key(session))
+                          key=key)
     stop.attach(node.stop)
     try:
         stats = node.run(run_duration(session, args), on_status=status_sink(args))

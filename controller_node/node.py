@@ -119,6 +119,7 @@ class ControllerNode:
             self._restart(frame)
         self._sample = frame
         self._sample_ns = self.clock.monotonic_ns()
+        self.link.vouch()
         return True
 
     def _restart(self, first: wire.State) -> None:

@@ -27,6 +27,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "seed": 0,
         "out": "recordings",
         "key": "",              # pre-shared session key (hex) for command authentication
+        "key_file": "",         # or a file holding it (docker-compose: a keygen volume)
     },
     "plant": {
         "params": "",           # HydraulicParams TOML; "" = the shipped default set
@@ -74,6 +75,7 @@ ENV_ALIASES: dict[str, str] = {
     "HIL_SEED": "session.seed",
     "HIL_PREFIX": "link.prefix",
     "HIL_KEY": "session.key",
+    "HIL_KEY_FILE": "session.key_file",
     "HIL_OUT": "session.out",
 }
 
@@ -124,7 +126,11 @@ class SessionConfig:
         return dict(self._data[name])
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        return copy.deepcopy(self._data)
+        """Every value, the session key redacted: this goes into recordings and session.json."""
+        data = copy.deepcopy(self._data)
+        if data["session"]["key"]:
+            data["session"]["key"] = "(redacted)"
+        return data
 
     def path(self, dotted: str) -> Path | None:
         """A path-valued key, None when empty."""
@@ -228,16 +234,28 @@ def link_options(session: SessionConfig) -> dict[str, Any]:
 
 
 def session_key(session: SessionConfig) -> bytes | None:
-    """The pre-shared session key (hex in `session.key`), None when authentication is off."""
-    text = session["session.key"].strip()
+    """The pre-shared session key (hex in `session.key` or in the file `session.key_file`),
+    None when authentication is off (docs/protocol.md, "Authentication")."""
+    text, where = session["session.key"].strip(), "session.key"
+    path = session["session.key_file"].strip()
+    if text and path:
+        raise ConfigError("give session.key or session.key_file, not both")
+    if path:
+        where = f"session.key_file {path}"
+        try:
+            text = Path(path).read_text().strip()
+        except OSError as e:
+            raise ConfigError(f"cannot read {where}: {e.strerror}") from None
+        if not text:
+            raise ConfigError(f"{where} is empty")
     if not text:
         return None
     try:
         key = bytes.fromhex(text)
     except ValueError:
-        raise ConfigError("session.key must be hex (e.g. `openssl rand -hex 32`)") from None
+        raise ConfigError(f"{where} must be hex (e.g. `openssl rand -hex 32`)") from None
     if len(key) < 16:
-        raise ConfigError(f"session.key must be at least 16 bytes, got {len(key)}")
+        raise ConfigError(f"{where} must be at least 16 bytes, got {len(key)}")
     return key
 
 

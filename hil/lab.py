@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil.config import load_session
+from hil.config import load_session, session_key
 from hil.errors import ConfigError
 from hil.transport import free_tcp_port
 
@@ -162,6 +163,9 @@ def run_lab(args: argparse.Namespace) -> int:
     (out / "session.json").write_text(json.dumps(session.to_dict(), indent=2))
     children = build_children(session, out, args)
     env = dict(os.environ)
+    if session_key(session) is None:
+        # A fresh key per session, to the nodes through the environment (not argv: ps shows it)
+        env["HIL_KEY"] = secrets.token_hex(32)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

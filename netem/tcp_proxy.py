@@ -10,7 +10,9 @@ finishing with a short spin so frames leave within tens of microseconds of their
 
 The plant connection is retried with exponential backoff when it fails or drops; when the
 controller goes away the next one is accepted (a second controller while one is connected is
-refused). Frames queued for a peer that went away are dropped (``undeliverable``).
+refused, unless the connected one sent no frame for `idle_s`: then it only holds the slot and
+the newcomer replaces it). Frames queued for a peer that went away are dropped
+(``undeliverable``).
 """
 
 from __future__ import annotations
@@ -86,7 +88,7 @@ class TcpProxy:
 
     def __init__(self, core: NetemCore, listen: str, connect: str, *, spin_ns: int = 200_000,
                  backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
-                 send_timeout_s: float = 0.05) -> None:
+                 send_timeout_s: float = 0.05, idle_s: float = 1.0) -> None:
         self.core = core
         self.spin_ns = int(spin_ns)
         self._plant_addr = parse_host_port(connect, what="netem --connect")
@@ -100,6 +102,8 @@ class TcpProxy:
         self._backoff_max = backoff_max_s
         self._send_timeout = send_timeout_s
         self._ctrl: socket.socket | None = None
+        self._ctrl_heard = 0.0  # monotonic time of the controller's last frame
+        self._idle_s = idle_s
         self._plant: socket.socket | None = None
         self._bufs: dict[socket.socket, bytearray] = {}
         self._next_attempt = 0.0
@@ -189,6 +193,10 @@ class TcpProxy:
             s, addr = self._server.accept()
         except (BlockingIOError, InterruptedError):
             return
+        idle = time.monotonic() - self._ctrl_heard
+        if self._ctrl is not None and idle > self._idle_s:
+            log.warning("netem: %s replaces a controller silent for %.1f s", addr, idle)
+            self._drop(self._ctrl)
         if self._ctrl is not None:
             self.connections["refused"] += 1
             log.warning("netem: refused a second controller from %s", addr)
@@ -196,6 +204,7 @@ class TcpProxy:
             return
         _tune(s, self._send_timeout)
         self._ctrl = s
+        self._ctrl_heard = time.monotonic()
         self._bufs[s] = bytearray()
         self.connections["controller"] += 1
         log.warning("netem: controller connected from %s", addr)
@@ -230,6 +239,8 @@ class TcpProxy:
         if garbage:
             self.core.rejected(garbage)
         direction = UPLINK if s is self._plant else DOWNLINK
+        if frames and s is self._ctrl:
+            self._ctrl_heard = time.monotonic()
         for f in frames:
             self.core.on_frame(direction, f, arrival)
 

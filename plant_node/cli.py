@@ -60,6 +60,12 @@ def run(args: argparse.Namespace) -> int:
                       "plant.publish_every": args.publish_every,
                       "plant.max_overruns": args.max_overruns})
     session = load_session(args.config, overrides=overrides)
+    key = session_key(session)
+    if key is None:
+        log.warning("plant: no session key, commands are not authenticated "
+                    "(docs/protocol.md, Authentication)")
+    else:
+        log.warning("plant: frames signed and verified with the session key")
     clock = SystemClock()
     driver = load_driver(session["plant.driver"])(session)
     recorder = None
@@ -70,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         recorder.add_metadata("session", session.to_dict())
     link = open_link(session["link.transport"], "plant",
                      listen=session["link.plant_listen"] or None, **link_options(session))
-    node = PlantNode(session, link, driver, clock, recorder=recorder, key=session_key(session),
+    node = PlantNode(session, link, driver, clock, recorder=recorder, key=key,
                      spin_ns=int(args.spin_us * 1e3))
     stop.attach(node.stop)
     # After the link's and recorder's threads exist: they keep the normal policy.

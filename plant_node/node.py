@@ -265,6 +265,7 @@ class PlantNode:
             if newest is None or wire.seq_newer(frame.seq, newest.seq):
                 newest = frame
         if newest is not None:
+            self.link.vouch()
             self._u = newest.u
             self._cmd_seq = newest.seq
             self._last_valid_ns = now_mono

@@ -57,13 +57,15 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
         assert up.returncode == 0, up.stdout[-3000:] + up.stderr[-3000:]
         ids = subprocess.run([*base, "ps", "-q"], env=env, capture_output=True, text=True,
                              check=True).stdout.split()
-        assert len(ids) == (4 if transport == "zenoh" else 3)
+        assert len(ids) == (5 if transport == "zenoh" else 4)  # keygen, plant, netem, ctrl
+        # both nodes hold the key keygen made (docs/protocol.md, Authentication)
+        assert up.stdout.count("frames signed and verified with the session key") == 2
         codes = subprocess.run(["docker", "inspect", "--format", "{{.State.ExitCode}}", *ids],
                                capture_output=True, text=True, check=True).stdout.split()
         assert set(codes) == {"0"}, up.stdout[-3000:]
     finally:
-        subprocess.run([*base, "down", "--remove-orphans"], env=env, capture_output=True,
-                       timeout=300)
+        subprocess.run([*base, "down", "--volumes", "--remove-orphans"], env=env,
+                       capture_output=True, timeout=300)
     out = tmp_path / "t"
     plant = read_tables(out / "plant.mcap")
     ctrl = read_tables(out / "controller.mcap")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -65,6 +66,23 @@ def test_session_key_is_hex_of_at_least_16_bytes() -> None:
         session_key(load_session(None, env={"HIL_KEY": "zz"}))
     with pytest.raises(ConfigError, match="16 bytes"):
         session_key(load_session(None, env={"HIL_KEY": "abcd"}))
+
+
+def test_session_key_from_a_file_and_never_in_the_recorded_config(tmp_path: Path) -> None:
+    f = tmp_path / "session.key"
+    f.write_text("cd" * 32 + "\n")
+    session = load_session(None, env={"HIL_KEY_FILE": str(f)})
+    assert session_key(session) == bytes([0xCD] * 32)
+    with pytest.raises(ConfigError, match="not both"):
+        session_key(load_session(None, env={"HIL_KEY_FILE": str(f), "HIL_KEY": "ab" * 16}))
+    with pytest.raises(ConfigError, match="cannot read"):
+        session_key(load_session(None, env={"HIL_KEY_FILE": str(tmp_path / "none")}))
+    f.write_text("")
+    with pytest.raises(ConfigError, match="empty"):
+        session_key(session)
+    keyed = load_session(None, env={"HIL_KEY": "ab" * 16})
+    assert "ab" * 16 not in json.dumps(keyed.to_dict())
+    assert keyed["session.key"] == "ab" * 16  # redacted only where it is written out
 
 
 def test_ticker_keeps_absolute_deadlines_and_skips_missed_ones() -> None:

@@ -1,10 +1,18 @@
-"""Faults with real processes over TCP: the controller killed (-9) and restarted, the plant
-killed and restarted. Asserted on the plant's recording."""
+"""Faults with real processes and real sockets, asserted on the recordings (issue 8).
+
+Each test injects one fault into a running session (kill -9, SIGSTOP/SIGCONT, netem killed or
+partitioned, a second controller, the plant killed) and checks the plant's recording: the valve
+closed within the watchdog time, the piston stayed put, the plant kept ticking and recording
+without a gap, control came back bumplessly, and no stale command reached the valve. Each test
+prints its figures (detection time, excursion, messages lost) for the closing note.
+"""
 
 from __future__ import annotations
 
 import json
+import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -14,7 +22,16 @@ import numpy as np
 import pytest
 
 from hil.recording.read import read_tables
+from hil.status import STATUS_WATCHDOG
 from hil.transport import free_tcp_port
+
+pytestmark = pytest.mark.slow
+
+WATCHDOG_S = 0.1
+SLACK_S = 0.4     # a loaded 2-core CI box's scheduling on top of the watchdog time
+STALE_S = 0.5     # the plant's stale limit: 5 watchdog times
+# A moving reference, so that a fault finds the valve open and a bump would show.
+MOVING = ["--profile", "sine:amplitude=0.04,offset=0.1,frequency=0.25"]
 
 
 def start(args: list[str]) -> subprocess.Popen[str]:
@@ -22,79 +39,247 @@ def start(args: list[str]) -> subprocess.Popen[str]:
                             stderr=subprocess.PIPE, text=True)
 
 
-def wait_for(proc: subprocess.Popen[str], seconds: float) -> None:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
+def plant(ep: str, seconds: float, record: Path, transport: str = "tcp",
+          *extra: str) -> subprocess.Popen[str]:
+    return start(["plant_node", "--transport", transport, "--listen", ep, "--duration",
+                  str(seconds), "--record", str(record), "--rt-priority", "0", *extra])
 
 
-@pytest.mark.slow
+def controller(ep: str, seconds: float, transport: str = "tcp",
+               *extra: str) -> subprocess.Popen[str]:
+    return start(["controller_node", "--transport", transport, "--connect", ep, "--duration",
+                  str(seconds), *MOVING, *extra])
+
+
+def final(proc: subprocess.Popen[str], timeout: float = 60) -> dict:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err[-3000:]
+    return json.loads(out.strip().splitlines()[-1])["final"]
+
+
+def kill(proc: subprocess.Popen[str]) -> int:
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return time.time_ns()
+
+
+class Outcome:
+    """What the plant's recording says about one fault that began at `t_fault` (wall ns).
+
+    From the per-tick status bits: the trip is the first tick with STATUS_WATCHDOG after the
+    fault, the resume the first tick after it without."""
+
+    def __init__(self, record: Path, t_fault: int) -> None:
+        tables = read_tables(record)
+        self.state, self.events = tables["/plant/state"], tables["/events"]
+        s = self.state
+        stamp, x, u = s["stamp_ns"], s["position_m"], s["valve_command"]
+        tripped = (s["status"] & STATUS_WATCHDOG) != 0
+        i0 = int(np.searchsorted(stamp, t_fault))
+        i_trip = i0 + int(np.argmax(tripped[i0:]))
+        assert tripped[i_trip], "the watchdog never tripped after the fault"
+        i_back = i_trip + int(np.argmax(~tripped[i_trip:]))
+        assert not tripped[i_back], "control never came back"
+        self.t_fault, self.trip, self.back = t_fault, int(stamp[i_trip]), int(stamp[i_back])
+        self.detection_s = (self.trip - t_fault) / 1e9
+        self.closed_ticks = i_back - i_trip
+        self.valve_while_closed = float(np.abs(u[i_trip:i_back]).max())
+        # until the trip the valve holds the last command (zero-order hold): the piston coasts
+        self.coast_m = float(np.abs(x[i0:i_trip + 1] - x[i0]).max())
+        self.excursion_m = float(np.abs(x[i_trip:i_back] - x[i_trip]).max())
+        self.first_u = float(u[i_back])
+        before = (stamp > t_fault - 2_000_000_000) & (stamp < t_fault)
+        self.u_before = float(np.abs(u[before]).max())
+        self.lost = int((np.diff(s["seq"]) != 1).sum())
+
+    def check(self, what: str, *, min_closed_s: float = 0.2) -> None:
+        assert self.lost == 0  # the plant kept ticking and recording through the fault
+        assert self.detection_s < WATCHDOG_S + SLACK_S
+        assert self.valve_while_closed == 0.0
+        assert self.closed_ticks >= min_closed_s * 2000
+        # the valve closed: the piston stops where it is (its stiffness, not the load, holds it)
+        assert self.excursion_m < 0.5e-3
+        # bumpless: control resumes from the closed valve, not from the opening the fault
+        # found (which the moving reference keeps well away from 0)
+        assert self.u_before > 0.02
+        assert abs(self.first_u) < 0.25 * self.u_before
+        print(f"{what}: watchdog after {self.detection_s * 1e3:.0f} ms (coasting "
+              f"{self.coast_m * 1e3:.2f} mm on the held command), then "
+              f"{self.excursion_m * 1e3:.3f} mm with the valve closed for "
+              f"{self.closed_ticks / 2000:.2f} s; first command {self.first_u:+.4f} (|u| up to "
+              f"{self.u_before:.3f} before); {len(self.state)} ticks, {self.lost} lost")
+
+    def owners(self) -> list[str]:
+        details = self.events["detail"][self.events["kind"] == "owner"]
+        return [re.search(r"controller (\w{8})", str(d)).group(1) for d in details]
+
+
+def no_stale_command_applied(record: Path, controller_record: Path) -> float:
+    """The oldest sample any command answered, at the tick the valve took it up (s)."""
+    state = read_tables(record)["/plant/state"]
+    cmd = read_tables(controller_record)["/controller/command"]
+    seq = state["command_seq"]
+    taken = np.flatnonzero((seq > 0) & (np.diff(seq, prepend=-1) != 0))
+    idx = np.searchsorted(cmd["seq"], seq[taken])
+    assert np.all(cmd["seq"][idx] == seq[taken])
+    age = (state["stamp_ns"][taken] - cmd["echo_stamp_ns"][idx]) / 1e9
+    return float(age.max())
+
+
 def test_controller_killed_the_valve_closes_and_a_new_controller_takes_over(
         tmp_path: Path) -> None:
     ep = f"127.0.0.1:{free_tcp_port()}"
-    plant = start(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "9",
-                   "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"])
+    p = plant(ep, 10, tmp_path / "plant.mcap")
     time.sleep(1.0)
-    hold = ["--profile", "const:0.1"]
-    first = start(["controller_node", "--transport", "tcp", "--connect", ep, "--duration",
-                   "30", *hold])
+    first = controller(ep, 30)
     time.sleep(3.0)
-    first.send_signal(signal.SIGKILL)
-    first.wait()
-    t_kill = time.time_ns()
+    t_kill = kill(first)
     time.sleep(1.5)
-    second = start(["controller_node", "--transport", "tcp", "--connect", ep, "--duration",
-                    "2.5", *hold])
-    second.communicate(timeout=60)
-    out, err = plant.communicate(timeout=60)
-    assert plant.returncode == 0, err
-    final = json.loads(out.strip().splitlines()[-1])["final"]
-    state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
-    events = read_tables(tmp_path / "plant.mcap")["/events"]
-    # the plant kept ticking and recording through the fault: no gap in its sequence
-    assert np.all(np.diff(state["seq"]) == 1)
-    trips = events["stamp_ns"][events["kind"] == "watchdog_trip"]
-    clears = events["stamp_ns"][events["kind"] == "watchdog_clear"]
-    trip = trips[trips > t_kill - 200_000_000][0]
-    detection_s = (trip - t_kill) / 1e9
-    assert detection_s < 0.1 + 0.4  # the watchdog time, plus a loaded CI box's scheduling
-    after = state["stamp_ns"] > trip
-    assert (clears > trip).any()  # the second controller took over
-    clear = clears[clears > trip][0]
-    tripped = after & (state["stamp_ns"] < clear - 1_000_000)  # the clearing tick applies u
-    assert tripped.sum() > 1000 and np.all(state["valve_command"][tripped] == 0.0)
-    x = state["position_m"]
-    during = (state["stamp_ns"] > t_kill) & (state["stamp_ns"] < clear - 1_000_000)
-    excursion = np.abs(x[during] - x[during][0]).max()
-    assert excursion < 1e-3  # the valve closed: the piston stayed where the fault found it
-    print(f"controller killed: watchdog after {detection_s * 1e3:.0f} ms, excursion "
-          f"{excursion * 1e3:.2f} mm, {len(state)} ticks recorded without a gap")
-    assert final["watchdog_trips"] >= 2  # the first start (no controller yet) is not a trip
+    second = controller(ep, 3)
+    final(second)
+    summary = final(p)
+    out = Outcome(tmp_path / "plant.mcap", t_kill)
+    out.check("controller killed")
+    assert len(set(out.owners())) == 2  # the second controller drives the plant now
+    assert summary["watchdog_trips"] >= 2  # the first start (no controller yet) is not a trip
 
 
-@pytest.mark.slow
-def test_plant_restarted_the_controller_holds_and_reconnects(tmp_path: Path) -> None:
+def test_controller_stopped_and_continued_takes_the_plant_back_bumplessly(
+        tmp_path: Path) -> None:
     ep = f"127.0.0.1:{free_tcp_port()}"
-    ctrl = start(["controller_node", "--transport", "tcp", "--connect", ep, "--duration", "9",
-                  "--record", str(tmp_path / "controller.mcap")])
-    plant = start(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "30",
-                   "--rt-priority", "0"])
-    time.sleep(3.0)
-    plant.send_signal(signal.SIGKILL)
-    plant.wait()
+    p = plant(ep, 9, tmp_path / "plant.mcap")
     time.sleep(1.0)
-    plant2 = start(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "4",
-                    "--rt-priority", "0"])
-    out, err = ctrl.communicate(timeout=60)
-    plant2.communicate(timeout=60)
-    assert ctrl.returncode == 0, err
-    final = json.loads(out.strip().splitlines()[-1])["final"]
-    assert final["plant_sessions"] == 2       # it saw the new plant and started on it
-    assert final["held"] > 50                 # it held while the plant was gone
-    assert final["link"]["reconnects"] >= 1
+    c = controller(ep, 7, "tcp", "--record", str(tmp_path / "controller.mcap"))
+    time.sleep(3.0)
+    c.send_signal(signal.SIGSTOP)
+    t_stop = time.time_ns()
+    time.sleep(1.5)
+    c.send_signal(signal.SIGCONT)
+    t_cont = time.time_ns()
+    summary = final(c)
+    final(p)
+    out = Outcome(tmp_path / "plant.mcap", t_stop)
+    out.check("controller stopped 1.5 s")
+    assert out.back > t_cont  # nothing it sent while stopped counted
+    assert summary["standby"] > 0  # it saw the plant released and claimed it again
+    oldest = no_stale_command_applied(tmp_path / "plant.mcap", tmp_path / "controller.mcap")
+    assert oldest < STALE_S
+    print(f"controller stopped: oldest sample an applied command answered {oldest * 1e3:.0f} ms")
+
+
+def _netem(listen: str, connect: str, transport: str = "tcp", *extra: str):
+    return start(["netem", "--transport", transport, "--listen", listen, "--connect", connect,
+                  "--delay", "gamma:shape=2,scale=0.004,loc=0.004", "--duration", "30",
+                  "--rt-priority", "0", *extra])
+
+
+def test_netem_killed_the_plant_is_safe_and_control_resumes_when_it_is_back(
+        tmp_path: Path) -> None:
+    ep_p, ep_n = f"127.0.0.1:{free_tcp_port()}", f"127.0.0.1:{free_tcp_port()}"
+    p = plant(ep_p, 11, tmp_path / "plant.mcap")
+    n = _netem(ep_n, ep_p)
+    time.sleep(1.0)
+    c = controller(ep_n, 9, "tcp", "--record", str(tmp_path / "controller.mcap"))
+    time.sleep(3.5)
+    t_kill = kill(n)
+    time.sleep(1.0)
+    n2 = _netem(ep_n, ep_p)
+    summary = final(c)
+    final(p)
+    n2.send_signal(signal.SIGTERM)
+    n2.communicate(timeout=30)
+    out = Outcome(tmp_path / "plant.mcap", t_kill)
+    out.check("netem killed")
+    assert summary["link"]["reconnects"] >= 1 and summary["held"] > 10
+    assert no_stale_command_applied(tmp_path / "plant.mcap",
+                                    tmp_path / "controller.mcap") < STALE_S
+
+
+def _send_control(ep: str, request: dict) -> dict:
+    host, port = ep.rsplit(":", 1)
+    with socket.create_connection((host, int(port)), timeout=10) as s:
+        s.sendall((json.dumps(request) + "\n").encode())
+        return json.loads(s.makefile().readline())
+
+
+@pytest.mark.parametrize("transport", ["tcp", "zenoh"])
+def test_netem_partition_the_plant_is_safe_and_control_resumes(tmp_path: Path,
+                                                               transport: str) -> None:
+    z = "tcp/" if transport == "zenoh" else ""
+    ep_p, ep_n = f"{z}127.0.0.1:{free_tcp_port()}", f"{z}127.0.0.1:{free_tcp_port()}"
+    ctl = f"127.0.0.1:{free_tcp_port()}"
+    p = plant(ep_p, 10, tmp_path / "plant.mcap", transport)
+    n = _netem(ep_n, ep_p, transport, "--control", ctl)
+    time.sleep(1.5)
+    # on zenoh netem bridges the plant's prefix to its own (docs/netem.md)
+    prefix = ["--prefix", "hil/session/netem"] if transport == "zenoh" else []
+    c = controller(ep_n, 8, transport, "--record", str(tmp_path / "controller.mcap"), *prefix)
+    time.sleep(3.5)
+    t_part = time.time_ns()
+    reply = _send_control(ctl, {"partition_s": 1.0})
+    assert reply["ok"], reply
+    summary = final(c)
+    final(p)
+    n.send_signal(signal.SIGTERM)
+    netem_final = final(n)
+    out = Outcome(tmp_path / "plant.mcap", t_part)
+    out.check(f"netem partition 1 s ({transport})")
+    assert summary["held"] > 10
+    assert netem_final["partitioned"] > 0
+    assert no_stale_command_applied(tmp_path / "plant.mcap",
+                                    tmp_path / "controller.mcap") < STALE_S
+
+
+def test_zenoh_a_second_controller_is_refused_then_takes_over_when_the_first_dies(
+        tmp_path: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    p = plant(ep, 10, tmp_path / "plant.mcap", "zenoh")
+    time.sleep(1.0)
+    first = controller(ep, 30, "zenoh")
+    time.sleep(2.0)
+    second = controller(ep, 6, "zenoh")
+    time.sleep(2.5)
+    t_kill = kill(first)
+    summary = final(second)
+    final(p)
+    out = Outcome(tmp_path / "plant.mcap", t_kill)
+    out.check("zenoh owner killed, standby took over", min_closed_s=0.0)
+    refused = out.events["detail"][out.events["kind"] == "controller_refused"]
+    owners = out.owners()
+    assert len(owners) == 2 and owners[0] != owners[1]
+    assert len(refused) == 1 and owners[1] in str(refused[0])  # logged with the refused id
+    assert summary["standby"] > 100  # it stood by for seconds, then drove
+    rejected = read_tables(tmp_path / "plant.mcap")["/events"]
+    assert (rejected["kind"] == "frame_rejected").any()
+
+
+def test_plant_killed_the_controller_holds_and_reconnects_and_recover_restores_the_file(
+        tmp_path: Path) -> None:
+    ep = f"127.0.0.1:{free_tcp_port()}"
+    ctrl = controller(ep, 9, "tcp", "--record", str(tmp_path / "controller.mcap"))
+    p = plant(ep, 30, tmp_path / "plant1.mcap")
+    time.sleep(3.0)
+    t_kill = kill(p)
+    time.sleep(1.0)
+    p2 = plant(ep, 4, tmp_path / "plant2.mcap")
+    summary = final(ctrl)
+    final(p2)
+    assert summary["plant_sessions"] == 2       # it saw the new plant and started on it
+    assert summary["held"] > 50                 # it held while the plant was gone
+    assert summary["link"]["reconnects"] >= 1
     cmd = read_tables(tmp_path / "controller.mcap")["/controller/command"]
     gaps = np.diff(cmd["stamp_ns"]) / 1e9
-    assert gaps.max() > 0.8                   # no commands while there was no plant
+    assert gaps.max() > 0.8                     # no commands while there was no plant
     assert np.all(np.isfinite(cmd["i_term"]))
-    print(f"plant killed: controller held {final['held']} periods, "
-          f"{final['link']['reconnects']} reconnect(s), gap {gaps.max():.2f} s")
+    # The killed plant's recorder: `hil recover` rebuilds its file, gap-free to the last flush
+    rec = subprocess.run([sys.executable, "-m", "hil.cli", "recover", "--json", "-o",
+                          str(tmp_path / "plant1-fixed.mcap"), str(tmp_path / "plant1.mcap")],
+                         capture_output=True, text=True, timeout=120)
+    assert rec.returncode == 0, rec.stderr
+    state = read_tables(tmp_path / "plant1-fixed.mcap")["/plant/state"]
+    assert np.all(np.diff(state["seq"]) == 1) and state["seq"][0] == 1
+    lost_s = (t_kill - int(state["stamp_ns"][-1])) / 1e9
+    assert lost_s < 1.0  # the recorder flushes every 0.25 s
+    print(f"plant killed: controller held {summary['held']} periods, "
+          f"{summary['link']['reconnects']} reconnect(s), gap {gaps.max():.2f} s; recovered "
+          f"{len(state)} ticks, the last {lost_s * 1e3:.0f} ms before the kill lost")

@@ -32,3 +32,7 @@ def test_lab_session_writes_recordings_summary_and_plots(tmp_path: Path,
     assert summary["tracking"]["overshoot"] is not None
     assert summary["netem"]["n"] > 1000
     assert list(out.glob("*.png")), "no plots"
+    # a fresh session key, never written out: the nodes ran authenticated
+    for node in ("plant", "controller"):
+        assert "signed and verified with the session key" in (out / f"{node}.log").read_text()
+    assert json.loads((out / "session.json").read_text())["session"]["key"] == ""

@@ -334,6 +334,22 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
         again.close()
 
 
+def test_tcp_a_silent_controller_is_replaced_by_the_next_one(tcp_shim) -> None:
+    plant, ctrl, proxy, core = tcp_shim
+    proxy._idle_s = 0.2  # the shim's default is 1 s
+    time.sleep(0.3)  # ctrl sends nothing: it only holds the slot
+    again = open_link("tcp", "controller", connect=proxy.local_endpoint)
+    try:
+        deadline = time.monotonic() + 10
+        while proxy.connections["controller"] < 2 and time.monotonic() < deadline:
+            again.recv(0.01)
+        assert proxy.connections["refused"] == 0
+        again.send(command(7))
+        assert [f for f, _ in _collect(plant, 1)] == [command(7)]
+    finally:
+        again.close()
+
+
 # -- zenoh ---------------------------------------------------------------------------------------
 
 def test_zenoh_bridge_delays_and_forwards() -> None:

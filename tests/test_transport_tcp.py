@@ -81,6 +81,44 @@ def test_a_second_client_is_refused_and_the_first_keeps_working(plant) -> None:
         controller.close()
 
 
+def test_a_client_that_only_holds_the_slot_is_replaced_by_the_next_one() -> None:
+    plant = open_link("tcp", "plant", listen="127.0.0.1:0", idle_s=0.2)
+    try:
+        squatter = raw_client(plant)  # connects, never sends a valid frame
+        squatter.sendall(b"garbage" * 10)
+        squatter.settimeout(5.0)
+        plant.recv(0.4)  # serviced past idle_s, with no vouch
+        controller = open_link("tcp", "controller", connect=plant.local_endpoint)
+        try:
+            assert wait_until(lambda: plant.counters.reconnects == 1, plant, controller)
+            assert squatter.recv(100) == b""  # the plant dropped it for the newcomer
+            controller.send(command(3))
+            assert plant.recv(5.0) == command(3)
+            assert plant.counters.refused == 0 and plant.counters.reconnects == 1
+        finally:
+            controller.close()
+            squatter.close()
+    finally:
+        plant.close()
+
+
+def test_a_client_the_node_vouches_for_keeps_the_slot() -> None:
+    plant = open_link("tcp", "plant", listen="127.0.0.1:0", idle_s=0.2)
+    controller = open_link("tcp", "controller", connect=plant.local_endpoint)
+    try:
+        assert wait_until(lambda: plant.connected and controller.connected, plant, controller)
+        plant.recv(0.4)
+        plant.vouch()  # what the plant node does for each applied command
+        host, port = plant.local_endpoint.rsplit(":", 1)
+        with socket.create_connection((host, int(port))):
+            assert wait_until(lambda: plant.counters.refused == 1, plant)
+        controller.send(command(4))
+        assert plant.recv(5.0) == command(4)
+    finally:
+        controller.close()
+        plant.close()
+
+
 def test_client_started_first_connects_when_the_server_appears() -> None:
     endpoint = f"127.0.0.1:{free_port()}"
     controller = open_link("tcp", "controller", connect=endpoint, backoff_initial_s=0.01,

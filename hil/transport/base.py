@@ -121,6 +121,11 @@ class Link(ABC):
 
     # --- shared behaviour -----------------------------------------------------------------
 
+    def vouch(self) -> None:  # noqa: B027 - a no-op unless the back-end has a peer slot
+        """The caller found the peer's latest frame valid (decoded, authenticated, its own
+        session). A back-end with a single peer slot uses it to tell a working peer from one
+        that only holds the slot (tcp: `idle_s`); the others ignore it."""
+
     def recv(self, timeout_s: float | None = None) -> bytes | None:
         """Return the next frame in arrival order, or None if none came within `timeout_s`.
 

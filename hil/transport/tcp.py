@@ -9,7 +9,10 @@ with one `poll`, in the caller's thread, so a frame reaches the caller with no t
   `hil.wire.frame_length`), whatever the read boundaries. Bytes that do not start a frame are
   skipped up to the next magic and counted once per garbage run in `rejected`.
 - Server: one client at a time. A second one is accepted and closed at once (`refused`, and a
-  warning in the log); when the client goes away the next one is accepted.
+  warning in the log); when the client goes away the next one is accepted. A client the node
+  has not vouched for (`Link.vouch`: a valid frame) for `idle_s` only holds the slot (it sends
+  nothing, garbage, or frames without the key, or it vanished without a FIN): the next client
+  to connect replaces it.
 - Client: a non-blocking connect; on failure or loss it retries with exponential backoff
   (`backoff_initial_s` doubling up to `backoff_max_s`), counted in `reconnects`.
 - TCP_NODELAY on both ends; a send that cannot complete within `send_timeout_s` (the peer
@@ -82,7 +85,7 @@ class TcpLink(Link):
     def __init__(self, role: str, *, listen: str | None = None, connect: str | None = None,
                  backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
                  connect_timeout_s: float = 1.0, send_timeout_s: float = 0.05,
-                 max_pending: int = 65536, **options: Any):
+                 max_pending: int = 65536, idle_s: float = 1.0, **options: Any):
         if options:
             raise ConfigError(f"tcp link: unknown option(s) {sorted(options)}")
         super().__init__(role)
@@ -103,8 +106,11 @@ class TcpLink(Link):
         if not 0 < backoff_initial_s <= backoff_max_s:
             raise ConfigError(f"tcp link: need 0 < backoff_initial_s ({backoff_initial_s}) <= "
                               f"backoff_max_s ({backoff_max_s})")
-        if connect_timeout_s <= 0 or send_timeout_s <= 0:
-            raise ConfigError("tcp link: connect_timeout_s and send_timeout_s must be > 0")
+        if connect_timeout_s <= 0 or send_timeout_s <= 0 or idle_s <= 0:
+            raise ConfigError("tcp link: connect_timeout_s, send_timeout_s and idle_s must be "
+                              "> 0")
+        self._idle_s = idle_s
+        self._vouched = 0.0  # monotonic time of the last `vouch` (or of the connection)
         self._backoff_initial = backoff_initial_s
         self._backoff_max = backoff_max_s
         self._backoff = backoff_initial_s
@@ -164,6 +170,9 @@ class TcpLink(Link):
     @property
     def connected(self) -> bool:
         return self._sock is not None
+
+    def vouch(self) -> None:
+        self._vouched = time.monotonic()
 
     def send(self, frame: bytes) -> None:
         self._check_outgoing(frame)
@@ -344,6 +353,7 @@ class TcpLink(Link):
         if self._ever_connected:
             self.counters.reconnects += 1
         self._ever_connected = True
+        self._vouched = time.monotonic()
         self._backoff = self._backoff_initial
         log.info("tcp %s link connected to %s", self.role, peer)
 
@@ -356,6 +366,12 @@ class TcpLink(Link):
             except OSError as e:  # e.g. EMFILE: keep serving the current client
                 log.warning("tcp %s link: accept failed: %s", self.role, e)
                 return
+            idle = time.monotonic() - self._vouched
+            if self._sock is not None and idle > self._idle_s:
+                self._lost(f"replaced by {peer}: nothing valid from the client for "
+                           f"{idle:.1f} s")
+                log.warning("tcp %s link: a new client replaced one idle for %.1f s",
+                            self.role, idle)
             if self._sock is None:
                 self._adopt(sock, peer)
             else:
