@@ -4,6 +4,7 @@ generated inputs, each rejected and counted."""
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import random
@@ -23,6 +24,62 @@ from hil.transport import free_tcp_port
 KEY = "6b" * 32
 
 
+def _listening(pid: int) -> list[ipaddress.IPv4Address | ipaddress.IPv6Address]:
+    """The address of every TCP socket process `pid` listens on, from /proc."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            cols = line.split()
+            if cols[3] != "0A" or cols[9] not in inodes:  # 0A: LISTEN
+                continue
+            raw = bytes.fromhex(cols[1].split(":")[0])
+            # /proc prints each 32-bit word in host (little-endian) order
+            found.append(ipaddress.ip_address(b"".join(raw[i:i + 4][::-1]
+                                                       for i in range(0, len(raw), 4))))
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("args", "loopback"), [
+    (["plant_node", "--transport", "tcp"], True),
+    (["plant_node", "--transport", "zenoh"], True),
+    (["netem", "--transport", "tcp"], True),
+    (["netem", "--transport", "zenoh"], True),
+    (["hil.cli", "zenoh-router"], True),
+    # configured otherwise, and the check sees it
+    (["plant_node", "--transport", "tcp", "--listen", "0.0.0.0:0"], False),
+], ids=lambda a: "-".join(a) if isinstance(a, list) else str(a))
+def test_servers_listen_on_loopback_only_unless_configured(args: list[str],
+                                                           loopback: bool) -> None:
+    duration = ["--duration", "20"] if args[0] != "hil.cli" else []
+    proc = subprocess.Popen([sys.executable, "-m", *args, *duration],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        sockets: list = []
+        while not sockets and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+            sockets = _listening(proc.pid)
+        time.sleep(0.5)  # let every listener come up
+        if proc.poll() is not None:
+            err = proc.stderr.read()
+            if "in use" in err:
+                pytest.skip(f"a default port of {args} is taken on this machine")
+            pytest.fail(f"{args} exited: {err[-2000:]}")
+        sockets = _listening(proc.pid)
+        assert sockets, f"{args} listens on nothing"
+        assert all(a.is_loopback for a in sockets) is loopback, sockets
+    finally:
+        proc.kill()
+        proc.wait()
 
 
 @pytest.mark.slow
