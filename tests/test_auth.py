@@ -92,7 +92,7 @@ def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -
          "--duration", "5", "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=plant_env)
     time.sleep(1.0)
-    rogue = subprocess.run(  # a correct controller, with the wrong (no) key
+    rogue = subprocess.run(  # a correct controller, with no key
         [sys.executable, "-m", "controller_node", "--transport", "tcp", "--connect", ep,
          "--duration", "3", "--profile", "const:0.15"],
         capture_output=True, text=True, timeout=60, env=rogue_env)
@@ -101,6 +101,43 @@ def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -
     final = json.loads(out.strip().splitlines()[-1])["final"]
     assert rogue.returncode in (0, 2)
     assert final["rejected"].get("flags", 0) + final["rejected"].get("auth", 0) > 100
+    assert final["owners"] == 0  # it never got to own the plant either
+    state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
+    assert state["position_m"].min() == state["position_m"].max() == pytest.approx(0.05)
+    assert (state["valve_command"] == 0).all()
+
+
+@pytest.mark.slow
+def test_a_zenoh_rogue_that_reads_the_states_but_signs_with_another_key_is_ignored(
+        tmp_path: Path) -> None:
+    from hil.transport import open_link
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    plant = subprocess.Popen(
+        [sys.executable, "-m", "plant_node", "--transport", "zenoh", "--listen", ep,
+         "--duration", "6", "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, HIL_KEY=KEY))
+    wrong = bytes.fromhex("5a" * 32)
+    reader = wire.Decoder(verify=False)  # it can read the samples: they are not secret
+    sent = 0
+    with open_link("zenoh", "controller", connect=ep) as link:
+        end = time.monotonic() + 3.0
+        seq = 0
+        while time.monotonic() < end and plant.poll() is None:
+            frame = reader.try_decode(link.recv(0.01) or b"")
+            if isinstance(frame, wire.State):  # answer it exactly as a controller would
+                seq += 1
+                link.send(wire.Command(seq=seq, stamp_ns=time.time_ns(), u=1.0,
+                                       echo_seq=frame.seq, echo_stamp_ns=frame.stamp_ns,
+                                       session=frame.session, controller_id=77).encode(wrong))
+                sent += 1
+                time.sleep(0.005)
+    out, err = plant.communicate(timeout=60)
+    assert plant.returncode == 0, err
+    final = json.loads(out.strip().splitlines()[-1])["final"]
+    assert sent > 100
+    assert final["rejected"]["auth"] >= 0.9 * sent and final["owners"] == 0
     state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
     assert state["position_m"].min() == state["position_m"].max() == pytest.approx(0.05)
     assert (state["valve_command"] == 0).all()
