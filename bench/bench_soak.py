@@ -67,7 +67,8 @@ def main() -> int:
                 if kib is not None:
                     samples[name].append((now, kib))
             time.sleep(10.0)
-        state = read_tables(out / "plant.mcap", "/plant/state")["/plant/state"]
+        tables = read_tables(out / "plant.mcap", ["/plant/state", "/plant/timing"])
+        state, timing = tables["/plant/state"], tables["/plant/timing"]
         print(f"lab exit code {lab.returncode}; {args.duration:g} s over {args.transport}")
         for name, series in samples.items():
             if len(series) < 8:
@@ -86,7 +87,18 @@ def main() -> int:
         last = np.sum(stamps > stamps[-1] - 60e9) / 60.0
         gaps = int(np.sum(np.diff(seq) != 1))
         print(f"/plant/state: {len(seq)} samples over {span:.0f} s, seq gaps {gaps}; "
-              f"ticks/s first minute {first:.1f}, last minute {last:.1f} (2000 nominal)")
+              f"ticks run per s: first minute {first:.1f}, last minute {last:.1f} (2000 "
+              f"scheduled; the rest were skipped after an overrun, and counted)")
+        # Drift: each executed tick's deadline (its stamp minus its lateness) against its slot
+        # number on the 0.5 ms grid; a loop that drifted would leave the grid.
+        deadline = timing["stamp_ns"].astype(np.int64) - timing["lateness_ns"].astype(np.int64)
+        rel = deadline - deadline[0]
+        slot = np.round(rel / 500_000).astype(np.int64)
+        rate = 1e9 / np.polyfit(slot, rel, 1)[0]
+        off_grid = np.abs(rel - slot * 500_000)
+        print(f"schedule: {rate:.4f} ticks/s fitted over {slot[-1]} slots; deadlines off the "
+              f"0.5 ms grid by p99 {np.percentile(off_grid, 99) / 1e3:.1f} us (wall vs "
+              f"monotonic clock steps), max {off_grid.max() / 1e3:.1f} us")
     return 0
 
 
