@@ -59,6 +59,9 @@ class ZenohBridge:
         self.spin_ns = int(spin_ns)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        # The plant side delivers samples as soon as it exists, before the controller side
+        # does: until then they are undeliverable, not an error.
+        self._ctrl: ZenohLink | None = None
         self._plant = ZenohLink("controller", connect=connect, prefix=plant_prefix,
                                 on_frame=lambda f: self._arrived(UPLINK, f))
         try:
@@ -86,6 +89,8 @@ class ZenohBridge:
 
     def _send(self, direction: str, frame: bytes) -> bool:
         link = self._ctrl if direction == UPLINK else self._plant
+        if link is None:
+            return False
         before = link.counters.dropped
         link.send(frame)
         return link.counters.dropped == before
