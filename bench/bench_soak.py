@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.recording.read import read_tables  # noqa: E402
+from hil.recording.read import read_tables, recording_info  # noqa: E402
 
 NODES = {"plant_node": "plant", "netem": "netem", "controller_node": "controller"}
 
@@ -89,6 +89,11 @@ def main() -> int:
         print(f"/plant/state: {len(seq)} samples over {span:.0f} s, seq gaps {gaps}; "
               f"ticks run per s: first minute {first:.1f}, last minute {last:.1f} (2000 "
               f"scheduled; the rest were skipped after an overrun, and counted)")
+        for name in NODES.values():  # every file finished (summary, footer), nothing dropped
+            info = recording_info(out / f"{name}.mcap")
+            stats = read_tables(out / f"{name}.mcap", "/recorder/stats")["/recorder/stats"]
+            print(f"{name:>10}.mcap: finished, {sum(info.message_counts.values())} messages, "
+                  f"recorder dropped {int(stats['dropped'][-1])}")
         # Drift: each executed tick's deadline (its stamp minus its lateness) against its slot
         # number on the 0.5 ms grid; a loop that drifted would leave the grid.
         deadline = timing["stamp_ns"].astype(np.int64) - timing["lateness_ns"].astype(np.int64)
