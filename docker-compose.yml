@@ -22,7 +22,7 @@ x-node: &node
 
 services:
   # The session key (docs/protocol.md, Authentication): $HIL_KEY if given, else a fresh random
-  # one, into a volume that only the plant and the controller mount; netem needs none.
+  # one, into a volume that the plant, netem (it drops forged frames) and the controller mount.
   keygen:
     image: hydraulic-hil:latest
     build: .
@@ -65,6 +65,10 @@ services:
               --record, "/recordings/${HIL_SESSION:-compose}/netem.mcap",
               --health-file, /tmp/health, --linger, "15"]
     networks: [plantnet, ctrlnet]
+    environment: *keyed
+    volumes:
+      - ${HIL_RECORDINGS:-./recordings}:/recordings
+      - keys:/keys:ro
     depends_on:
       plant:
         condition: service_healthy

@@ -11,6 +11,7 @@ from controller_node.node import ControllerNode
 from hil.clock import SystemClock
 from hil.config import (
     add_node_arguments,
+    check_exposure,
     link_options,
     load_session,
     node_overrides,
@@ -50,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
                       "controller.mode": args.mode, "controller.profile": args.profile})
     session = load_session(args.config, overrides=overrides)
     key = session_key(session)
+    check_exposure(session, key, session["link.controller_connect"])
     if key is None:
         log.warning("controller: no session key, commands are not authenticated "
                     "(docs/protocol.md, Authentication)")

@@ -10,6 +10,7 @@ the environment are parsed as TOML values when they look like numbers or boolean
 from __future__ import annotations
 
 import copy
+import ipaddress
 import os
 import tomllib
 from collections.abc import Mapping
@@ -28,6 +29,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "out": "recordings",
         "key": "",              # pre-shared session key (hex) for command authentication
         "key_file": "",         # or a file holding it (docker-compose: a keygen volume)
+        "insecure": False,      # allow no key on an endpoint beyond localhost
     },
     "plant": {
         "params": "",           # HydraulicParams TOML; "" = the shipped default set
@@ -76,6 +78,7 @@ ENV_ALIASES: dict[str, str] = {
     "HIL_PREFIX": "link.prefix",
     "HIL_KEY": "session.key",
     "HIL_KEY_FILE": "session.key_file",
+    "HIL_INSECURE": "session.insecure",
     "HIL_OUT": "session.out",
 }
 
@@ -257,6 +260,24 @@ def session_key(session: SessionConfig) -> bytes | None:
     if len(key) < 16:
         raise ConfigError(f"{where} must be at least 16 bytes, got {len(key)}")
     return key
+
+
+def check_exposure(session: SessionConfig, key: bytes | None, endpoint: str | None) -> None:
+    """Refuse to run unauthenticated on an endpoint beyond localhost (a hydraulic cylinder
+    must not obey anybody on the network), unless `session.insecure` says so."""
+    if key is not None or session["session.insecure"] or not endpoint:
+        return
+    for ep in str(endpoint).split(","):
+        host = ep.strip().removeprefix("tcp/").rpartition(":")[0].strip("[]")
+        try:
+            local = host == "localhost" or ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            local = False  # a host name: assume it is reachable from elsewhere
+        if not local:
+            raise ConfigError(f"{ep.strip()} is reachable beyond this machine and no session "
+                              f"key is set: set HIL_KEY (`openssl rand -hex 32`, the same on "
+                              f"both nodes) or HIL_KEY_FILE, or HIL_INSECURE=1 to run "
+                              f"unauthenticated anyway")
 
 
 def status_sink(args: Any) -> Any:

@@ -61,7 +61,7 @@ __all__ = [
     "STATUS_DRIVER_FAULT", "STATUS_ALL", "CHANNEL_VELOCITY", "CHANNEL_LOAD_PRESSURE",
     "CHANNEL_SPOOL", "CHANNEL_VALVE", "CHANNEL_ALL", "ROLE_PLANT", "ROLE_CONTROLLER",
     "FrameType", "State", "Command", "Hello", "Frame", "Decoder", "decode", "encode",
-    "frame_length", "check_framing", "next_seq", "seq_newer", "layout", "FRAME_SIZES",
+    "frame_length", "check_framing", "authentic", "next_seq", "seq_newer", "layout", "FRAME_SIZES",
 ]
 
 MAGIC = b"HL"
@@ -207,6 +207,16 @@ def _seal(signed: bytes, key: bytes | None) -> bytes:
         tag = hmac.digest(_check_key(key), signed, "sha256")[:TAG_SIZE]
     out = signed + tag
     return out + _CRC.pack(zlib.crc32(out))
+
+
+def authentic(data: bytes | bytearray | memoryview, key: bytes) -> bool:
+    """True if `data` (one well-delimited frame, see `check_framing`) carries a valid tag for
+    `key`: the check a forwarder (netem) makes without decoding the fields."""
+    n = len(data)
+    if n < MIN_FRAME_SIZE or not _LENGTH.unpack_from(data, 6)[0] & FLAG_AUTH:
+        return False
+    want = hmac.digest(key, bytes(data[: n - TRAILER_SIZE]), "sha256")[:TAG_SIZE]
+    return hmac.compare_digest(want, bytes(data[n - TRAILER_SIZE:n - TRAILER_SIZE + TAG_SIZE]))
 
 
 def _flags(key: bytes | None) -> int:
@@ -529,8 +539,9 @@ def decode(data: bytes | bytearray | memoryview, key: bytes | None = None, *,
         want = hmac.digest(key, data[: n - TRAILER_SIZE], "sha256")[:TAG_SIZE]
         if not hmac.compare_digest(want, tag):
             raise FrameAuthError("authentication tag does not match the session key")
-    elif not flags & FLAG_AUTH and tag != _ZERO_TAG:
-        raise FrameFlagsError("unauthenticated frame with a non-zero tag")
+    elif (tag != _ZERO_TAG) != bool(flags & FLAG_AUTH):  # one encoding per frame
+        raise FrameFlagsError("unauthenticated frame with a non-zero tag" if tag != _ZERO_TAG
+                              else "auth flag set on an all-zero tag")
     if session is not None and ftype != 3 and sess != session:  # HELLO (3) is exempt
         raise FrameSessionError(f"frame of session {sess:#010x}, expected {session:#010x}")
     if seq == 0:

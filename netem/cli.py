@@ -22,7 +22,14 @@ from pathlib import Path
 from typing import Any
 
 from hil.clock import SystemClock
-from hil.config import add_node_arguments, load_session, run_duration, status_sink
+from hil.config import (
+    add_node_arguments,
+    check_exposure,
+    load_session,
+    run_duration,
+    session_key,
+    status_sink,
+)
 from hil.delay import netem_table, parse_delay
 from hil.errors import ConfigError
 from hil.rt import StopSignals, configure_realtime
@@ -154,15 +161,17 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
                     downlink_interval_s=session["controller.period_s"] if periodic
                     else publish,
                     lead_s=tick / 2 if args.lead is None else args.lead)
+    key = session_key(session)
+    default_listen, default_connect = DEFAULT_TCP if transport == "tcp" else DEFAULT_ZENOH
+    listen = session["netem.listen"] or default_listen
+    check_exposure(session, key, listen)
     recorder = None
     if args.record:
         from hil.recording.recorder import Recorder
 
         recorder = Recorder(args.record, node="netem", clock=clock).start()
         recorder.add_metadata("session", session.to_dict())
-    core = NetemCore(shaper, clock=clock, recorder=recorder)
-    default_listen, default_connect = DEFAULT_TCP if transport == "tcp" else DEFAULT_ZENOH
-    listen = session["netem.listen"] or default_listen
+    core = NetemCore(shaper, clock=clock, recorder=recorder, key=key)
     connect = session["netem.connect"] or default_connect
     spin = int(args.spin_us * 1e3)
     control = None

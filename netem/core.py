@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from hil import wire
 from hil.clock import Clock, SystemClock
 from hil.errors import ConfigError
 from hil.rt import Histogram
@@ -48,14 +49,15 @@ class NetemCore:
     """
 
     def __init__(self, shaper: Shaper, *, clock: Clock | None = None,
-                 recorder: Any | None = None) -> None:
+                 recorder: Any | None = None, key: bytes | None = None) -> None:
         self.shaper = shaper
+        self.key = key  # with the session key, forged frames go no further than the shim
         self.clock = clock or SystemClock()
         self.recorder = recorder
         self.queue = ReleaseQueue()
         self.counters: dict[str, int] = {"received": 0, "forwarded": 0, "dropped": 0, "lost": 0,
                                          "partitioned": 0, "undeliverable": 0, "rejected": 0,
-                                         "config_changes": 0}
+                                         "forged": 0, "config_changes": 0}
         self.per_direction = {d: {"forwarded": 0, "dropped": 0} for d in DIRECTIONS}
         self.release_error = Histogram()  # fixed memory; every release is in the recording
         self._lock = threading.Lock()
@@ -63,8 +65,17 @@ class NetemCore:
         self._event_seq = 0
 
     # -- frames --------------------------------------------------------------------------------
-    def on_frame(self, direction: str, frame: bytes, arrival_ns: int | None = None) -> Decision:
-        """A frame arrived: decide, then queue it or record its drop."""
+    def on_frame(self, direction: str, frame: bytes,
+                 arrival_ns: int | None = None) -> Decision | None:
+        """A frame arrived: decide, then queue it or record its drop. None: a forged frame
+        (the tag does not match the session key), counted and dropped before any draw."""
+        if self.key is not None and not wire.authentic(frame, self.key):
+            with self._lock:
+                self.counters["forged"] += 1
+                n = self.counters["forged"]
+            if n & (n - 1) == 0:
+                log.warning("netem: %d %s frame(s) without a valid tag dropped", n, direction)
+            return None
         arrival = self.clock.wall_ns() if arrival_ns is None else arrival_ns
         d = self.shaper.decide(direction, frame, arrival)
         with self._lock:

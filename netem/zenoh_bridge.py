@@ -82,7 +82,7 @@ class ZenohBridge:
         core = self.core
         try:
             d = core.on_frame(direction, frame)
-            if not d.dropped and d.release_ns <= core.clock.wall_ns():
+            if d is not None and not d.dropped and d.release_ns <= core.clock.wall_ns():
                 core.release_due(self._send)  # no hand-off to the release thread
         except Exception:  # never into zenoh's thread: log it, the shim goes on
             log.exception("netem: %s frame could not be handled", direction)

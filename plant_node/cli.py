@@ -11,6 +11,7 @@ from typing import Any
 from hil.clock import SystemClock
 from hil.config import (
     add_node_arguments,
+    check_exposure,
     link_options,
     load_session,
     node_overrides,
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
                       "plant.max_overruns": args.max_overruns})
     session = load_session(args.config, overrides=overrides)
     key = session_key(session)
+    check_exposure(session, key, session["link.plant_listen"])
     if key is None:
         log.warning("plant: no session key, commands are not authenticated "
                     "(docs/protocol.md, Authentication)")

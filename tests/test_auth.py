@@ -61,7 +61,8 @@ def test_servers_listen_on_loopback_only_unless_configured(args: list[str],
                                                            loopback: bool) -> None:
     duration = ["--duration", "20"] if args[0] != "hil.cli" else []
     proc = subprocess.Popen([sys.executable, "-m", *args, *duration],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, HIL_KEY=KEY))
     try:
         deadline = time.monotonic() + 60
         sockets: list = []
@@ -80,6 +81,20 @@ def test_servers_listen_on_loopback_only_unless_configured(args: list[str],
     finally:
         proc.kill()
         proc.wait()
+
+
+@pytest.mark.parametrize("node", ["plant_node", "netem"])
+def test_no_node_listens_beyond_localhost_without_a_key(node: str) -> None:
+    env = {k: v for k, v in os.environ.items() if k not in ("HIL_KEY", "HIL_KEY_FILE")}
+    run = subprocess.run([sys.executable, "-m", node, "--transport", "tcp", "--listen",
+                          "0.0.0.0:0", "--duration", "1"], capture_output=True, text=True,
+                         timeout=60, env=env)
+    assert run.returncode == 2
+    assert "no session key is set" in run.stderr and "HIL_INSECURE" in run.stderr
+    run = subprocess.run([sys.executable, "-m", node, "--transport", "tcp", "--listen",
+                          "0.0.0.0:0", "--duration", "0.5"], capture_output=True, text=True,
+                         timeout=60, env=dict(env, HIL_INSECURE="1"))
+    assert run.returncode == 0, run.stderr[-2000:]
 
 
 @pytest.mark.slow

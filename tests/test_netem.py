@@ -334,6 +334,18 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
         again.close()
 
 
+def test_with_the_session_key_forged_frames_go_no_further_than_the_shim() -> None:
+    key = bytes(range(32))
+    core = NetemCore(Shaper("const:0", keeps_order=True), key=key)
+    signed = wire.Command(1, 5, 0.5, 1, 1).encode(key)
+    assert core.on_frame("downlink", wire.Command(2, 5, 0.5, 1, 1).encode()) is None
+    assert core.on_frame("downlink", wire.Command(3, 5, 0.5, 1, 1).encode(bytes(32))) is None
+    assert core.on_frame("downlink", signed) is not None
+    sent = []
+    core.release_due(lambda d, f: sent.append(f) or True)
+    assert sent == [signed] and core.counters["forged"] == 2
+
+
 def test_tcp_a_silent_controller_is_replaced_by_the_next_one(tcp_shim) -> None:
     plant, ctrl, proxy, core = tcp_shim
     proxy._idle_s = 0.2  # the shim's default is 1 s

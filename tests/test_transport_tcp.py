@@ -119,6 +119,56 @@ def test_a_client_the_node_vouches_for_keeps_the_slot() -> None:
         plant.close()
 
 
+def test_a_peer_that_stops_reading_is_dropped_without_a_cut_frame() -> None:
+    from hil import wire
+
+    plant = open_link("tcp", "plant", listen="127.0.0.1:0", send_timeout_s=0.2)
+    host, port = plant.local_endpoint.rsplit(":", 1)
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect((host, int(port)))
+    try:
+        assert wait_until(lambda: plant.connected, plant)
+        seq = 0
+        for _ in range(200_000):  # until the link gives the silent peer up (bounded)
+            seq += 1
+            plant.send(state(seq))
+            if not plant.connected:
+                break
+        assert not plant.connected, "a peer that never reads was kept"
+        assert plant.counters.dropped > 0  # frames that came while the peer was behind
+        s.settimeout(5.0)
+        stream = bytearray()
+        while chunk := s.recv(65536):
+            stream += chunk
+    finally:
+        s.close()
+        plant.close()
+    whole = len(stream) // wire.FRAME_SIZES[wire.FrameType.STATE]
+    frames = [wire.decode(bytes(stream[i * 100:(i + 1) * 100])) for i in range(whole)]
+    seqs = [f.seq for f in frames]
+    assert seqs == sorted(seqs) and len(frames) > 10  # every frame whole, in order
+
+
+def test_a_flood_of_connections_is_refused_in_bounded_log_lines(plant, caplog) -> None:
+    controller = open_link("tcp", "controller", connect=plant.local_endpoint)
+    try:
+        assert wait_until(lambda: plant.connected and controller.connected, plant, controller)
+        host, port = plant.local_endpoint.rsplit(":", 1)
+        with caplog.at_level("WARNING", logger="hil.transport.tcp"):
+            for i in range(1, 41):
+                with socket.create_connection((host, int(port))):
+                    pass
+                plant.vouch()
+                assert wait_until(lambda i=i: plant.counters.refused == i, plant)
+        refusals = [r for r in caplog.records if "refused" in r.getMessage()]
+        assert len(refusals) == 6  # the 1st, 2nd, 4th, 8th, 16th and 32nd
+        controller.send(command(5))
+        assert plant.recv(5.0) == command(5)
+    finally:
+        controller.close()
+
+
 def test_client_started_first_connects_when_the_server_appears() -> None:
     endpoint = f"127.0.0.1:{free_port()}"
     controller = open_link("tcp", "controller", connect=endpoint, backoff_initial_s=0.01,
@@ -146,21 +196,6 @@ def test_backoff_grows_to_its_cap_and_resets_on_success() -> None:
             assert controller._backoff == 0.005
     finally:
         controller.close()
-
-
-def test_a_peer_that_stops_reading_drops_the_connection_not_the_loop(plant) -> None:
-    plant_fast = open_link("tcp", "plant", listen="127.0.0.1:0", send_timeout_s=0.01)
-    try:
-        with raw_client(plant_fast):  # connects, never reads
-            frame = state(1)
-            for _ in range(500_000):
-                plant_fast.send(frame)
-                if not plant_fast.connected:
-                    break
-            assert not plant_fast.connected
-            assert plant_fast.counters.dropped >= 1
-    finally:
-        plant_fast.close()
 
 
 def test_frames_received_before_the_peer_left_are_still_delivered(plant) -> None:

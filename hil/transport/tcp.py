@@ -15,8 +15,13 @@ with one `poll`, in the caller's thread, so a frame reaches the caller with no t
   to connect replaces it.
 - Client: a non-blocking connect; on failure or loss it retries with exponential backoff
   (`backoff_initial_s` doubling up to `backoff_max_s`), counted in `reconnects`.
-- TCP_NODELAY on both ends; a send that cannot complete within `send_timeout_s` (the peer
-  stopped reading) drops the connection rather than stall the loop.
+- TCP_NODELAY on both ends. `send` never waits: when the socket buffer is full, the unsent
+  rest of the frame is kept and goes out before anything else (a frame is never cut), new
+  frames are dropped meanwhile (counted), and a peer that has not taken that rest within
+  `send_timeout_s` (it stopped reading) is dropped.
+- While a client is connected the listener is looked at every `accept_interval_s` only, and
+  refusals are logged at the 1st, 2nd, 4th, ... time: a flood of connections costs the loop a
+  bounded share, not an accept, a close and a log line each.
 """
 
 from __future__ import annotations
@@ -73,8 +78,14 @@ class TcpLink(Link):
     connect_timeout_s : float
         Give up a connection attempt after this long (default 1 s).
     send_timeout_s : float
-        Longest a send may wait for socket buffer space before the connection is dropped
-        (default 0.05 s).
+        Longest the peer may leave a frame's rest unsent (its receive window full) before the
+        connection is dropped (default 0.05 s). `send` itself never waits.
+    idle_s : float
+        Server: a client the caller has not vouched for (`Link.vouch`) for this long only
+        holds the slot, and the next client to connect replaces it (default 1 s).
+    accept_interval_s : float
+        Server, while a client is connected: how often pending connections are looked at
+        (default 0.1 s).
     max_pending : int
         Received frames kept for the caller; beyond it the oldest are discarded (default
         65536).
@@ -85,7 +96,8 @@ class TcpLink(Link):
     def __init__(self, role: str, *, listen: str | None = None, connect: str | None = None,
                  backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
                  connect_timeout_s: float = 1.0, send_timeout_s: float = 0.05,
-                 max_pending: int = 65536, idle_s: float = 1.0, **options: Any):
+                 max_pending: int = 65536, idle_s: float = 1.0,
+                 accept_interval_s: float = 0.1, **options: Any):
         if options:
             raise ConfigError(f"tcp link: unknown option(s) {sorted(options)}")
         super().__init__(role)
@@ -111,6 +123,12 @@ class TcpLink(Link):
                               "> 0")
         self._idle_s = idle_s
         self._vouched = 0.0  # monotonic time of the last `vouch` (or of the connection)
+        if accept_interval_s <= 0:
+            raise ConfigError(f"tcp link: accept_interval_s={accept_interval_s} must be > 0")
+        self._accept_interval = accept_interval_s
+        self._next_accept = 0.0
+        self._out = b""  # the unsent rest of a frame: it goes before anything else
+        self._out_since = 0.0
         self._backoff_initial = backoff_initial_s
         self._backoff_max = backoff_max_s
         self._backoff = backoff_initial_s
@@ -181,19 +199,35 @@ class TcpLink(Link):
             if self._sock is None:
                 self.counters.dropped += 1
                 return
-        sock = self._sock
+        if self._out and not self._flush():
+            self.counters.dropped += 1  # the peer is behind: this frame waits for nobody
+            return
         try:
-            n = sock.send(frame)
+            n = self._sock.send(frame)
         except BlockingIOError:
             n = 0
         except OSError as e:
             self._lost(f"send failed: {e}")
             self.counters.dropped += 1
             return
-        if n < len(frame) and not self._send_rest(sock, memoryview(frame)[n:]):
-            self.counters.dropped += 1
-            return
+        if n < len(frame):
+            self._out, self._out_since = frame[n:], time.monotonic()
         self.counters.sent += 1
+
+    def _flush(self) -> bool:
+        """Send the held rest of a frame; True when it has all gone."""
+        try:
+            n = self._sock.send(self._out)
+        except BlockingIOError:
+            n = 0
+        except OSError as e:
+            self._lost(f"send failed: {e}")
+            return False
+        self._out = self._out[n:]
+        if self._out and time.monotonic() - self._out_since > self._send_timeout:
+            self._lost(f"peer stopped reading (a frame unsent for > {self._send_timeout} s)")
+            return False
+        return not self._out
 
     # --- receive --------------------------------------------------------------------------
 
@@ -286,6 +320,11 @@ class TcpLink(Link):
 
     def _service(self, wait_s: float | None) -> None:
         """Wait up to `wait_s` (None: forever) for socket events, then handle all of them."""
+        if self._listener is not None and self._sock is not None:
+            now = time.monotonic()
+            if now >= self._next_accept:  # the listener is not polled while a client is here
+                self._next_accept = now + self._accept_interval
+                self._accept()
         if self._listener is None and self._sock is None and self._pending is None:
             now = time.monotonic()
             if now >= self._next_attempt:
@@ -345,6 +384,9 @@ class TcpLink(Link):
 
     def _adopt(self, sock: socket.socket, peer: Any) -> None:
         _tune(sock)
+        if self._listener is not None:
+            self._unwatch(self._listener)
+            self._next_accept = time.monotonic() + self._accept_interval
         self._sock = sock
         self._buf.clear()
         self._pos = 0
@@ -358,7 +400,7 @@ class TcpLink(Link):
         log.info("tcp %s link connected to %s", self.role, peer)
 
     def _accept(self) -> None:
-        while True:
+        for _ in range(64):  # bounded: a flood waits in the kernel's backlog, not in the loop
             try:
                 sock, peer = self._listener.accept()
             except (BlockingIOError, InterruptedError):
@@ -375,10 +417,12 @@ class TcpLink(Link):
             if self._sock is None:
                 self._adopt(sock, peer)
             else:
-                self.counters.refused += 1
-                log.warning("tcp %s link: refused %s, a client is already connected",
-                            self.role, peer)
                 sock.close()
+                self.counters.refused += 1
+                n = self.counters.refused
+                if n & (n - 1) == 0:  # the 1st, 2nd, 4th, ...: counted, not a log line each
+                    log.warning("tcp %s link: refused %s, a client is already connected "
+                                "(%d refused so far)", self.role, peer, n)
 
     def _start_connect(self) -> None:
         sock = socket.socket(self._family, socket.SOCK_STREAM)
@@ -421,26 +465,13 @@ class TcpLink(Link):
         self._unwatch(sock)
         sock.close()
         # Frames that arrived complete before the loss stay in `_ready`; a partial one is lost.
+        self._out = b""
         self._buf.clear()
         self._pos = 0
         if self._listener is None:
             self._next_attempt = time.monotonic() + self._backoff
-
-    def _send_rest(self, sock: socket.socket, rest: memoryview) -> bool:
-        deadline = time.monotonic() + self._send_timeout
-        while rest:
-            left = deadline - time.monotonic()
-            if left <= 0 or not select.select([], [sock], [], left)[1]:
-                self._lost(f"peer stopped reading (send blocked > {self._send_timeout} s)")
-                return False
-            try:
-                rest = rest[sock.send(rest):]
-            except BlockingIOError:
-                continue
-            except OSError as e:
-                self._lost(f"send failed: {e}")
-                return False
-        return True
+        else:
+            self._watch(self._listener, _POLL_IN)  # the slot is free: accept at once
 
     def _close(self) -> None:
         for sock in (self._sock, self._pending, self._listener):
