@@ -52,7 +52,8 @@ class PlantStats:
     recent_lateness_ns: deque[int] = field(default_factory=lambda: deque(maxlen=2000))
     recent_rtt_s: deque[float] = field(default_factory=lambda: deque(maxlen=1000))
     last_rtt_s: float | None = None
-    commands: int = 0
+    commands: int = 0  # COMMAND frames decoded, valid or not
+    accepted: int = 0  # of those, the ones that passed every check (the newest is applied)
     rejected: Counter[str] = field(default_factory=Counter)
     watchdog_trips: int = 0
     owners: int = 0  # how many times a controller took the plant over
@@ -63,7 +64,8 @@ class PlantStats:
                 "lateness_us": {"p50": lat.percentile_us(50), "p99": lat.percentile_us(99),
                                 "p99.9": lat.percentile_us(99.9), "max": lat.percentile_us(100)},
                 "compute_us": {"p50": comp.percentile_us(50), "p99": comp.percentile_us(99)},
-                "commands": self.commands, "rejected": dict(self.rejected),
+                "commands": self.commands, "accepted": self.accepted,
+                "rejected": dict(self.rejected),
                 "rtt_n": self.rtt.count,
                 "rtt_mean_s": self.rtt.mean_ns / 1e9 if self.rtt.count else None,
                 "watchdog_trips": self.watchdog_trips, "owners": self.owners}
@@ -262,6 +264,7 @@ class PlantNode:
             if self._cmd_seq and not wire.seq_newer(frame.seq, self._cmd_seq):
                 self._reject("out_of_order")
                 continue
+            self.stats.accepted += 1
             if newest is None or wire.seq_newer(frame.seq, newest.seq):
                 newest = frame
         if newest is not None:

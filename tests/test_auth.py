@@ -116,7 +116,7 @@ def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -
     final = json.loads(out.strip().splitlines()[-1])["final"]
     assert rogue.returncode in (0, 2)
     assert final["rejected"].get("flags", 0) + final["rejected"].get("auth", 0) > 100
-    assert final["owners"] == 0  # it never got to own the plant either
+    assert final["owners"] == 0 and final["accepted"] == 0  # it never got to own the plant
     state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
     assert state["position_m"].min() == state["position_m"].max() == pytest.approx(0.05)
     assert (state["valve_command"] == 0).all()
@@ -172,6 +172,7 @@ def test_the_keyed_controller_is_obeyed(tmp_path: Path) -> None:
     out, _ = plant.communicate(timeout=60)
     final = json.loads(out.strip().splitlines()[-1])["final"]
     assert final["commands"] > 100 and not final["rejected"]
+    assert final["accepted"] == final["commands"]
 
 
 def test_every_decoder_rejects_100k_generated_inputs_without_crashing() -> None:
