@@ -233,13 +233,14 @@ def intruder_main(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     rng = random.Random(args.seed)
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), sum(os.times()[:2])  # after the imports
     if args.intruder == "zenoh":
         stats = zenoh_intruder(args.target, args.seconds, stop, rng)
     else:
         stats = tcp_intruder(args.target, args.intruder, args.clients, args.seconds,
                              args.reconnect_ms / 1e3, stop, rng)
     stats["seconds"] = round(time.monotonic() - t0, 3)
+    stats["cpu_s"] = round(sum(os.times()[:2]) - cpu0, 3)
     print(json.dumps(stats), flush=True)
     return 0
 
@@ -269,6 +270,12 @@ def _wait_for(predicate: Any, timeout_s: float) -> bool:
             return True
         time.sleep(0.05)
     return False
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a running process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _stop(proc: subprocess.Popen | None, timeout_s: float) -> None:
@@ -328,7 +335,11 @@ def run_scenario(name: str, args: argparse.Namespace, tmp: Path, seed: int) -> d
         if mode and not before:
             intruder_out = start_intruder()
         t_go = time.time_ns()
-        time.sleep(args.duration + 1.0)
+        time.sleep(0.5)
+        cpu0 = _cpu_s(plant.pid)
+        time.sleep(args.duration)
+        plant_cpu = (_cpu_s(plant.pid) - cpu0) / args.duration
+        time.sleep(0.5)
         istats: dict[str, Any] = {}
         if intruder is not None and intruder_out is not None:
             _stop(intruder, 10)
@@ -351,6 +362,7 @@ def run_scenario(name: str, args: argparse.Namespace, tmp: Path, seed: int) -> d
     tmask = (timing["stamp_ns"] >= lo) & (timing["stamp_ns"] < hi)
     smask = (state["stamp_ns"] >= lo) & (state["stamp_ns"] < hi)
     lat = timing["lateness_ns"][tmask].astype(float) / 1e3
+    compute = timing["compute_ns"][tmask].astype(float) / 1e3
     overruns = int(timing["overrun"][tmask].sum())
     status = state["status"][smask].astype(np.int64)
     p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
@@ -358,6 +370,8 @@ def run_scenario(name: str, args: argparse.Namespace, tmp: Path, seed: int) -> d
     rec_size = rec.stat().st_size
     rec.unlink()
     return {"scenario": name, "p50": p50, "p99": p99, "p999": p999, "ticks": len(lat),
+            "compute_p50": float(np.percentile(compute, 50)),
+            "compute_p99": float(np.percentile(compute, 99)), "plant_cpu": plant_cpu,
             "overruns": overruns,
             "watchdog": float(np.mean((status & wire.STATUS_WATCHDOG) != 0))
             if len(status) else float("nan"),
@@ -378,8 +392,9 @@ def report(results: dict[str, list[dict]]) -> None:
     print("\nmedians over rounds; lateness in µs over the measured window; ratio = p99 / p99 of "
           "the same transport's baseline in the same round")
     cols = [("scenario", 15), ("p50", 7), ("p99", 8), ("p99.9", 9), ("ovr %", 7),
-            ("p99 ratio", 18), ("wdog", 7), ("trips", 6), ("owners", 7), ("ctrl cmds", 10),
-            ("rejected", 10), ("refused", 9), ("link rej", 9), ("conn/s", 8)]
+            ("p99 ratio", 18), ("cmp p99", 9), ("cpu", 6), ("wdog", 7), ("trips", 6),
+            ("ctrl cmds", 10), ("rejected", 9), ("refused", 8), ("link rej", 9),
+            ("conn/s", 7), ("i cpu", 6)]
     print("".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}" for i, (c, w) in enumerate(cols)))
     print("-" * sum(w for _, w in cols))
     for name, rows in results.items():
@@ -388,17 +403,18 @@ def report(results: dict[str, list[dict]]) -> None:
         ratio = (f"{np.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f})"
                  if ratios else "-")
         ovr = float(np.median([r["overruns"] / max(r["ticks"], 1) for r in rows])) * 100
-        conn = [r["intruder"].get("connects", 0) / max(r["intruder"].get("seconds", 1.0), 1e-3)
-                for r in rows]
+        secs = [max(r["intruder"].get("seconds", 1.0), 1e-3) for r in rows]
+        conn = [r["intruder"].get("connects", 0) / t for r, t in zip(rows, secs, strict=True)]
+        icpu = [r["intruder"].get("cpu_s", 0.0) / t for r, t in zip(rows, secs, strict=True)]
         cells = [f"{_med(rows, 'p50'):.1f}", f"{_med(rows, 'p99'):.1f}",
                  f"{_med(rows, 'p999'):.1f}", f"{ovr:.2f}", ratio,
+                 f"{_med(rows, 'compute_p99'):.1f}", f"{_med(rows, 'plant_cpu'):.2f}",
                  f"{_med(rows, 'watchdog'):.3f}", f"{_med(rows, 'watchdog_trips'):.0f}",
-                 f"{_med(rows, 'owners'):.0f}",
                  f"{np.median([r['ctrl_commands'] or 0 for r in rows]):.0f}",
                  f"{np.median([sum(r['plant_rejected'].values()) for r in rows]):.0f}",
                  f"{np.median([r['link']['refused'] for r in rows]):.0f}",
                  f"{np.median([r['link']['rejected'] for r in rows]):.0f}",
-                 f"{np.median(conn):.0f}"]
+                 f"{np.median(conn):.0f}", f"{np.median(icpu):.2f}"]
         print(f"{name:<15}" + "".join(f"{c:>{w}}" for c, (_, w) in zip(cells, cols[1:],
                                                                         strict=True)))
     print("\nper round p99 (µs):")
@@ -417,8 +433,9 @@ def report(results: dict[str, list[dict]]) -> None:
             print(f"  {name:<15}rejected {r['plant_rejected']}  link {r['link']}\n"
                   f"  {'':<15}intruder {r['intruder']}")
     print("\nwdog: fraction of plant samples in the window with the watchdog bit set (0: the "
-          "legit controller kept control); trips/owners: whole run (1 trip = the controller's "
-          "stop at the end); conn/s: intruder connections per second")
+          "legit controller kept control); trips: whole run (1 = the controller's stop at the "
+          "end); cmp p99: tick compute time p99 (µs); cpu / i cpu: CPU cores used by the plant "
+          "/ the intruder process; conn/s: intruder connections per second")
 
 
 def main() -> int:
