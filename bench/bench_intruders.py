@@ -33,6 +33,7 @@ seven scenarios; ``--scenarios baseline,idle,garbage`` for fewer).
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import random
@@ -88,10 +89,11 @@ def random_commands(rng: random.Random, n: int) -> list[bytes]:
 
 
 class _Client:
-    __slots__ = ("sock", "next_connect", "since")
+    __slots__ = ("sock", "pending", "next_connect", "since")
 
     def __init__(self) -> None:
         self.sock: socket.socket | None = None
+        self.pending = False  # a non-blocking connect under way
         self.next_connect = 0.0
         self.since = 0.0
 
@@ -101,7 +103,8 @@ def tcp_intruder(target: str, mode: str, clients: int, seconds: float, reconnect
     """`clients` TCP connections to `target` for at most `seconds`: idle or sending garbage.
 
     Idle clients never read (they poll only for the peer's close); garbage clients read and
-    discard. A closed connection is reopened after `reconnect_s`."""
+    discard. A closed connection is reopened after `reconnect_s`. Connects are non-blocking,
+    so a client waiting for the plant's full accept queue does not hold up the others."""
     host, port = parse_host_port(target)
     pool = os.urandom(1 << 20)
     frames = random_commands(rng, 256)
@@ -119,24 +122,28 @@ def tcp_intruder(target: str, mode: str, clients: int, seconds: float, reconnect
         poller.unregister(sock)
         sock.close()
         stats[why] += 1
-        max_hold = max(max_hold, time.monotonic() - c.since)
+        if not c.pending:
+            max_hold = max(max_hold, time.monotonic() - c.since)
+        c.pending = False
         c.next_connect = time.monotonic() + reconnect_s
 
     def connect(c: _Client) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.settimeout(0.1)
-        try:
-            sock.connect((host, port))
-        except OSError:
+        sock.setblocking(False)
+        err = sock.connect_ex((host, port))
+        if err not in (0, errno.EINPROGRESS):
             sock.close()
             stats["connect_failed"] += 1
             c.next_connect = time.monotonic() + reconnect_s
             return
-        sock.setblocking(False)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        c.sock, c.since = sock, time.monotonic()
+        c.sock, c.pending, c.since = sock, True, time.monotonic()
         by_fd[sock.fileno()] = c
-        poller.register(sock, events)
+        poller.register(sock, select.POLLOUT)
+
+    def connected(c: _Client) -> None:
+        c.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        c.pending, c.since = False, time.monotonic()
+        poller.modify(c.sock, events)
         if not stats["connects"]:
             print(json.dumps({"ready": True}), flush=True)
         stats["connects"] += 1
@@ -148,10 +155,19 @@ def tcp_intruder(target: str, mode: str, clients: int, seconds: float, reconnect
         for c in cs:
             if c.sock is None and now >= c.next_connect:
                 connect(c)
+            elif c.pending and now - c.since > 1.0:  # SYN dropped by a full accept queue
+                close(c, "connect_timeout")
         wait_ms = max(0.0, (next_send - time.monotonic()) * 1e3) if mode == "garbage" else 5.0
         for fd, ev in poller.poll(wait_ms):
             c = by_fd.get(fd)
             if c is None or c.sock is None:
+                continue
+            if c.pending:
+                bad = ev & (select.POLLERR | select.POLLHUP)
+                if not bad and c.sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) == 0:
+                    connected(c)
+                else:
+                    close(c, "connect_failed")
                 continue
             if ev & select.POLLIN:
                 try:
@@ -168,7 +184,7 @@ def tcp_intruder(target: str, mode: str, clients: int, seconds: float, reconnect
             continue
         next_send = max(next_send + PERIOD_S, time.monotonic() - 0.05)  # no burst after a stall
         for c in cs:
-            if c.sock is None:
+            if c.sock is None or c.pending:
                 continue
             off = rng.randrange(len(pool) - CHUNK)
             payload = pool[off:off + CHUNK] + frames[i % len(frames)]
@@ -186,7 +202,8 @@ def tcp_intruder(target: str, mode: str, clients: int, seconds: float, reconnect
     now = time.monotonic()
     for c in cs:
         if c.sock is not None:
-            max_hold = max(max_hold, now - c.since)
+            if not c.pending:
+                max_hold = max(max_hold, now - c.since)
             c.sock.close()
     return dict(stats) | {"max_hold_s": round(max_hold, 3)}
 
