@@ -1,4 +1,4 @@
-"""Intruders on the plant's port do not disturb the 2 kHz loop (issue 8).
+"""Do intruders on the plant's port disturb the 2 kHz loop or steal control? (issue 8)
 
 Each scenario runs one plant_node and one legit controller_node for `--duration` s (default
 20) of measurement, and beside them, from a helper process, an intruder:
