@@ -234,7 +234,9 @@ class ControllerNode:
 
     def _run(self, duration_s: float, on_status: Any, status_ns: int) -> ControllerStats:
         clock = self.clock
-        self.hello()
+        connected = self.link.connected
+        if connected:
+            self.hello()
         end = None if duration_s <= 0 else clock.monotonic_ns() + int(duration_s * 1e9)
         next_status = clock.monotonic_ns() + status_ns
         ticker = Ticker(int(round(self.config.period_s * 1e9)), clock) \
@@ -248,6 +250,10 @@ class ControllerNode:
                 while self._take(self.link.recv(0)):
                     pass
                 self.step()
+            if self.link.connected != connected:
+                connected = not connected
+                if connected:
+                    self.hello()  # on every (re)connection: a HELLO sent before it is lost
             if on_status is not None and clock.monotonic_ns() >= next_status:
                 next_status += status_ns
                 on_status(self.status())

@@ -218,3 +218,26 @@ def test_session_start_hello_and_version_mismatch() -> None:
     bad_state[2] = 9
     with pytest.raises(ConfigError, match="v9"):
         ctrl._take(bytes(bad_state))
+
+
+def test_the_controller_says_hello_on_every_connection_over_tcp() -> None:
+    from hil.clock import SystemClock
+
+    session = load_session(None, env={}, overrides={"link.transport": "tcp"})
+    plant_link = open_link("tcp", "plant", listen="127.0.0.1:0")
+    ctrl_link = open_link("tcp", "controller", connect=plant_link.local_endpoint,
+                          backoff_initial_s=0.01, backoff_max_s=0.02)
+    ctrl = ControllerNode(session, ctrl_link, ControllerConfig.load(None), SystemClock())
+    hellos = []
+    try:
+        for _ in range(2):  # the first connection, then one after the plant side dropped it
+            ctrl.run(0.3)
+            while (data := plant_link.recv(0.2)) is not None:
+                frame = wire.decode(data)
+                if isinstance(frame, wire.Hello):
+                    hellos.append(frame)
+            plant_link._lost("test: drop the client")
+    finally:
+        ctrl_link.close()
+        plant_link.close()
+    assert len(hellos) == 2 and all(h.role == wire.ROLE_CONTROLLER for h in hellos)
