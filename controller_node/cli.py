@@ -11,12 +11,11 @@ from controller_node.node import ControllerNode
 from hil.clock import SystemClock
 from hil.config import (
     add_node_arguments,
-    check_exposure,
     link_options,
     load_session,
+    node_key,
     node_overrides,
     run_duration,
-    session_key,
     status_sink,
 )
 from hil.law import ControllerConfig
@@ -50,13 +49,7 @@ def run(args: argparse.Namespace) -> int:
     overrides.update({"controller.design": args.design, "controller.period_s": args.period,
                       "controller.mode": args.mode, "controller.profile": args.profile})
     session = load_session(args.config, overrides=overrides)
-    key = session_key(session)
-    check_exposure(session, key, session["link.controller_connect"])
-    if key is None:
-        log.warning("controller: no session key, commands are not authenticated "
-                    "(docs/protocol.md, Authentication)")
-    else:
-        log.warning("controller: frames signed and verified with the session key")
+    key = node_key(session, "controller", session["link.controller_connect"])
     # Every-sample mode runs the law at the plant's publish interval: discretise for that.
     period = session["controller.period_s"] if session["controller.mode"] == "periodic" else \
         session["plant.tick_s"] * session["plant.publish_every"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import ipaddress
+import logging
 import os
 import tomllib
 from collections.abc import Mapping
@@ -20,6 +21,8 @@ from typing import Any
 from hil.delay import DEFAULT_DELAY_SPEC
 from hil.errors import ConfigError
 from hil.profiles import DEFAULT_PROFILE_SPEC
+
+log = logging.getLogger(__name__)
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "session": {
@@ -262,10 +265,22 @@ def session_key(session: SessionConfig) -> bytes | None:
     return key
 
 
-def check_exposure(session: SessionConfig, key: bytes | None, endpoint: str | None) -> None:
-    """Refuse to run unauthenticated on an endpoint beyond localhost (a hydraulic cylinder
-    must not obey anybody on the network), unless `session.insecure` says so."""
-    if key is not None or session["session.insecure"] or not endpoint:
+def node_key(session: SessionConfig, node: str, endpoint: str | None) -> bytes | None:
+    """A node's session key, checked and announced: no key on an endpoint beyond localhost
+    is refused (a hydraulic cylinder must not obey anybody on the network) unless
+    `session.insecure` says so, and the log says whether frames are authenticated."""
+    key = session_key(session)
+    if key is None:
+        _exposure(session, endpoint)
+        log.warning("%s: no session key, frames are not authenticated (docs/protocol.md, "
+                    "Authentication)", node)
+    else:
+        log.warning("%s: frames signed and verified with the session key", node)
+    return key
+
+
+def _exposure(session: SessionConfig, endpoint: str | None) -> None:
+    if session["session.insecure"] or not endpoint:
         return
     for ep in str(endpoint).split(","):
         host = ep.strip().removeprefix("tcp/").rpartition(":")[0].strip("[]")

@@ -24,10 +24,9 @@ from typing import Any
 from hil.clock import SystemClock
 from hil.config import (
     add_node_arguments,
-    check_exposure,
     load_session,
+    node_key,
     run_duration,
-    session_key,
     status_sink,
 )
 from hil.delay import netem_table, parse_delay
@@ -161,10 +160,9 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
                     downlink_interval_s=session["controller.period_s"] if periodic
                     else publish,
                     lead_s=tick / 2 if args.lead is None else args.lead)
-    key = session_key(session)
     default_listen, default_connect = DEFAULT_TCP if transport == "tcp" else DEFAULT_ZENOH
     listen = session["netem.listen"] or default_listen
-    check_exposure(session, key, listen)
+    key = node_key(session, "netem", listen)
     recorder = None
     if args.record:
         from hil.recording.recorder import Recorder

@@ -11,12 +11,11 @@ from typing import Any
 from hil.clock import SystemClock
 from hil.config import (
     add_node_arguments,
-    check_exposure,
     link_options,
     load_session,
+    node_key,
     node_overrides,
     run_duration,
-    session_key,
     status_sink,
 )
 from hil.rt import StopSignals, configure_realtime
@@ -61,13 +60,7 @@ def run(args: argparse.Namespace) -> int:
                       "plant.publish_every": args.publish_every,
                       "plant.max_overruns": args.max_overruns})
     session = load_session(args.config, overrides=overrides)
-    key = session_key(session)
-    check_exposure(session, key, session["link.plant_listen"])
-    if key is None:
-        log.warning("plant: no session key, commands are not authenticated "
-                    "(docs/protocol.md, Authentication)")
-    else:
-        log.warning("plant: frames signed and verified with the session key")
+    key = node_key(session, "plant", session["link.plant_listen"])
     clock = SystemClock()
     driver = load_driver(session["plant.driver"])(session)
     recorder = None

@@ -58,8 +58,8 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
         ids = subprocess.run([*base, "ps", "-q"], env=env, capture_output=True, text=True,
                              check=True).stdout.split()
         assert len(ids) == (5 if transport == "zenoh" else 4)  # keygen, plant, netem, ctrl
-        # both nodes hold the key keygen made (docs/protocol.md, Authentication)
-        assert up.stdout.count("frames signed and verified with the session key") == 2
+        # plant, netem and controller hold the key keygen made (docs/protocol.md)
+        assert up.stdout.count("frames signed and verified with the session key") == 3
         codes = subprocess.run(["docker", "inspect", "--format", "{{.State.ExitCode}}", *ids],
                                capture_output=True, text=True, check=True).stdout.split()
         assert set(codes) == {"0"}, up.stdout[-3000:]

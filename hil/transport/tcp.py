@@ -1,4 +1,4 @@
-"""Raw TCP transport: one frame per `sendall`, frames cut back out of the byte stream.
+"""Raw TCP transport: one `send` per frame, frames cut back out of the byte stream.
 
 The plant listens and the controller connects (by default; either role can take either side,
 e.g. for a target that can only be a TCP client). No threads: every call services the sockets
