@@ -40,6 +40,7 @@ from hil.jsonsafe import json_safe
 from hil.metrics import tracking_metrics
 from hil.profiles import Profile
 from hil.recording.read import TopicTable, read_metadata, read_tables, recording_info
+from hil.status import STATUS_WATCHDOG
 
 __all__ = ["HeldProfile", "RecordedSession", "ReplayReport", "analyse", "load_recordings",
            "resolve_paths"]
@@ -468,6 +469,44 @@ def _events(s: RecordedSession, warnings: list[str], report: ReplayReport) -> No
         report.recorder["drop_events"] = recorder_drops
 
 
+def watchdog_episodes(state: TopicTable) -> list[dict[str, Any]]:
+    """Every stretch of /plant/state with the watchdog bit set, as the loop lived it.
+
+    Per episode: `trip_ns` and `clear_ns` (stamps of the first tick with the bit and of the
+    first without it again; None if the recording ends first), `closed_s`, `valve_max` (the
+    largest |valve command| while closed: 0 for a safe plant), `excursion_m` (how far the
+    piston moved while closed), `last_command_ns` (the last tick before the trip that took up
+    a new command), `coast_m` (how far the piston moved from there to the trip, on the held
+    command), `u_before` (the largest |valve command| in the 2 s before the trip) and
+    `first_u` (the valve command of the first tick after it). The first stretch of a plant
+    that starts with its valve closed, before any command, is left out."""
+    stamp = np.asarray(state["stamp_ns"], dtype=np.int64)
+    x = np.asarray(state["position_m"], dtype=float)
+    u = np.asarray(state["valve_command"], dtype=float)
+    cmd = np.asarray(state["command_seq"], dtype=np.int64)
+    closed = (np.asarray(state["status"], dtype=np.int64) & STATUS_WATCHDOG) != 0
+    edges = np.diff(closed.astype(np.int8), prepend=np.int8(0), append=np.int8(0))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    taken = np.flatnonzero((cmd > 0) & (np.diff(cmd, prepend=-1) != 0))  # a new command
+    out = []
+    for i, j in zip(starts, ends, strict=True):
+        before = taken[taken < i]
+        if before.size == 0:
+            continue  # closed since the start: no controller yet
+        k = int(before[-1])
+        window = (stamp >= stamp[i] - 2_000_000_000) & (stamp < stamp[i])
+        out.append({
+            "trip_ns": int(stamp[i]), "clear_ns": int(stamp[j]) if j < len(stamp) else None,
+            "closed_s": (stamp[min(j, len(stamp) - 1)] - stamp[i]) / 1e9,
+            "valve_max": float(np.abs(u[i:j]).max()),
+            "excursion_m": float(np.abs(x[i:j] - x[i]).max()),
+            "last_command_ns": int(stamp[k]),
+            "coast_m": float(np.abs(x[k:i + 1] - x[k]).max()),
+            "u_before": float(np.abs(u[window]).max()) if window.any() else None,
+            "first_u": float(u[j]) if j < len(stamp) else None})
+    return out
+
+
 def _recorder(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
     tab = s.table("/recorder/stats")
     if tab is None:
@@ -749,6 +788,9 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
     report.timing = _timing(s, warnings)
     report.recorder = _recorder(s, warnings)
     _events(s, warnings, report)
+    state = s.table("/plant/state")
+    if report.watchdog is not None and state is not None:
+        report.watchdog["episodes"] = watchdog_episodes(state)[:100]
     if report.design is None:
         warnings.append("no 'design' metadata: the session's controller configuration is "
                         "unknown")

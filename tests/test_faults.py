@@ -1,10 +1,10 @@
 """Faults with real processes and real sockets, asserted on the recordings (issue 8).
 
 Each test injects one fault into a running session (kill -9, SIGSTOP/SIGCONT, netem killed or
-partitioned, a second controller, the plant killed) and checks the plant's recording: the valve
-closed within the watchdog time, the piston stayed put, the plant kept ticking and recording
-without a gap, control came back bumplessly, and no stale command reached the valve. Each test
-prints its figures (detection time, excursion, messages lost) for the closing note.
+partitioned, a second controller, the plant killed) and checks the plant's recording: the
+valve closed and the piston stayed put, the plant kept ticking and recording without a gap,
+control came back bumplessly, and no stale command reached the valve. The figures (detection
+time, excursion, what is lost) are measured by bench/bench_faults.py.
 """
 
 from __future__ import annotations
@@ -22,13 +22,11 @@ import numpy as np
 import pytest
 
 from hil.recording.read import read_tables
-from hil.status import STATUS_WATCHDOG
+from hil.replay import watchdog_episodes
 from hil.transport import free_tcp_port
 
 pytestmark = pytest.mark.slow
 
-WATCHDOG_S = 0.1
-SLACK_S = 0.4     # a loaded 2-core CI box's scheduling on top of the watchdog time
 STALE_S = 0.5     # the plant's stale limit: 5 watchdog times
 # A moving reference, so that a fault finds the valve open and a bump would show.
 MOVING = ["--profile", "sine:amplitude=0.04,offset=0.1,frequency=0.25"]
@@ -64,50 +62,33 @@ def kill(proc: subprocess.Popen[str]) -> int:
 
 
 class Outcome:
-    """What the plant's recording says about one fault that began at `t_fault` (wall ns).
-
-    From the per-tick status bits: the trip is the first tick with STATUS_WATCHDOG after the
-    fault, the resume the first tick after it without."""
+    """The plant's recording around one fault that began at `t_fault` (wall ns): the first
+    watchdog episode after it (`hil.replay.watchdog_episodes`)."""
 
     def __init__(self, record: Path, t_fault: int) -> None:
         tables = read_tables(record)
         self.state, self.events = tables["/plant/state"], tables["/events"]
-        s = self.state
-        stamp, x, u = s["stamp_ns"], s["position_m"], s["valve_command"]
-        tripped = (s["status"] & STATUS_WATCHDOG) != 0
-        i0 = int(np.searchsorted(stamp, t_fault))
-        i_trip = i0 + int(np.argmax(tripped[i0:]))
-        assert tripped[i_trip], "the watchdog never tripped after the fault"
-        i_back = i_trip + int(np.argmax(~tripped[i_trip:]))
-        assert not tripped[i_back], "control never came back"
-        self.t_fault, self.trip, self.back = t_fault, int(stamp[i_trip]), int(stamp[i_back])
-        self.detection_s = (self.trip - t_fault) / 1e9
-        self.closed_ticks = i_back - i_trip
-        self.valve_while_closed = float(np.abs(u[i_trip:i_back]).max())
-        # until the trip the valve holds the last command (zero-order hold): the piston coasts
-        self.coast_m = float(np.abs(x[i0:i_trip + 1] - x[i0]).max())
-        self.excursion_m = float(np.abs(x[i_trip:i_back] - x[i_trip]).max())
-        self.first_u = float(u[i_back])
-        before = (stamp > t_fault - 2_000_000_000) & (stamp < t_fault)
-        self.u_before = float(np.abs(u[before]).max())
-        self.lost = int((np.diff(s["seq"]) != 1).sum())
+        after = [e for e in watchdog_episodes(self.state) if e["trip_ns"] > t_fault]
+        assert after, "the watchdog never tripped after the fault"
+        self.episode = e = after[0]
+        assert e["clear_ns"] is not None, "control never came back"
+        self.back = e["clear_ns"]
+        self.detection_s = (e["trip_ns"] - t_fault) / 1e9
+        self.lost = int((np.diff(self.state["seq"]) != 1).sum())
 
     def check(self, what: str, *, min_closed_s: float = 0.2) -> None:
+        e = self.episode
         assert self.lost == 0  # the plant kept ticking and recording through the fault
-        assert self.detection_s < WATCHDOG_S + SLACK_S
-        assert self.valve_while_closed == 0.0
-        assert self.closed_ticks >= min_closed_s * 2000
+        assert e["valve_max"] == 0.0 and e["closed_s"] >= min_closed_s
         # the valve closed: the piston stops where it is (its stiffness, not the load, holds it)
-        assert self.excursion_m < 0.5e-3
+        assert e["excursion_m"] < 0.5e-3
         # bumpless: control resumes from the closed valve, not from the opening the fault
         # found (which the moving reference keeps well away from 0)
-        assert self.u_before > 0.02
-        assert abs(self.first_u) < 0.25 * self.u_before
+        assert e["u_before"] > 0.02 and abs(e["first_u"]) < 0.25 * e["u_before"]
         print(f"{what}: watchdog after {self.detection_s * 1e3:.0f} ms (coasting "
-              f"{self.coast_m * 1e3:.2f} mm on the held command), then "
-              f"{self.excursion_m * 1e3:.3f} mm with the valve closed for "
-              f"{self.closed_ticks / 2000:.2f} s; first command {self.first_u:+.4f} (|u| up to "
-              f"{self.u_before:.3f} before); {len(self.state)} ticks, {self.lost} lost")
+              f"{e['coast_m'] * 1e3:.2f} mm), then {e['excursion_m'] * 1e3:.3f} mm with the "
+              f"valve closed for {e['closed_s']:.2f} s; first command {e['first_u']:+.4f}; "
+              f"{len(self.state)} ticks, {self.lost} lost")
 
     def owners(self) -> list[str]:
         details = self.events["detail"][self.events["kind"] == "owner"]
