@@ -11,6 +11,7 @@ from controller_node.node import ControllerNode
 from hil.clock import SystemClock
 from hil.config import (
     add_node_arguments,
+    link_endpoints,
     link_options,
     load_session,
     node_key,
@@ -43,13 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     stop = StopSignals()  # first: a stop during start-up must not kill the node
-    overrides = node_overrides(args, listen_key="link.plant_listen",
-                               connect_key="link.controller_connect")
-    overrides.pop("link.plant_listen")
+    overrides = node_overrides(args, "controller")
     overrides.update({"controller.design": args.design, "controller.period_s": args.period,
                       "controller.mode": args.mode, "controller.profile": args.profile})
     session = load_session(args.config, overrides=overrides)
-    key = node_key(session, "controller", session["link.controller_connect"])
+    endpoints = link_endpoints(session, "controller")
+    key = node_key(session, "controller", endpoints["listen"] or endpoints["connect"])
     # Every-sample mode runs the law at the plant's publish interval: discretise for that.
     period = session["controller.period_s"] if session["controller.mode"] == "periodic" else \
         session["plant.tick_s"] * session["plant.publish_every"]
@@ -64,8 +64,8 @@ def run(args: argparse.Namespace) -> int:
         recorder = Recorder(args.record, node="controller", clock=clock).start()
         recorder.add_metadata("session", session.to_dict())
         recorder.add_metadata("design", config.to_dict())
-    link = open_link(session["link.transport"], "controller",
-                     connect=session["link.controller_connect"] or None, **link_options(session))
+    link = open_link(session["link.transport"], "controller", **endpoints,
+                     **link_options(session))
     node = ControllerNode(session, link, config, clock, recorder=recorder,
                           key=key)
     stop.attach(node.stop)

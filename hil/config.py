@@ -56,7 +56,12 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     },
     "link": {
         "transport": "zenoh",   # tcp | zenoh
-        "plant_listen": "",     # endpoint the plant listens on ("" = transport default)
+        # Either role can take either side of the connection: the plant listens and the
+        # controller connects by default ("" = the transport's default endpoint), and a target
+        # that can only be a TCP client makes the other node listen instead.
+        "plant_listen": "",
+        "plant_connect": "",
+        "controller_listen": "",
         "controller_connect": "",
         "prefix": "hil/session",
         "zenoh_mode": "peer",   # peer (no router needed) | client (to a router at connect)
@@ -225,11 +230,19 @@ def add_node_arguments(parser: Any) -> None:
                              "plant and netem outlast the controller")
 
 
-def node_overrides(args: Any, *, listen_key: str, connect_key: str) -> dict[str, Any]:
-    return {"link.transport": args.transport, listen_key: args.listen,
-            connect_key: args.connect, "session.duration_s": args.duration,
+def node_overrides(args: Any, role: str) -> dict[str, Any]:
+    """The shared flags of a node of `role` ("plant" or "controller") as configuration keys:
+    its `--listen` and `--connect` set `link.{role}_listen` and `link.{role}_connect`."""
+    return {"link.transport": args.transport, f"link.{role}_listen": args.listen,
+            f"link.{role}_connect": args.connect, "session.duration_s": args.duration,
             "link.prefix": args.prefix, "session.seed": args.seed,
             "link.zenoh_mode": getattr(args, "zenoh_mode", None)}
+
+
+def link_endpoints(session: SessionConfig, role: str) -> dict[str, str | None]:
+    """`listen=` and `connect=` of `hil.transport.open_link` for a node of `role`."""
+    return {"listen": session[f"link.{role}_listen"] or None,
+            "connect": session[f"link.{role}_connect"] or None}
 
 
 def link_options(session: SessionConfig) -> dict[str, Any]:

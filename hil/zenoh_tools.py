@@ -74,7 +74,7 @@ def run_record_bus(args: argparse.Namespace) -> int:
 
     stop = StopSignals()
     session = load_session(args.config, overrides=node_overrides(
-        args, listen_key="link.plant_listen", connect_key="link.controller_connect"))
+        args, "plant"))
     if not args.record:
         from hil.errors import ConfigError
 

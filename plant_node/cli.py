@@ -11,6 +11,7 @@ from typing import Any
 from hil.clock import SystemClock
 from hil.config import (
     add_node_arguments,
+    link_endpoints,
     link_options,
     load_session,
     node_key,
@@ -52,15 +53,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     stop = StopSignals()  # first: a stop during start-up must not kill the node
-    overrides: dict[str, Any] = node_overrides(args, listen_key="link.plant_listen",
-                                               connect_key="link.controller_connect")
-    overrides.pop("link.controller_connect")
+    overrides: dict[str, Any] = node_overrides(args, "plant")
     overrides.update({"plant.driver": args.driver, "plant.params": args.params,
                       "plant.watchdog_s": args.watchdog,
                       "plant.publish_every": args.publish_every,
                       "plant.max_overruns": args.max_overruns})
     session = load_session(args.config, overrides=overrides)
-    key = node_key(session, "plant", session["link.plant_listen"])
+    endpoints = link_endpoints(session, "plant")
+    key = node_key(session, "plant", endpoints["listen"] or endpoints["connect"])
     clock = SystemClock()
     driver = load_driver(session["plant.driver"])(session)
     recorder = None
@@ -69,8 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
         recorder = Recorder(args.record, node="plant", clock=clock).start()
         recorder.add_metadata("session", session.to_dict())
-    link = open_link(session["link.transport"], "plant",
-                     listen=session["link.plant_listen"] or None, **link_options(session))
+    link = open_link(session["link.transport"], "plant", **endpoints, **link_options(session))
     node = PlantNode(session, link, driver, clock, recorder=recorder, key=key,
                      spin_ns=int(args.spin_us * 1e3))
     stop.attach(node.stop)
@@ -81,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     if recorder is not None:
         recorder.add_metadata("realtime", rt)
     log.warning("plant: %s on %s, driver %s, session id %08x", session["link.transport"],
-                session["link.plant_listen"] or "default endpoint", session["plant.driver"],
+                endpoints["listen"] or endpoints["connect"] or "default endpoint", session["plant.driver"],
                 node.session_id)
     try:
         stats = node.run(run_duration(session, args),

@@ -17,18 +17,23 @@ from hil.transport import free_tcp_port
 
 
 def run_pair(tmp: Path, transport: str, extra_plant: list[str] | None = None,
-             extra_ctrl: list[str] | None = None) -> tuple[dict, dict]:
+             extra_ctrl: list[str] | None = None, *,
+             plant_listens: bool = True) -> tuple[dict, dict]:
+    """The plant for 7 s and the controller for 5 s; the plant listens, or (plant_listens
+    False, a target that can only be a TCP client) the controller does."""
     port = free_tcp_port()
     ep = f"127.0.0.1:{port}" if transport == "tcp" else f"tcp/127.0.0.1:{port}"
     prefix = ["--prefix", f"test/e2e{port}"] if transport == "zenoh" else []
+    plant_side, ctrl_side = ("--listen", "--connect") if plant_listens else \
+        ("--connect", "--listen")
     plant = subprocess.Popen(
-        [sys.executable, "-m", "plant_node", "--transport", transport, "--listen", ep,
+        [sys.executable, "-m", "plant_node", "--transport", transport, plant_side, ep,
          "--duration", "7", "--record", str(tmp / "plant.mcap"), "--rt-priority", "0",
          *prefix, *(extra_plant or [])],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.0)
     ctrl = subprocess.run(
-        [sys.executable, "-m", "controller_node", "--transport", transport, "--connect", ep,
+        [sys.executable, "-m", "controller_node", "--transport", transport, ctrl_side, ep,
          "--duration", "5", "--record", str(tmp / "controller.mcap"), *prefix,
          *(extra_ctrl or [])], capture_output=True, text=True, timeout=60)
     out, err = plant.communicate(timeout=60)
@@ -39,9 +44,12 @@ def run_pair(tmp: Path, transport: str, extra_plant: list[str] | None = None,
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("transport", ["tcp", "zenoh"])
-def test_two_processes_track_the_square_pulse(tmp_path: Path, transport: str) -> None:
-    plant, ctrl = run_pair(tmp_path, transport)
+@pytest.mark.parametrize("transport, plant_listens",
+                         [("tcp", True), ("zenoh", True), ("tcp", False)],
+                         ids=["tcp", "zenoh", "tcp-controller-listens"])
+def test_two_processes_track_the_square_pulse(tmp_path: Path, transport: str,
+                                              plant_listens: bool) -> None:
+    plant, ctrl = run_pair(tmp_path, transport, plant_listens=plant_listens)
     assert plant["final"]["commands"] > 300
     assert ctrl["final"]["plant_sessions"] == 1
     state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
