@@ -80,8 +80,8 @@ def run(args: argparse.Namespace) -> int:
     if recorder is not None:
         recorder.add_metadata("realtime", rt)
     log.warning("plant: %s on %s, driver %s, session id %08x", session["link.transport"],
-                endpoints["listen"] or endpoints["connect"] or "default endpoint", session["plant.driver"],
-                node.session_id)
+                endpoints["listen"] or endpoints["connect"] or "default endpoint",
+                session["plant.driver"], node.session_id)
     try:
         stats = node.run(run_duration(session, args),
                          on_status=status_sink(args))
