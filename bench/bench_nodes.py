@@ -1,83 +1,181 @@
-"""Plant tick timing with plant, controller and recording all running (issue 5).
+"""Plant tick timing in a whole lab session, beside the host's own floor (issue 9).
 
-Starts plant_node and controller_node as two processes over one transport, both recording,
-for `--duration` s (default 60), and reads the plant's /plant/timing back: tick lateness
-p50/p99/p99.9 and overruns. Baseline in the same run: the same Ticker loop with no work, no
-link and no recorder (what Python's sleep on this host gives at all). Targets: lateness p99
-<= 100 µs, overruns <= 0.1 % of ticks. Run: `python bench/bench_nodes.py --transport tcp`.
+For each scheduling mode (SCHED_FIFO as `hil lab` asks for it, and SCHED_OTHER as a container
+without the capability gets it) and each transport:
+
+1. baseline: an empty 2 kHz `hil.rt.Ticker` loop (100 µs spin) in a process of its own, on the
+   CPU `hil lab` gives the plant's tick, under the same priority, nothing else in the process;
+   run before and after the session (its figures bracket the session's);
+2. the session: `hil lab --duration D` (plant, netem and controller as three processes, every
+   one recording through its own recorder process, the default placement), then from the
+   files: the plant's lateness, overruns, tick compute and its breakdown (receive, driver,
+   send, record), netem's release error, and each recorder's drops and whether its file is
+   finished.
+
+Targets: overruns <= 0.1 % of ticks and <= 3x the empty loop's late-tick rate; lateness p99 <=
+50 µs, p99.9 <= 500 µs; tick compute p99 <= 100 µs; 0 messages dropped, every file finished.
+
+    python bench/bench_nodes.py                    # 60 s per session, tcp and zenoh, both modes
+    python bench/bench_nodes.py --duration 20 --transports tcp --modes fifo
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.clock import SystemClock  # noqa: E402
-from hil.recording.read import read_tables  # noqa: E402
-from hil.rt import Ticker, configure_realtime  # noqa: E402
-from hil.transport import free_tcp_port  # noqa: E402
+from hil.recording.read import check_finished, read_tables  # noqa: E402
+from hil.rt import plan_placement  # noqa: E402
+
+PERIOD_NS = 500_000
+PRIORITY = {"fifo": (50, 40), "other": (0, 0)}  # plant, netem
 
 
-def bare_ticker(seconds: float, spin_us: float) -> np.ndarray:
-    """Lateness (µs) of an empty 2 kHz Ticker loop in this process."""
-    configure_realtime(priority=50)
-    ticker = Ticker(500_000, SystemClock(), spin_ns=int(spin_us * 1e3))
-    out = [ticker.wait().lateness_ns for _ in range(int(seconds * 2000))]
-    return np.asarray(out, dtype=float) / 1e3
+def empty_loop(seconds: float, cpu: int | None, priority: int, spin_us: float) -> dict:
+    """In this process: the empty Ticker loop on `cpu` at `priority` (run as a child)."""
+    import gc
+
+    from hil.clock import SystemClock
+    from hil.rt import Ticker, configure_realtime
+
+    rt = configure_realtime(priority=priority, cpu=cpu)
+    gc.collect()
+    gc.freeze()
+    ticker = Ticker(PERIOD_NS, SystemClock(), spin_ns=int(spin_us * 1e3))
+    n = int(seconds * 2000)
+    late = np.zeros(n, dtype=np.int64)
+    missed = 0
+    for i in range(n):
+        t = ticker.wait()
+        late[i] = t.lateness_ns
+        missed += t.skipped > 0 or t.lateness_ns > PERIOD_NS
+    return {"ticks": n + int(ticker.skipped_total), "late_ticks": int(missed),
+            "lateness_us": pct(late / 1e3), "realtime": rt}
 
 
-def nodes(transport: str, seconds: float, tmp: Path, spin_us: float) -> dict:
-    port = free_tcp_port()
-    ep = f"127.0.0.1:{port}" if transport == "tcp" else f"tcp/127.0.0.1:{port}"
-    plant = subprocess.Popen([sys.executable, "-m", "plant_node", "--transport", transport,
-                              "--listen", ep, "--duration", str(seconds + 2), "--record",
-                              str(tmp / "plant.mcap"), "--spin-us", str(spin_us)],
-                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    time.sleep(1.0)
-    ctrl = subprocess.Popen([sys.executable, "-m", "controller_node", "--transport", transport,
-                             "--connect", ep, "--duration", str(seconds), "--record",
-                             str(tmp / "controller.mcap")],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    out, _ = plant.communicate(timeout=seconds + 60)
-    ctrl.wait(timeout=30)
-    final = json.loads(out.strip().splitlines()[-1])["final"]
-    timing = read_tables(tmp / "plant.mcap", "/plant/timing")["/plant/timing"]
-    lat = timing["lateness_ns"].astype(float) / 1e3
-    return {"lateness_us": lat, "overruns": int(timing["overrun"].sum()), "ticks": len(lat),
-            "realtime": final["realtime"], "rtt_median_s": final["rtt_mean_s"]}
-
-
-def pct(a: np.ndarray) -> str:
+def pct(a: np.ndarray) -> dict[str, float]:
+    if not len(a):
+        return {}
     p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
-    return f"p50 {p50:7.1f}  p99 {p99:7.1f}  p99.9 {p999:8.1f} µs"
+    return {"p50": round(float(p50), 1), "p99": round(float(p99), 1),
+            "p99.9": round(float(p999), 1), "max": round(float(a.max()), 1)}
+
+
+def baseline(seconds: float, cpu: int | None, priority: int) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--empty-loop", str(seconds), "--cpu",
+                          str(cpu if cpu is not None else "none"), "--priority", str(priority)],
+                         capture_output=True, text=True, timeout=seconds + 120, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def session(transport: str, seconds: float, out: Path, mode: str) -> dict[str, Any]:
+    plant_prio, netem_prio = PRIORITY[mode]
+    env = dict(os.environ, HIL_PLANT_RT_PRIORITY=str(plant_prio),
+               HIL_NETEM_RT_PRIORITY=str(netem_prio))
+    run = subprocess.run([sys.executable, "-m", "hil.cli", "lab", "--transport", transport,
+                          "--duration", str(seconds), "--no-live", "--out", str(out)],
+                         capture_output=True, text=True, env=env, timeout=seconds + 300)
+    if run.returncode != 0:
+        raise SystemExit(f"hil lab failed ({run.returncode}): {run.stderr[-3000:]}")
+    files = sorted(out.glob("*.mcap"))
+    finished, dropped = {}, {}
+    for f in files:
+        try:
+            check_finished(f)
+            finished[f.name] = True
+        except Exception:
+            finished[f.name] = False
+            continue
+        stats = read_tables(f, "/recorder/stats")["/recorder/stats"]
+        dropped[f.name] = int(stats["dropped"][-1]) if len(stats) else None
+    timing = read_tables(out / "plant.mcap", "/plant/timing")["/plant/timing"]
+    us = {k: timing[k].astype(float) / 1e3 for k in ("lateness_ns", "compute_ns", "receive_ns",
+                                                      "driver_ns", "send_ns", "record_ns")}
+    ticks = int(timing["seq"][-1] - timing["seq"][0] + 1)
+    overruns = int(timing["overrun"].sum())
+    delay = read_tables(out / "netem.mcap", "/netem/delay")["/netem/delay"]
+    sent = ~delay["dropped"].astype(bool)
+    release_err = (delay["release_ns"][sent] - delay["scheduled_ns"][sent]) / 1e3
+    report = json.loads((out / "summary.json").read_text())
+    return {"ticks": ticks, "overruns": overruns, "overrun_rate": overruns / ticks,
+            "lateness_us": pct(us["lateness_ns"]), "compute_us": pct(us["compute_ns"]),
+            "breakdown_us": {k[:-3]: pct(v) for k, v in us.items()
+                             if k not in ("lateness_ns", "compute_ns")},
+            "release_error_us": pct(release_err), "finished": finished, "dropped": dropped,
+            "watchdog_trips": report.get("watchdog", {}).get("trips"),
+            "rtt": report.get("rtt", {})}
+
+
+def show(name: str, base: list[dict], s: dict) -> None:
+    late_rate = float(np.mean([b["late_ticks"] / b["ticks"] for b in base]))
+    lb = [b["lateness_us"] for b in base]
+    ratio = s["overrun_rate"] / late_rate if late_rate else float("inf")
+    print(f"\n== {name}")
+    for i, b in enumerate(base):
+        print(f"  empty loop ({'before' if i == 0 else 'after'}): late ticks "
+              f"{b['late_ticks']}/{b['ticks']} = {b['late_ticks'] / b['ticks']:.4%}; lateness "
+              f"p99 {lb[i].get('p99')} p99.9 {lb[i].get('p99.9')} max {lb[i].get('max')} µs; "
+              f"{b['realtime'].get('scheduler')}, {b['realtime'].get('affinity', 'any CPU')}")
+    print(f"  plant: overruns {s['overruns']}/{s['ticks']} = {s['overrun_rate']:.4%} "
+          f"({ratio:.2f}x the empty loop's late-tick rate); lateness p99 "
+          f"{s['lateness_us']['p99']} p99.9 {s['lateness_us']['p99.9']} µs; compute p50 "
+          f"{s['compute_us']['p50']} p99 {s['compute_us']['p99']} µs")
+    print("  compute breakdown p50 / p99 µs: " + ", ".join(
+        f"{k} {v['p50']} / {v['p99']}" for k, v in s["breakdown_us"].items()))
+    print(f"  netem release error p50 {s['release_error_us'].get('p50')} p99 "
+          f"{s['release_error_us'].get('p99')} µs; RTT mean {s['rtt'].get('mean_s')} s, "
+          f"watchdog trips {s['watchdog_trips']}")
+    print(f"  recorders: dropped {s['dropped']}; finished {s['finished']}")
+    ok = (s["overrun_rate"] <= 1e-3 and ratio <= 3 and s["lateness_us"]["p99"] <= 50
+          and s["lateness_us"]["p99.9"] <= 500 and s["compute_us"]["p99"] <= 100
+          and all(s["finished"].values()) and not any(s["dropped"].values()))
+    print(f"  targets (overruns <= 0.1 % and <= 3x, p99 <= 50 µs, p99.9 <= 500 µs, compute p99 "
+          f"<= 100 µs, no drops, files finished): {'met' if ok else 'NOT met'}")
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--transport", choices=["tcp", "zenoh"], default="tcp")
-    ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--spin-us", type=float, default=100.0)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds per session")
+    ap.add_argument("--baseline-s", type=float, default=20.0, help="seconds per empty loop")
+    ap.add_argument("--transports", default="tcp,zenoh")
+    ap.add_argument("--modes", default="fifo,other")
+    ap.add_argument("--json", help="write every figure to this file")
+    ap.add_argument("--empty-loop", type=float, help=argparse.SUPPRESS)
+    ap.add_argument("--cpu", help=argparse.SUPPRESS)
+    ap.add_argument("--priority", type=int, default=50, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    base = bare_ticker(min(10.0, args.duration), args.spin_us)
+    if args.empty_loop:
+        cpu = None if args.cpu in (None, "none") else int(args.cpu)
+        print(json.dumps(empty_loop(args.empty_loop, cpu, args.priority, 100.0)))
+        return 0
+    placement = plan_placement("auto")
+    print(f"placement: {placement.why}; load average {os.getloadavg()}")
+    results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        r = nodes(args.transport, args.duration, Path(tmp), args.spin_us)
-    lat = r["lateness_us"]
-    print(f"baseline, empty Ticker loop ({len(base)} ticks): {pct(base)}")
-    print(f"plant + controller + recording over {args.transport} ({r['ticks']} ticks): "
-          f"{pct(lat)}")
-    print(f"overruns {r['overruns']} = {r['overruns'] / r['ticks']:.3%} of ticks "
-          f"(target <= 0.1 %); p99 ratio to baseline "
-          f"{np.percentile(lat, 99) / max(np.percentile(base, 99), 1e-3):.2f}x")
-    print(f"scheduling: {r['realtime']}")
+        for mode in args.modes.split(","):
+            for transport in args.transports.split(","):
+                prio = PRIORITY[mode][0]
+                before = baseline(args.baseline_s, placement.tick_cpu, prio)
+                s = session(transport, args.duration, Path(tmp) / f"{transport}-{mode}", mode)
+                after = baseline(args.baseline_s, placement.tick_cpu, prio)
+                name = f"{transport}, {'SCHED_FIFO' if mode == 'fifo' else 'SCHED_OTHER'}"
+                show(name, [before, after], s)
+                results[name] = {"baseline": [before, after], "session": s,
+                                 "load": os.getloadavg()}
+    print(f"\nload average at the end {os.getloadavg()}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
 
 

@@ -44,9 +44,9 @@ def _message(i: int, stamp: int) -> dict:
         "velocity_m_s": 0.001,
         "load_pressure_pa": 1.2e6,
         "spool": 0.1,
-        "valve_command": 0.05,
+        "valve_applied": 0.05,
         "status": 0,
-        "command_seq": i // 20,
+        "applied_seq": i // 20,
     }
 
 

@@ -68,7 +68,7 @@ def write_session(path: Path, minutes: float, seed: int = 0) -> int:
             ok = rec.write("/plant/state", {
                 "seq": i + 1, "stamp_ns": stamp, "position_m": float(position[i]),
                 "velocity_m_s": 0.0, "load_pressure_pa": 1.0e6, "spool": 0.1,
-                "valve_command": 0.1, "status": 0, "command_seq": c}, publish_time_ns=stamp,
+                "valve_applied": 0.1, "status": 0, "applied_seq": c}, publish_time_ns=stamp,
                 sequence=i + 1)
             late = int(lateness[i])
             overruns += late > TICK_NS

@@ -20,6 +20,7 @@ from hil.config import (
     status_sink,
 )
 from hil.law import ControllerConfig
+from hil.recording.messages import CONTROLLER_COMMAND, CONTROLLER_REFERENCE, EVENTS
 from hil.rt import StopSignals
 from hil.transport import open_link
 
@@ -32,6 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--period", type=float, help="controller period in s (default 0.01)")
     p.add_argument("--mode", choices=["periodic", "every-sample"])
     p.add_argument("--profile", help="reference profile spec (docs/delay-models.md)")
+    p.add_argument("--delay", help="the session's round-trip delay model spec, from which the "
+                                   "hold time derives (default: the paper's gamma)")
     p.add_argument("--stats-json", help="write the run's statistics to this file")
 
 
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     stop = StopSignals()  # first: a stop during start-up must not kill the node
     overrides = node_overrides(args, "controller")
     overrides.update({"controller.design": args.design, "controller.period_s": args.period,
-                      "controller.mode": args.mode, "controller.profile": args.profile})
+                      "controller.mode": args.mode, "controller.profile": args.profile,
+                      "netem.delay": args.delay})
     session = load_session(args.config, overrides=overrides)
     endpoints = link_endpoints(session, "controller")
     key = node_key(session, "controller", endpoints["listen"] or endpoints["connect"])
@@ -59,9 +63,10 @@ def run(args: argparse.Namespace) -> int:
     clock = SystemClock()
     recorder = None
     if args.record:
-        from hil.recording.recorder import Recorder
+        from hil.recording.process import RecorderProcess
 
-        recorder = Recorder(args.record, node="controller", clock=clock).start()
+        recorder = RecorderProcess(args.record, node="controller", messages=[
+            CONTROLLER_COMMAND, CONTROLLER_REFERENCE, EVENTS]).start()
         recorder.add_metadata("session", session.to_dict())
         recorder.add_metadata("design", config.to_dict())
     link = open_link(session["link.transport"], "controller", **endpoints,

@@ -4,10 +4,12 @@ Periodic mode (default): every `controller.period_s` take the newest sample that
 the 2DOF law on it and send a command that echoes the sample. Every-sample mode: run on each
 sample as it arrives (the law then runs at the plant's publish interval).
 
-No sample for `controller.stale_s` (plant gone, link partitioned): the integrator holds and no
-command is sent; the plant's watchdog then closes the valve. When samples return, the law goes
-on from where it held. The first sample (and the first after a plant restart, seen as a new
-session id) starts the law bumplessly from the valve opening the plant reports.
+No sample for `controller.stale_s` (plant gone, link partitioned; by default the watchdog time
+derived from the delay model, `hil.limits`): the integrator holds and no command is sent; the
+plant's watchdog then closes the valve. The first sample (and the first after a plant
+restart, seen as a new session id) starts the law bumplessly from the valve opening the plant
+reports, and so does every sample that shows the plant's watchdog holding the valve closed:
+the law tracks the closed valve, so the commands that reopen it start from there.
 
 One controller drives the plant at a time (docs/protocol.md, "Who drives the plant"): each
 run has a random `controller_id`, and every STATE names the owner. While another controller
@@ -27,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from hil import wire
+from hil import limits, wire
 from hil.clock import Clock
 from hil.config import SessionConfig
 from hil.errors import ConfigError, FrameVersionError
@@ -48,12 +50,14 @@ class ControllerStats:
     rejected: dict[str, int] = field(default_factory=dict)
     restarts: int = 0
     standby: int = 0  # periods another controller owned the plant
+    tracked_closed: int = 0  # periods the plant's watchdog held the valve closed
     lateness: Histogram = field(default_factory=Histogram)  # fixed memory
 
     def summary(self) -> dict[str, Any]:
         return {"periods": self.periods, "commands": self.commands, "held": self.held,
                 "samples": self.samples, "rejected": self.rejected,
                 "plant_sessions": self.restarts, "standby": self.standby,
+                "tracked_closed": self.tracked_closed,
                 "lateness_us_p99": self.lateness.percentile_us(99)}
 
 
@@ -65,8 +69,12 @@ class ControllerNode:
         self.key = key
         self.mode = session["controller.mode"]
         self.profile = parse_profile(session["controller.profile"])
-        self.stale_ns = int(session["controller.stale_s"] * 1e9)
+        self.stale_ns = int(round(limits.controller_stale_s(session) * 1e9))
         self.decoder = wire.Decoder(key)
+        # When this controller is the TCP server (a plant that can only be a client), a client
+        # holds the slot only once a frame of it decodes with the key (P-23).
+        admission = wire.Decoder(key)
+        link.set_admission(lambda frame: admission.try_decode(frame) is not None)
         self.law = TwoDofPid(config)
         self.stats = ControllerStats()
         self._plant_session: int | None = None
@@ -81,13 +89,13 @@ class ControllerNode:
         self._standby = False
         self._arbitrated = False  # this plant session has named an owner
         self._event_seq = 0
+        ch = recorder.channel if recorder is not None else None
+        self._rec_command = ch("/controller/command").write if ch else None
+        self._rec_reference = ch("/controller/reference").write if ch else None
+        self._rec_event = ch("/events").write if ch else None
 
     def stop(self) -> None:
         self._stop = True
-
-    def _record(self, topic: str, message: dict[str, Any], stamp: int, seq: int) -> None:
-        if self.recorder is not None:
-            self.recorder.write(topic, message, publish_time_ns=stamp, sequence=seq)
 
     # -- receiving ----------------------------------------------------------------------------
     def _take(self, data: bytes | None) -> bool:
@@ -140,10 +148,8 @@ class ControllerNode:
 
     def _event(self, kind: str, detail: str) -> None:
         self._event_seq += 1
-        stamp = self.clock.wall_ns()
-        self._record("/events", {"seq": self._event_seq, "stamp_ns": stamp,
-                                 "source": "controller", "kind": kind, "detail": detail,
-                                 "count": 1}, stamp, self._event_seq)
+        if self._rec_event is not None:
+            self._rec_event(self._event_seq, self.clock.wall_ns(), "controller", kind, detail, 1)
 
     def _ownership(self, sample: wire.State) -> None:
         """Stand by (law tracking the valve, commands sent to claim) whenever an arbitrating
@@ -154,6 +160,9 @@ class ControllerNode:
         if standby:
             self.stats.standby += 1
             self._track(sample)
+        elif sample.status & wire.STATUS_WATCHDOG:
+            self.stats.tracked_closed += 1
+            self._track(sample)  # the valve is closed: reopen it from there, bumplessly
         if standby == self._standby:
             return
         self._standby = standby
@@ -197,15 +206,11 @@ class ControllerNode:
                            controller_id=self.controller_id)
         self.link.send(cmd.encode(self.key))
         self.stats.commands += 1
-        self._record("/controller/command", {
-            "seq": self._seq, "stamp_ns": stamp, "echo_seq": sample.seq,
-            "echo_stamp_ns": sample.stamp_ns, "u": u, "v": float(out.v),
-            "p_term": float(out.p_term), "i_term": float(out.i_term),
-            "d_term": float(out.d_term), "reference_m": r, "measured_m": sample.position_m,
-            "saturated": bool(out.saturated)}, stamp, self._seq)
-        self._record("/controller/reference", {
-            "seq": self._seq, "stamp_ns": stamp, "reference_m": r,
-            "filtered_reference_m": float(out.reference_filtered)}, stamp, self._seq)
+        if self._rec_command is not None:
+            self._rec_command(self._seq, stamp, sample.seq, sample.stamp_ns, u, float(out.v),
+                              float(out.p_term), float(out.i_term), float(out.d_term), r,
+                              sample.position_m, bool(out.saturated))
+            self._rec_reference(self._seq, stamp, r, float(out.reference_filtered))
 
     def status(self) -> dict[str, Any]:
         s = self._sample
@@ -214,7 +219,7 @@ class ControllerNode:
                 "reference_m": self.reference_now() if self._start_ns is not None else None,
                 "position_m": s.position_m if s is not None else None,
                 "plant_session": self._plant_session,
-                "recorder_dropped": self.recorder.stats.total_dropped if self.recorder else 0}
+                "recorder_dropped": getattr(self.recorder, "dropped_total", 0)}
 
     def run(self, duration_s: float, *, on_status: Any = None,
             status_every_s: float = 0.25) -> ControllerStats:
@@ -254,7 +259,11 @@ class ControllerNode:
                 connected = not connected
                 if connected:
                     self.hello()  # on every (re)connection: a HELLO sent before it is lost
-            if on_status is not None and clock.monotonic_ns() >= next_status:
+            if clock.monotonic_ns() >= next_status:
                 next_status += status_ns
-                on_status(self.status())
+                if on_status is not None:
+                    on_status(self.status())
+                poll = getattr(self.recorder, "poll", None)
+                if poll is not None and poll():
+                    self._event("recorder_restart", "the recorder process died; restarted")
         return self.stats

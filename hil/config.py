@@ -41,7 +41,14 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "integrator": "semi-implicit",
         "substeps": 10,
         "initial_position_m": 0.05,
-        "watchdog_s": 0.1,
+        # "auto" or seconds; "auto" derives each from the delay model (hil/limits.py)
+        "watchdog_s": "auto",   # no accepted command for this long: valve to its safe state
+        "owner_lapse_s": "auto",  # ... for this long: the plant is free for another controller
+        "echo_max_age_s": "auto",  # the oldest sample a command may answer
+        "cpu": "auto",          # the tick's CPU: auto (its own CPU), a number, or none
+        "rt_priority": 50,      # SCHED_FIFO priority of the tick when permitted (0: do not ask)
+        "link_process": "auto",  # the link in a helper process: auto (for back-ends with
+                                 # threads of their own: zenoh), yes, or no
         "publish_every": 1,     # publish every n-th tick
         "max_overruns": 0,      # stop after this many overruns; 0 = never stop, count and warn
     },
@@ -52,7 +59,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "profile": DEFAULT_PROFILE_SPEC,
         "setpoint_filter": True,
         "antiwindup": True,
-        "stale_s": 0.1,         # no new sample for this long: hold the integrator
+        "stale_s": "auto",      # no new sample for this long: hold the integrator ("auto":
+                                # the watchdog time, hil/limits.py)
     },
     "link": {
         "transport": "zenoh",   # tcp | zenoh
@@ -73,6 +81,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "split": "rtt",         # netem: "rtt" (round trip on the downlink, against the echo
                                 # stamp) or an uplink fraction in [0, 1] (docs/netem.md)
         "order": "auto",        # netem: fifo on TCP, independent on zenoh, or a process spec
+        "rt_priority": 40,      # SCHED_FIFO priority of its forwarding thread (0: do not ask)
         "listen": "",
         "connect": "",
     },
@@ -114,6 +123,8 @@ def _coerce(key: str, value: Any, like: Any) -> Any:
             return float(value)
         except (TypeError, ValueError):
             raise ConfigError(f"{key} must be a number, got {value!r}") from None
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return repr(value)  # a number where "auto" is the default (the limits, the CPU)
     if not isinstance(value, str):
         raise ConfigError(f"{key} must be a string, got {value!r}")
     return value

@@ -25,8 +25,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hil import limits
 from hil.config import load_session, session_key
 from hil.errors import ConfigError
+from hil.rt import Placement, plan_placement
 from hil.transport import free_tcp_port
 
 NODES = ("plant", "netem", "controller")
@@ -81,7 +83,8 @@ class Child:
         return self.proc.returncode
 
 
-def build_children(session: Any, out: Path, args: argparse.Namespace) -> list[Child]:
+def build_children(session: Any, out: Path, args: argparse.Namespace,
+                   placement: Placement) -> list[Child]:
     py = [sys.executable, "-m"]
     transport = session["link.transport"]
     p_plant, p_netem = free_tcp_port(), free_tcp_port()
@@ -93,15 +96,19 @@ def build_children(session: Any, out: Path, args: argparse.Namespace) -> list[Ch
     if args.config:
         common += ["--config", args.config]
     prefix = session["link.prefix"]
+    cpu = placement.tick_cpu if placement.tick_cpu is not None else "none"
+    # Every node gets the session's delay model: the plant's watchdog and the controller's
+    # hold time derive from it (hil/limits.py).
     plant = ["plant_node", *common, "--listen", plant_ep, "--record", str(out / "plant.mcap"),
-             "--status", "--prefix", f"{prefix}/plant"]
+             "--status", "--prefix", f"{prefix}/plant", "--cpu", str(cpu),
+             "--delay", session["netem.delay"]]
     netem = ["netem", *common, "--listen", netem_ep, "--connect", plant_ep,
              "--record", str(out / "netem.mcap"), "--status", "--delay", session["netem.delay"],
              "--plant-prefix", f"{prefix}/plant", "--controller-prefix", f"{prefix}/controller"]
     controller = ["controller_node", *common, "--connect", netem_ep,
                   "--record", str(out / "controller.mcap"), "--status",
                   "--profile", session["controller.profile"], "--prefix",
-                  f"{prefix}/controller"]
+                  f"{prefix}/controller", "--delay", session["netem.delay"]]
     if session["controller.design"]:
         controller += ["--design", session["controller.design"]]
     return [Child("plant", py + plant), Child("netem", py + netem),
@@ -122,7 +129,8 @@ def _wait_ready(child: Child, timeout_s: float = 20.0) -> None:
     raise ConfigError(f"{child.name} did not come up within {timeout_s:.0f} s (see {child.log})")
 
 
-def _view(children: list[Child], elapsed: float, duration: float) -> Any:
+def _view(children: list[Child], elapsed: float, duration: float,
+          placement: Placement | None = None) -> Any:
     from rich.table import Table
 
     plant = next(c for c in children if c.name == "plant").status
@@ -139,8 +147,13 @@ def _view(children: list[Child], elapsed: float, duration: float) -> Any:
     t.add_row("position", f(plant.get("position_m"), 1e3, " mm"))
     t.add_row("RTT now / p99", f"{f(plant.get('rtt_s'), 1e3, ' ms', 3)} / "
                                f"{f(plant.get('rtt_p99_s'), 1e3, ' ms', 3)}")
+    if placement is not None:
+        t.add_row("placement", "plant tick on CPU " + str(placement.tick_cpu) + ", the rest on "
+                  + str(sorted(placement.others)) if placement.others else "not pinned")
     t.add_row("plant lateness p99", f(plant.get("lateness_p99_us"), 1, " µs", 3))
-    t.add_row("overruns", str(plant.get("overruns", "-")))
+    ticks = plant.get("ticks") or 0
+    t.add_row("overruns", f"{plant.get('overruns', '-')}" + (
+        f" ({plant.get('overruns', 0) / ticks:.3%} of {ticks} ticks)" if ticks else ""))
     t.add_row("watchdog", "TRIPPED" if plant.get("watchdog") else "ok")
     t.add_row("frames rejected", str(plant.get("rejected", "-")))
     t.add_row("netem forwarded / dropped",
@@ -156,12 +169,15 @@ def run_lab(args: argparse.Namespace) -> int:
     session = load_session(args.config, overrides={
         "link.transport": args.transport, "session.duration_s": args.duration,
         "controller.profile": args.profile, "netem.delay": args.delay,
-        "session.seed": args.seed, "controller.design": args.design})
+        "session.seed": args.seed, "controller.design": args.design, "plant.cpu": args.cpu})
     duration = session["session.duration_s"]
     out = Path(args.out or Path(session["session.out"]) / time.strftime("lab-%Y%m%d-%H%M%S"))
+    placement = plan_placement(session["plant.cpu"])
     out.mkdir(parents=True, exist_ok=True)
-    (out / "session.json").write_text(json.dumps(session.to_dict(), indent=2))
-    children = build_children(session, out, args)
+    (out / "session.json").write_text(json.dumps(
+        session.to_dict() | {"placement": placement.as_dict(),
+                             "limits": limits.describe(session)}, indent=2))
+    children = build_children(session, out, args, placement)
     env = dict(os.environ)
     if session_key(session) is None:
         # A fresh key per session, to the nodes through the environment (not argv: ps shows it)
@@ -173,6 +189,10 @@ def run_lab(args: argparse.Namespace) -> int:
     try:
         plant, netem, controller = children
         plant.start(out, env)
+        if placement.others:
+            # netem and the controller (and their recorder processes) inherit the CPUs the
+            # plant's tick does not use
+            os.sched_setaffinity(0, placement.others)
         _wait_ready(plant)
         netem.start(out, env)
         _wait_ready(netem)
@@ -183,7 +203,7 @@ def run_lab(args: argparse.Namespace) -> int:
         if not args.no_live:
             from rich.live import Live
 
-            live = Live(_view(children, 0.0, duration), refresh_per_second=4)
+            live = Live(_view(children, 0.0, duration, placement), refresh_per_second=4)
             live.start()
         try:
             while not stop.is_set():
@@ -196,11 +216,11 @@ def run_lab(args: argparse.Namespace) -> int:
                               f"(see {dead[0].log})"
                     break
                 if live is not None:
-                    live.update(_view(children, elapsed, duration))
+                    live.update(_view(children, elapsed, duration, placement))
                 time.sleep(0.25)
         finally:
             if live is not None:
-                live.update(_view(children, time.monotonic() - t0, duration))
+                live.update(_view(children, time.monotonic() - t0, duration, placement))
                 live.stop()
                 print()
     finally:
@@ -208,12 +228,15 @@ def run_lab(args: argparse.Namespace) -> int:
     if failure:
         print(f"hil lab: {failure}; the session was stopped", file=sys.stderr)
     print(f"hil lab: exit codes {codes}; recordings in {out}")
-    recordings = [str(out / f"{n}.mcap") for n in NODES if (out / f"{n}.mcap").exists()]
+    # plant.mcap, and plant.1.mcap, ... if a recorder process had to be restarted
+    recordings = [str(f) for n in NODES for f in sorted(out.glob(f"{n}*.mcap"))]
     summary = subprocess.run([sys.executable, "-m", "hil.cli", "replay", *recordings, "--json",
                               "--plot", str(out)], capture_output=True, text=True)
     if summary.returncode == 0:
-        (out / "summary.json").write_text(summary.stdout)
-        _print_summary(json.loads(summary.stdout), out)
+        report = json.loads(summary.stdout) | {"placement": placement.as_dict(),
+                                                "limits": limits.describe(session)}
+        (out / "summary.json").write_text(json.dumps(report, indent=2))
+        _print_summary(report, out)
     else:
         print(f"hil lab: replay failed: {summary.stderr.strip()}", file=sys.stderr)
     bad = failure or summary.returncode or any(v not in (0, None) for v in codes.values())
@@ -239,7 +262,8 @@ def _print_summary(report: dict[str, Any], out: Path) -> None:
           f"{f(get('rtt', 'fit', 'shape'))}, KS {f(get('rtt', 'fit', 'ks'))}")
     print(f"plant: {get('timing', 'ticks')} ticks, lateness p99 "
           f"{f(get('timing', 'lateness_p99_us'), 1, ' µs')}, overruns "
-          f"{get('timing', 'overruns')}, watchdog trips {get('watchdog', 'trips')}")
+          f"{get('timing', 'overruns')}, watchdog trips {get('watchdog', 'trips')}; "
+          f"{get('placement', 'why')}")
     print(f"summary.json and plots in {out}")
 
 
@@ -254,5 +278,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--seed", type=int)
     p.add_argument("--design", help="controller configuration from `hil design --out`")
     p.add_argument("--out", help="directory for recordings, summary.json and plots")
+    p.add_argument("--cpu", help="the plant tick's CPU: auto (default: a CPU of its own, "
+                                 "netem, the controller and every recorder on the others), "
+                                 "a CPU number, or none")
     p.add_argument("--no-live", action="store_true", help="no live view (logs only)")
     p.set_defaults(func=run_lab)

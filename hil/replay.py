@@ -331,8 +331,8 @@ def _tracking(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
         return None
     if cmd is not None and "u" in cmd.columns:
         u = np.asarray(cmd["u"], dtype=float)
-    elif state is not None and "valve_command" in state.columns:
-        u = np.asarray(state["valve_command"], dtype=float)
+    elif state is not None and "valve_applied" in state.columns:
+        u = np.asarray(state["valve_applied"], dtype=float)
     else:
         u = None
     t = (stamps - stamps[0]) * 1e-9
@@ -401,6 +401,8 @@ def _timing(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
         overruns = int(np.asarray(tab["overrun"], dtype=bool).sum())
     seq = np.asarray(tab["seq"], dtype=np.int64)
     p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
+    phases = {name[:-3]: np.asarray(tab[name], dtype=float) / 1e3 for name in
+              ("receive_ns", "driver_ns", "send_ns", "record_ns") if name in tab.columns}
     return {
         "ticks": ticks, "lateness_mean_us": float(lat.mean()), "lateness_p50_us": float(p50),
         "lateness_p99_us": float(p99), "lateness_p999_us": float(p999),
@@ -410,6 +412,9 @@ def _timing(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
         "overruns": overruns, "overrun_fraction": overruns / ticks,
         # tick numbers the file does not hold (skipped ticks, or lost messages)
         "missing_ticks": int(seq.max() - seq.min() + 1 - len(np.unique(seq))),
+        # where the tick's compute goes (recordings since the breakdown exists)
+        "breakdown_us": {k: {"p50": float(np.percentile(v, 50)),
+                             "p99": float(np.percentile(v, 99))} for k, v in phases.items()},
     }
 
 
@@ -482,12 +487,12 @@ def watchdog_episodes(state: TopicTable) -> list[dict[str, Any]]:
     that starts with its valve closed, before any command, is left out."""
     stamp = np.asarray(state["stamp_ns"], dtype=np.int64)
     x = np.asarray(state["position_m"], dtype=float)
-    u = np.asarray(state["valve_command"], dtype=float)
-    cmd = np.asarray(state["command_seq"], dtype=np.int64)
+    u = np.asarray(state["valve_applied"], dtype=float)
+    cmd = np.asarray(state["applied_seq"], dtype=np.int64)
     closed = (np.asarray(state["status"], dtype=np.int64) & STATUS_WATCHDOG) != 0
     edges = np.diff(closed.astype(np.int8), prepend=np.int8(0), append=np.int8(0))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    taken = np.flatnonzero((cmd > 0) & (np.diff(cmd, prepend=-1) != 0))  # a new command
+    taken = np.flatnonzero((cmd > 0) & (np.diff(cmd, prepend=0) != 0))  # a new command
     out = []
     for i, j in zip(starts, ends, strict=True):
         before = taken[taken < i]

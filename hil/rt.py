@@ -18,10 +18,12 @@ import ctypes.util
 import logging
 import os
 import sys
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from hil.clock import Clock
+from hil.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +83,73 @@ def configure_realtime(*, priority: int = 0, cpu: int | None = None, lock_memory
     return outcome
 
 
+@dataclass(frozen=True)
+class Placement:
+    """Where a real-time process runs: its loop's CPU, and the CPUs for everything else.
+
+    `hil lab`, the plant and docker-compose place the plant's tick on a CPU of its own and
+    every other thread and process (the plant's link threads and recorder process, netem, the
+    controller, zenoh's runtime threads) on the rest, so nothing competes with the tick for
+    its CPU; a SCHED_FIFO loop that spins on a CPU it shares with the thread holding the GIL
+    would wait for it (a priority inversion)."""
+
+    tick_cpu: int | None          # None: not pinned
+    others: frozenset[int] | None  # None: not restricted
+    why: str
+
+    def as_dict(self) -> dict[str, object]:
+        return {"tick_cpu": self.tick_cpu,
+                "others": sorted(self.others) if self.others is not None else None,
+                "why": self.why}
+
+
+def plan_placement(cpu: str | int | None) -> Placement:
+    """`--cpu auto|N|none`: auto takes the highest CPU this process may use for the tick and
+    leaves it the others, on a host with 2 CPUs or more (else it does not pin)."""
+    allowed = frozenset(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else \
+        frozenset()
+    text = str(cpu).strip().lower() if cpu is not None else "none"
+    if text in ("none", ""):
+        return Placement(None, None, "not pinned (cpu none)")
+    if text == "auto":
+        if len(allowed) < 2:
+            return Placement(None, None, f"not pinned: this process may use only "
+                                         f"{len(allowed)} CPU")
+        tick = max(allowed)
+        return Placement(tick, allowed - {tick}, f"auto: CPU {tick} for the tick, "
+                                                 f"{sorted(allowed - {tick})} for the rest")
+    try:
+        n = int(text)
+    except ValueError:
+        raise ConfigError(f"cpu must be auto, none or a CPU number, got {cpu!r}") from None
+    if allowed and n not in allowed:
+        raise ConfigError(f"cpu {n} is not one this process may use ({sorted(allowed)})")
+    rest = allowed - {n}
+    return Placement(n, rest or None, f"CPU {n} for the tick, {sorted(rest)} for the rest")
+
+
+def place_other_threads(cpus: frozenset[int] | None) -> str:
+    """Put every thread of this process but the caller on `cpus` (threads that started before
+    the process was placed: numpy's, a transport's)."""
+    if not cpus:
+        return "not restricted"
+    me, moved, total = threading.get_native_id(), 0, 0
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError as exc:
+        return f"not available ({exc})"
+    for tid in tids:
+        if tid == me:
+            continue
+        total += 1
+        try:
+            os.sched_setaffinity(tid, cpus)
+            moved += 1
+        except OSError:
+            continue
+    return f"{moved} of {total} other threads on CPUs {sorted(cpus)}"
+
+
 @dataclass
 class Tick:
     index: int          # tick number since start (skipped ticks included)
@@ -106,6 +175,11 @@ class Ticker:
         self._next = (clock.monotonic_ns() if start_ns is None else start_ns) + self.period_ns
         self._index = 0
         self.skipped_total = 0
+
+    @property
+    def next_deadline_ns(self) -> int:
+        """The deadline the next `wait` waits for (monotonic ns)."""
+        return self._next
 
     def wait(self) -> Tick:
         """Sleep until the next deadline. When a whole period or more was missed, the missed

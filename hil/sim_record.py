@@ -35,40 +35,40 @@ def record_sim(result: SimResult, path: str | Path, *,
     n_ticks, n_cmd = len(result.t), len(result.command_t)
     terms = {k: v[0] for k, v in result.terms.items()}
 
+    # The command the valve applies at each tick: the newest that has arrived (older ones that
+    # arrive late are rejected, as plant_node does).
+    applied = np.zeros(n_ticks, dtype=np.int64)
+    for c in range(n_cmd):
+        if np.isfinite(rtt[c]) and 0 <= arrival[c] < n_ticks:
+            applied[int(arrival[c])] = max(applied[int(arrival[c])], c + 1)
+    applied = np.maximum.accumulate(applied)
+
     def states() -> Any:
         for i in range(n_ticks):
             stamp = ns(result.t[i])
-            yield stamp, "/plant/state", {
-                "seq": i + 1, "stamp_ns": stamp, "position_m": float(x[i]),
-                "velocity_m_s": None, "load_pressure_pa": None, "spool": None,
-                "valve_command": float(u_applied[i]), "status": 0, "command_seq": -1}, i + 1
+            yield stamp, "/plant/state", (i + 1, stamp, float(x[i]), None, None, None,
+                                          float(u_applied[i]), 0, int(applied[i]))
 
     def commands() -> Any:
         for c in range(n_cmd):
             stamp = ns(result.command_t[c])
             j = int(echo[c])
             measured = float(x[j]) if j >= 0 else float(x[0])
-            yield stamp, "/controller/command", {
-                "seq": c + 1, "stamp_ns": stamp, "echo_seq": j + 1 if j >= 0 else 0,
-                "echo_stamp_ns": ns(result.t[j]) if j >= 0 else 0,
-                "u": float(result.command_u[0, c]), "v": float(result.command_v[0, c]),
-                "p_term": float(terms["p_term"][c]), "i_term": float(terms["i_term"][c]),
-                "d_term": float(terms["d_term"][c]),
-                "reference_m": float(result.command_reference[c]), "measured_m": measured,
-                "saturated": bool(terms["saturated"][c])}, c + 1
-            yield stamp, "/controller/reference", {
-                "seq": c + 1, "stamp_ns": stamp,
-                "reference_m": float(result.command_reference[c]),
-                "filtered_reference_m": float(terms["reference_filtered"][c])}, c + 1
+            yield stamp, "/controller/command", (
+                c + 1, stamp, j + 1 if j >= 0 else 0, ns(result.t[j]) if j >= 0 else 0,
+                float(result.command_u[0, c]), float(result.command_v[0, c]),
+                float(terms["p_term"][c]), float(terms["i_term"][c]), float(terms["d_term"][c]),
+                float(result.command_reference[c]), measured, bool(terms["saturated"][c]))
+            yield stamp, "/controller/reference", (
+                c + 1, stamp, float(result.command_reference[c]),
+                float(terms["reference_filtered"][c]))
 
     def rtts() -> Any:
         order = np.argsort(arrival, kind="stable")
         for c in order:
             if np.isfinite(rtt[c]):
                 stamp = ns(arrival[c] * dt)
-                yield stamp, "/link/rtt", {"seq": int(echo[c]) + 1, "stamp_ns": stamp,
-                                           "rtt_s": float(rtt[c]), "command_seq": int(c) + 1}, \
-                    int(c) + 1
+                yield stamp, "/link/rtt", (int(echo[c]) + 1, stamp, float(rtt[c]), int(c) + 1)
 
     def delays() -> Any:
         k = 0
@@ -78,10 +78,9 @@ def record_sim(result: SimResult, path: str | Path, *,
         for t_send, direction, frame_seq, d in sorted(sends):
             k += 1
             stamp = ns(t_send)
-            yield stamp, "/netem/delay", {
-                "seq": k, "stamp_ns": stamp, "direction": direction, "frame_seq": frame_seq,
-                "arrival_ns": stamp, "release_ns": ns(t_send + d), "delay_s": float(d),
-                "dropped": False}, k
+            release = ns(t_send + d)
+            yield stamp, "/netem/delay", (k, stamp, direction, frame_seq, stamp, release,
+                                          float(d), False, "", release, float(d), stamp)
 
     total = n_ticks * 2 + n_cmd * 4
     clock = FakeClock(0, wall_offset_ns=0)
@@ -91,8 +90,11 @@ def record_sim(result: SimResult, path: str | Path, *,
     with Recorder(path, node="sim", clock=clock, queue_size=total + 1024) as rec:
         for name, data in (metadata or {}).items():
             rec.add_metadata(name, data)
-        for stamp, topic, message, seq in heapq.merge(states(), commands(), rtts(), delays(),
-                                                      key=lambda m: m[0]):
+        channels = {topic: rec.channel(topic) for topic in (
+            "/plant/state", "/controller/command", "/controller/reference", "/link/rtt",
+            "/netem/delay")}
+        for stamp, topic, values in heapq.merge(states(), commands(), rtts(), delays(),
+                                                key=lambda m: m[0]):
             clock.sleep_until_ns(stamp)
-            rec.write(topic, message, publish_time_ns=stamp, sequence=seq)
+            channels[topic].write(*values)
     return path

@@ -60,8 +60,9 @@ __all__ = [
     "STATUS_WATCHDOG", "STATUS_END_STOP_LOW", "STATUS_END_STOP_HIGH", "STATUS_PRESSURE_LIMIT",
     "STATUS_DRIVER_FAULT", "STATUS_ALL", "CHANNEL_VELOCITY", "CHANNEL_LOAD_PRESSURE",
     "CHANNEL_SPOOL", "CHANNEL_VALVE", "CHANNEL_ALL", "ROLE_PLANT", "ROLE_CONTROLLER",
-    "FrameType", "State", "Command", "Hello", "Frame", "Decoder", "decode", "encode",
-    "frame_length", "check_framing", "authentic", "next_seq", "seq_newer", "layout", "FRAME_SIZES",
+    "FrameType", "State", "StateEncoder", "Command", "Hello", "Frame", "Decoder", "decode",
+    "encode", "frame_length", "check_framing", "authentic", "next_seq", "seq_newer", "layout",
+    "FRAME_SIZES",
 ]
 
 MAGIC = b"HL"
@@ -379,6 +380,59 @@ class Command:
         if not isinstance(frame, cls):
             raise FrameTypeError(f"expected a COMMAND frame, got {type(frame).__name__.upper()}")
         return frame
+
+
+class StateEncoder:
+    """STATE frames for a loop that sends one every tick: the same bytes as `State.encode`,
+    packed into a preallocated buffer with no dataclass and no per-call validation of the
+    constants (session, flags). An absent or non-finite optional channel is sent absent (NaN,
+    bit clear); `position_m` must be finite (the caller checks: a STATE without a position is
+    not sent)."""
+
+    def __init__(self, key: bytes | None, session: int) -> None:
+        _u32("session", session)
+        key = _check_key(key)
+        # The keyed HMAC state, copied per frame: the key's pads are hashed once, not per call.
+        self._mac = hmac.new(key, digestmod="sha256") if key is not None else None
+        self._session = session
+        self._flags = _flags(key)
+        self._buf = bytearray(FRAME_SIZES[FrameType.STATE])
+        self._view = memoryview(self._buf)
+        self._pack = _SIGNED[FrameType.STATE].pack_into
+        self._tag_at = len(self._buf) - TRAILER_SIZE
+
+    def encode(self, seq: int, stamp_ns: int, position_m: float, status: int, applied_seq: int,
+               owner: int, velocity_m_s: float | None, load_pressure_pa: float | None,
+               spool: float | None, valve_applied: float | None) -> bytes:
+        channels = 0
+        if velocity_m_s is not None and velocity_m_s - velocity_m_s == 0.0:
+            channels |= CHANNEL_VELOCITY
+        else:
+            velocity_m_s = _NAN
+        if load_pressure_pa is not None and load_pressure_pa - load_pressure_pa == 0.0:
+            channels |= CHANNEL_LOAD_PRESSURE
+        else:
+            load_pressure_pa = _NAN
+        if spool is not None and -U_MAX <= spool <= U_MAX:
+            channels |= CHANNEL_SPOOL
+        else:
+            spool = _NAN
+        if valve_applied is not None and -U_MAX <= valve_applied <= U_MAX:
+            channels |= CHANNEL_VALVE
+        else:
+            valve_applied = _NAN
+        buf, view, t = self._buf, self._view, self._tag_at
+        self._pack(buf, 0, MAGIC, VERSION, FrameType.STATE, len(buf), self._flags, seq,
+                   self._session, stamp_ns, position_m, status, applied_seq, channels, owner,
+                   velocity_m_s, load_pressure_pa, spool, valve_applied)
+        if self._mac is not None:
+            mac = self._mac.copy()
+            mac.update(view[:t])
+            buf[t:t + TAG_SIZE] = mac.digest()[:TAG_SIZE]
+        else:
+            buf[t:t + TAG_SIZE] = _ZERO_TAG
+        _CRC.pack_into(buf, t + TAG_SIZE, zlib.crc32(view[:t + TAG_SIZE]))
+        return bytes(buf)
 
 
 def _controller_id(cid: int) -> None:

@@ -57,9 +57,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="zenoh key prefix the controller uses (default: PREFIX/netem)")
     p.add_argument("--control", metavar="EP",
                    help="serve the control interface on this localhost HOST:PORT")
-    p.add_argument("--rt-priority", type=int, default=40,
+    p.add_argument("--rt-priority", type=int,
                    help="SCHED_FIFO priority of the forwarding thread when permitted (0: do "
-                        "not ask; the plant asks 50)")
+                        "not ask; default 40, the plant asks 50)")
     p.add_argument("--spin-us", type=float, default=100.0,
                    help="busy-wait this long before each release instead of sleeping")
     p.add_argument("--export-tc", metavar="FILE",
@@ -134,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
         "link.transport": args.transport, "session.duration_s": args.duration,
         "session.seed": args.seed, "link.prefix": args.prefix, "netem.delay": args.delay,
         "netem.loss": args.loss, "netem.order": args.order, "netem.split": args.split,
-        "netem.listen": args.listen, "netem.connect": args.connect})
+        "netem.listen": args.listen, "netem.connect": args.connect,
+        "netem.rt_priority": args.rt_priority})
     if args.export_tc:
         return export_tc(session["netem.delay"], args.export_tc)
     return serve(session, args, stop)
@@ -165,9 +166,13 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
     key = node_key(session, "netem", listen)
     recorder = None
     if args.record:
-        from hil.recording.recorder import Recorder
+        from hil.recording.messages import EVENTS, NETEM_DELAY
+        from hil.recording.process import RecorderProcess
 
-        recorder = Recorder(args.record, node="netem", clock=clock).start()
+        # Two frames per plant tick at 2 kHz (STATE up, COMMAND down in every-sample mode):
+        # 8 s of them.
+        recorder = RecorderProcess(args.record, node="netem", messages=[NETEM_DELAY, EVENTS],
+                                   capacities={"/netem/delay": 32768, "/events": 1024}).start()
         recorder.add_metadata("session", session.to_dict())
     core = NetemCore(shaper, clock=clock, recorder=recorder, key=key)
     connect = session["netem.connect"] or default_connect
@@ -191,9 +196,10 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
 
             control = ControlServer(core, args.control).start()
         stop.attach(shim.stop)
-        rt = configure_realtime(priority=args.rt_priority, switch_interval_s=0.0002)
-        if args.rt_priority > 0:
-            rt["threads"] = _realtime_threads(args.rt_priority)
+        priority = session["netem.rt_priority"]
+        rt = configure_realtime(priority=priority, switch_interval_s=0.0002)
+        if priority > 0:
+            rt["threads"] = _realtime_threads(priority)
         core.event("config_change", json.dumps({"change": "start", "transport": transport,
                                                 "listen": listen, "connect": connect,
                                                 "config": shaper.snapshot(), "realtime": rt}))

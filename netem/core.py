@@ -63,6 +63,11 @@ class NetemCore:
         self._lock = threading.Lock()
         self._record_seq = 0
         self._event_seq = 0
+        # A ring topic has one writer: frames are recorded from zenoh's threads and the release
+        # thread alike, so each write happens under the lock.
+        ch = recorder.channel if recorder is not None else None
+        self._rec_delay = ch("/netem/delay").write if ch else None
+        self._rec_event = ch("/events").write if ch else None
 
     # -- frames --------------------------------------------------------------------------------
     def on_frame(self, direction: str, frame: bytes,
@@ -121,17 +126,13 @@ class NetemCore:
         self._record(d, d.arrival_ns, True, reason)
 
     def _record(self, d: Decision, released_ns: int, dropped: bool, reason: str) -> None:
-        if self.recorder is None:
+        if self._rec_delay is None:
             return
         with self._lock:
             self._record_seq += 1
-            seq = self._record_seq
-        self.recorder.write("/netem/delay", {
-            "seq": seq, "stamp_ns": released_ns, "direction": d.direction,
-            "frame_seq": d.frame_seq, "arrival_ns": d.arrival_ns, "release_ns": released_ns,
-            "delay_s": d.delay_s, "dropped": dropped, "reason": reason,
-            "scheduled_ns": d.release_ns, "drawn_s": d.drawn_s, "anchor_ns": d.anchor_ns},
-            publish_time_ns=released_ns, sequence=seq)
+            self._rec_delay(self._record_seq, released_ns, d.direction, d.frame_seq,
+                            d.arrival_ns, released_ns, d.delay_s, dropped, reason, d.release_ns,
+                            d.drawn_s, d.anchor_ns)
 
     # -- control -------------------------------------------------------------------------------
     def event(self, kind: str, detail: str) -> None:
@@ -140,10 +141,9 @@ class NetemCore:
             self._event_seq += 1
             seq = self._event_seq
         log.warning("netem %s: %s", kind, detail)
-        if self.recorder is not None:
-            self.recorder.write("/events", {"seq": seq, "stamp_ns": stamp, "source": "netem",
-                                            "kind": kind, "detail": detail, "count": 1},
-                                publish_time_ns=stamp, sequence=seq)
+        if self._rec_event is not None:
+            with self._lock:
+                self._rec_event(seq, stamp, "netem", kind, detail, 1)
 
     def apply(self, message: dict[str, Any]) -> dict[str, Any]:
         """Apply one control message (see docs/netem.md); returns the current configuration.
@@ -185,6 +185,12 @@ class NetemCore:
         return config
 
     # -- reporting -----------------------------------------------------------------------------
+    def housekeeping(self) -> None:
+        """A few times a second: restart a recorder process that died."""
+        poll = getattr(self.recorder, "poll", None)
+        if poll is not None and poll():
+            self.event("recorder_restart", "the recorder process died; restarted")
+
     def status(self) -> dict[str, Any]:
         with self._lock:
             c = dict(self.counters)

@@ -156,11 +156,13 @@ class TcpProxy:
                 if nxt is not None and nxt - clock.wall_ns() <= self.spin_ns:
                     wait_until_wall(clock, nxt, self.spin_ns)
                     self.core.release_due(self._send)
-                if on_status is not None and mono >= next_status:
+                if mono >= next_status:
                     next_status = mono + status_every_s
-                    on_status(self.core.status() | {"plant_connected": self.plant_connected,
-                                                    "controller_connected":
-                                                        self.controller_connected})
+                    self.core.housekeeping()
+                    if on_status is not None:
+                        on_status(self.core.status() | {
+                            "plant_connected": self.plant_connected,
+                            "controller_connected": self.controller_connected})
         finally:
             self.close()
 

@@ -126,6 +126,7 @@ class ZenohBridge:
                     break
                 self._stop.wait(status_every_s if remaining is None
                                 else min(status_every_s, remaining))
+                self.core.housekeeping()
                 if on_status is not None:
                     on_status(self.core.status() | {
                         "plant_connected": self._plant.connected,

@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from typing import Any
 
+from hil import limits
 from hil.clock import SystemClock
 from hil.config import (
     add_node_arguments,
@@ -19,12 +21,19 @@ from hil.config import (
     run_duration,
     status_sink,
 )
-from hil.rt import StopSignals, configure_realtime
-from hil.transport import open_link
+from hil.errors import ConfigError
+from hil.recording.messages import EVENTS, LINK_RTT, PLANT_STATE, PLANT_TIMING
+from hil.rt import StopSignals, configure_realtime, place_other_threads, plan_placement
+from hil.transport import get_link_class, open_link
 from plant_node.driver import load_driver
 from plant_node.node import PlantNode
 
 log = logging.getLogger("plant_node")
+
+# Ring slots per topic: 8 s of the 2 kHz topics, so a recorder process that stalls or is
+# restarted loses nothing (the /link/rtt and /events rates are far lower).
+RING_CAPACITIES = {"/plant/state": 16384, "/plant/timing": 16384, "/link/rtt": 4096,
+                   "/events": 1024}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,13 +41,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--driver", help="plant driver: sim (default), an entry-point name, or "
                                     "module:Class")
     p.add_argument("--params", help="HydraulicParams TOML of the simulated cylinder")
-    p.add_argument("--watchdog", type=float, help="seconds without a valid command before the "
-                                                  "valve closes (default 0.1)")
+    p.add_argument("--watchdog", help="seconds without an accepted command before the valve "
+                                      "closes, or auto (default: derived from the delay "
+                                      "model, hil/limits.py)")
+    p.add_argument("--owner-lapse", help="seconds without an accepted command before the "
+                                         "owner lapses, or auto (default: 5 watchdogs)")
+    p.add_argument("--delay", help="the session's round-trip delay model spec, from which the "
+                                   "limits derive (default: the paper's gamma)")
     p.add_argument("--publish-every", type=int, help="publish every n-th tick (default 1)")
     p.add_argument("--max-overruns", type=int, help="stop after this many overruns (0: never)")
-    p.add_argument("--rt-priority", type=int, default=50,
-                   help="SCHED_FIFO priority when permitted (0: do not ask)")
-    p.add_argument("--cpu", type=int, help="pin the loop to this CPU when permitted")
+    p.add_argument("--rt-priority", type=int,
+                   help="SCHED_FIFO priority when permitted (0: do not ask; default 50)")
+    p.add_argument("--cpu", help="the tick's CPU: auto (default: a CPU of its own, everything "
+                                 "else on the others), a CPU number, or none")
     p.add_argument("--spin-us", type=float, default=100.0,
                    help="busy-wait this long before each deadline instead of sleeping")
     p.add_argument("--stats-json", help="write the run's statistics to this file")
@@ -55,33 +70,47 @@ def run(args: argparse.Namespace) -> int:
     stop = StopSignals()  # first: a stop during start-up must not kill the node
     overrides: dict[str, Any] = node_overrides(args, "plant")
     overrides.update({"plant.driver": args.driver, "plant.params": args.params,
-                      "plant.watchdog_s": args.watchdog,
+                      "plant.watchdog_s": args.watchdog, "plant.owner_lapse_s": args.owner_lapse,
+                      "netem.delay": args.delay, "plant.cpu": args.cpu,
+                      "plant.rt_priority": args.rt_priority,
                       "plant.publish_every": args.publish_every,
                       "plant.max_overruns": args.max_overruns})
     session = load_session(args.config, overrides=overrides)
+    derived = limits.describe(session)  # a bad limit or delay spec fails here, before anything
     endpoints = link_endpoints(session, "plant")
     key = node_key(session, "plant", endpoints["listen"] or endpoints["connect"])
+    placement = plan_placement(session["plant.cpu"])
+    if placement.others:
+        # From here on every thread and process this one starts (the recorder process, the
+        # link's threads) inherits the other CPUs; the tick thread moves to its own below.
+        os.sched_setaffinity(0, placement.others)
     clock = SystemClock()
     driver = load_driver(session["plant.driver"])(session)
     recorder = None
     if args.record:
-        from hil.recording.recorder import Recorder
+        from hil.recording.process import RecorderProcess
 
-        recorder = Recorder(args.record, node="plant", clock=clock).start()
+        recorder = RecorderProcess(args.record, node="plant", cpus=placement.others,
+                                   messages=[PLANT_STATE, PLANT_TIMING, LINK_RTT, EVENTS],
+                                   capacities=RING_CAPACITIES).start()
         recorder.add_metadata("session", session.to_dict())
-    link = open_link(session["link.transport"], "plant", **endpoints, **link_options(session))
+    link = _open(session, endpoints, placement.others)
     node = PlantNode(session, link, driver, clock, recorder=recorder, key=key,
                      spin_ns=int(args.spin_us * 1e3))
     stop.attach(node.stop)
-    # After the link's and recorder's threads exist: they keep the normal policy.
-    # A 50 µs switch interval: shorter than the spin before each deadline, so the loop has the
-    # GIL back from the recorder's thread by the time the tick starts.
-    rt = configure_realtime(priority=args.rt_priority, cpu=args.cpu, switch_interval_s=5e-5)
+    # A 50 µs switch interval: any other Python thread of this process (a transport's) gives
+    # the GIL back within it.
+    rt = configure_realtime(priority=session["plant.rt_priority"], cpu=placement.tick_cpu,
+                            switch_interval_s=5e-5)
+    rt["placement"] = placement.why
+    rt["other_threads"] = place_other_threads(placement.others)
     if recorder is not None:
-        recorder.add_metadata("realtime", rt)
-    log.warning("plant: %s on %s, driver %s, session id %08x", session["link.transport"],
+        recorder.add_metadata("realtime", rt | {"limits": derived})
+    log.warning("plant: %s on %s, driver %s, session id %08x; watchdog %.3f s, owner lapse "
+                "%.3f s; %s", session["link.transport"],
                 endpoints["listen"] or endpoints["connect"] or "default endpoint",
-                session["plant.driver"], node.session_id)
+                session["plant.driver"], node.session_id, derived["watchdog_s"],
+                derived["owner_lapse_s"], placement.why)
     try:
         stats = node.run(run_duration(session, args),
                          on_status=status_sink(args))
@@ -90,13 +119,30 @@ def run(args: argparse.Namespace) -> int:
         driver.close()
         if recorder is not None:
             recorder.close()
-    summary = stats.summary() | {"link": link.counters.as_dict(), "realtime": rt}
+    summary = stats.summary() | {"link": link.counters.as_dict(), "realtime": rt,
+                                 "placement": placement.as_dict(), "limits": derived}
+    if recorder is not None:
+        summary["recordings"] = [str(f) for f in recorder.files()]
     text = json.dumps({"node": "plant", "final": summary})
     if args.stats_json:
         with open(args.stats_json, "w") as f:
             f.write(text)
     print(text)
     return 0
+
+
+def _open(session: Any, endpoints: dict[str, str | None], others: Any) -> Any:
+    """The plant's link: in a helper process for a back-end with threads of its own (zenoh),
+    so that the tick never waits on them (`hil.transport.process`); in process otherwise."""
+    name = session["link.transport"]
+    choice = session["plant.link_process"].strip().lower()
+    if choice not in ("auto", "yes", "no"):
+        raise ConfigError(f"plant.link_process must be auto, yes or no, got {choice!r}")
+    if choice == "yes" or (choice == "auto" and get_link_class(name).threaded):
+        from hil.transport.process import ProcessLink
+
+        return ProcessLink(name, "plant", cpus=others, **endpoints, **link_options(session))
+    return open_link(name, "plant", **endpoints, **link_options(session))
 
 
 def main(argv: list[str] | None = None) -> int:

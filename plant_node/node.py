@@ -1,23 +1,27 @@
 """The plant node's loop: the emulated real-time board.
 
-Every tick (0.5 ms, absolute deadlines): take every command that arrived (each one that echoes
-a sample gives an RTT), keep the newest valid one (zero-order hold), run the watchdog, read the
-driver, write the valve command to it, publish the sample, and record. Recording only queues
-(hil.recording); the file work happens on the recorder's thread.
+Every tick (0.5 ms, absolute deadlines): take every frame that arrived, keep the newest
+accepted COMMAND (zero-order hold), run the watchdog, read the driver and write the valve
+command to it, publish the STATE, and record. The tick measures its phases (/plant/timing:
+receive, driver, send, record); what is not time-critical (the live status, the recorder
+process's supervision, garbage collection) runs after the tick's work, in the time left
+before the next deadline.
 
-Commands that never reach the valve, each counted by reason: undecodable frames (hil.wire), an
-echo of a sample this plant never sent or sent too long ago (stale), commands of a controller
-other than the one driving the plant (not_owner), and commands older than the newest one
-applied. The watchdog closes the valve when no valid command arrived for `plant.watchdog_s`,
-and opens it again when commands return.
+Which commands reach the valve is `hil.command_gate.CommandGate` (docs/protocol.md, P-14 to
+P-22): undecodable frames are rejected by `hil.wire` (framing, CRC, tag, session, values), then
+the echo, freshness, ownership and sequence rules. Each rejection is counted by reason and
+logged at its 1st, 2nd, 4th, ... occurrence. Only an accepted command gives an RTT, stamped
+when the frame was read. The watchdog closes the valve when no command was accepted for
+`plant.watchdog_s` and the owner's next command opens it again; the owner lapses after
+`plant.owner_lapse_s` (both derived from the delay model by default, `hil.limits`).
 
-One controller drives the plant at a time (docs/protocol.md, "Who drives the plant"): the first
-valid command makes its `controller_id` the owner; the owner's lapse (the watchdog tripping)
-frees the plant for the next one. A second controller is refused, counted and logged.
+Recording only writes ring slots (`hil.recording.process`): the file work happens in the
+recorder's own process.
 """
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import random
@@ -27,8 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from hil import wire
+from hil import limits, wire
 from hil.clock import Clock
+from hil.command_gate import CommandGate
 from hil.config import SessionConfig
 from hil.errors import FrameVersionError
 from hil.rt import Histogram, Ticker
@@ -37,7 +42,7 @@ from plant_node.driver import PlantDriver
 
 log = logging.getLogger("plant_node")
 
-_RING = 1 << 14  # stamps of the last 16384 samples (8 s at 2 kHz): what an echo may refer to
+_HOUSEKEEPING_NS = 250_000  # housekeeping runs only when this much is left before the deadline
 
 
 @dataclass
@@ -57,6 +62,8 @@ class PlantStats:
     rejected: Counter[str] = field(default_factory=Counter)
     watchdog_trips: int = 0
     owners: int = 0  # how many times a controller took the plant over
+    invalid_readings: int = 0  # driver readings without a finite position (not published)
+    recorder_restarts: int = 0
 
     def summary(self) -> dict[str, Any]:
         lat, comp = self.lateness, self.compute
@@ -68,11 +75,17 @@ class PlantStats:
                 "rejected": dict(self.rejected),
                 "rtt_n": self.rtt.count,
                 "rtt_mean_s": self.rtt.mean_ns / 1e9 if self.rtt.count else None,
-                "watchdog_trips": self.watchdog_trips, "owners": self.owners}
+                "watchdog_trips": self.watchdog_trips, "owners": self.owners,
+                "invalid_readings": self.invalid_readings,
+                "recorder_restarts": self.recorder_restarts}
 
 
 class PlantNode:
-    """One plant: a driver behind a link, on a clock. `run()` loops; `tick()` is one tick."""
+    """One plant: a driver behind a link, on a clock. `run()` loops; `tick()` is one tick.
+
+    `recorder` is anything with `channel(topic)` whose writers take the message's field
+    values (`hil.recording.process.RecorderProcess`, or `hil.recording.Recorder` off line).
+    """
 
     def __init__(self, session: SessionConfig, link: Link, driver: PlantDriver, clock: Clock,
                  *, recorder: Any | None = None, key: bytes | None = None,
@@ -81,42 +94,65 @@ class PlantNode:
         self.recorder = recorder
         self.key = key
         self.period_ns = int(round(session["plant.tick_s"] * 1e9))
-        self.watchdog_ns = int(round(session["plant.watchdog_s"] * 1e9))
-        self.stale_ns = 5 * self.watchdog_ns
+        self.limits = limits.describe(session)
+        self.watchdog_ns = int(round(self.limits["watchdog_s"] * 1e9))
         self.publish_every = max(1, session["plant.publish_every"])
         self.max_overruns = session["plant.max_overruns"]
         self.session_id = random.SystemRandom().randrange(1, 1 << 32)
-        self.decoder = wire.Decoder(key, session=None)
+        self.decoder = wire.Decoder(key, session=self.session_id)
+        # A TCP client holds the plant's one slot only once a frame of it decodes with the
+        # session key (P-23): clients without the key never keep a controller out.
+        admission = wire.Decoder(key)
+        link.set_admission(lambda frame: admission.try_decode(frame) is not None)
+        self.gate = CommandGate(watchdog_ns=self.watchdog_ns,
+                                owner_lapse_ns=int(round(self.limits["owner_lapse_s"] * 1e9)),
+                                echo_max_age_ns=int(round(self.limits["echo_max_age_s"] * 1e9)))
+        self.encoder = wire.StateEncoder(key, self.session_id)
         self.stats = PlantStats()
         self.ticker = Ticker(self.period_ns, clock, spin_ns=spin_ns)
-        self._stamps = np.zeros(_RING, dtype=np.int64)
         self._seq = 0
         self._u = 0.0
-        self._cmd_seq = 0
-        self._last_valid_ns = clock.monotonic_ns()
-        self._tripped = True  # no controller yet: the valve starts closed
         self._event_seq = 0
         self._stop = False
         self._last_position = float("nan")
         self._hello_seq = 0
+        self._peer_epoch = -1  # the link's peer count when we last sent our HELLO
         self._versions_seen: set[int] = set()
-        self._owner = 0  # controller_id whose commands the valve applies (0: none)
         self._refused: set[int] = set()  # ids already logged as refused (bounded)
-        self._free_since = 0  # seq of the first sample that showed the plant free (0: start)
+        self._housekeeping_due = 0
+        ch = recorder.channel if recorder is not None else None
+        self._rec_state = ch("/plant/state").write if ch else None
+        self._rec_timing = ch("/plant/timing").write if ch else None
+        self._rec_rtt = ch("/link/rtt").write if ch else None
+        self._rec_event = ch("/events").write if ch else None
 
-    # -- recording helpers --------------------------------------------------------------------
-    def _record(self, topic: str, message: dict[str, Any], stamp_ns: int, seq: int) -> None:
-        if self.recorder is not None:
-            self.recorder.write(topic, message, publish_time_ns=stamp_ns, sequence=seq)
+    # -- what others may look at --------------------------------------------------------------
+    @property
+    def valve(self) -> float:
+        """The valve command applied now (0 while the watchdog holds the valve closed)."""
+        return self._u
 
+    @property
+    def tripped(self) -> bool:
+        return self.gate.tripped
+
+    @property
+    def owner(self) -> int:
+        return self.gate.owner
+
+    @property
+    def seq(self) -> int:
+        """seq of the last STATE sent."""
+        return self._seq
+
+    # -- events -------------------------------------------------------------------------------
     def _event(self, kind: str, detail: str, count: int = 1) -> None:
         self._event_seq += 1
-        stamp = self.clock.wall_ns()
-        warn = kind in {"watchdog_trip", "overrun", "controller_refused"}
+        warn = kind in {"watchdog_trip", "overrun", "controller_refused", "recorder_restart",
+                        "invalid_reading"}
         (log.warning if warn else log.info)("%s: %s", kind, detail)
-        self._record("/events", {"seq": self._event_seq, "stamp_ns": stamp, "source": "plant",
-                                 "kind": kind, "detail": detail, "count": count},
-                     stamp, self._event_seq)
+        if self._rec_event is not None:
+            self._rec_event(self._event_seq, self.clock.wall_ns(), "plant", kind, detail, count)
 
     # -- the loop -----------------------------------------------------------------------------
     def stop(self) -> None:
@@ -126,179 +162,187 @@ class PlantNode:
             status_every: int = 500) -> PlantStats:
         """Tick until `duration_s` has passed (0: until `stop()`), then close the valve.
 
-        `on_status(dict)` is called every `status_every` ticks (the live view of `hil lab`)."""
-        end = None if duration_s <= 0 else self.clock.monotonic_ns() + int(duration_s * 1e9)
+        `on_status(dict)` is called about every `status_every` ticks (the live view of
+        `hil lab`), in the time left after a tick."""
+        clock = self.clock
+        end = None if duration_s <= 0 else clock.monotonic_ns() + int(duration_s * 1e9)
+        # Everything built so far lives for the whole run: out of the collector's sight, so a
+        # collection scans only what the loop allocates (zenoh's, numpy's and scipy's objects
+        # would cost tens of ms per full collection).
+        gc.collect()
+        gc.freeze()
         try:
-            while not self._stop and (end is None or self.clock.monotonic_ns() < end):
+            while not self._stop and (end is None or clock.monotonic_ns() < end):
                 self.tick()
-                if on_status is not None and self.stats.ticks % status_every == 0:
-                    on_status(self.status())
                 if self.max_overruns and self.stats.overruns >= self.max_overruns:
                     self._event("overrun", f"stopping after {self.stats.overruns} overruns")
                     break
+                if self.stats.ticks >= self._housekeeping_due and \
+                        self.ticker.next_deadline_ns - clock.monotonic_ns() > _HOUSEKEEPING_NS:
+                    self._housekeeping_due = self.stats.ticks + status_every
+                    self._housekeeping(on_status)
         finally:
             self.driver.safe_state()
             self._event("stats", json.dumps(self.stats.summary() | {
-                "link": self.link.counters.as_dict()}))
+                "link": self.link.counters.as_dict(), "limits": self.limits}))
         return self.stats
 
+    def _housekeeping(self, on_status: Any) -> None:
+        if on_status is not None:
+            on_status(self.status())
+        poll = getattr(self.recorder, "poll", None)
+        if poll is not None and poll():
+            self.stats.recorder_restarts += 1
+            self._event("recorder_restart", f"the recorder process died; restarted, now "
+                                            f"writing {self.recorder.file}")
+        gc.collect(0)
+
     def status(self) -> dict[str, Any]:
-        """A snapshot for a live view: cheap, from the counters the loop keeps anyway."""
+        """A snapshot for a live view, from the short recent windows."""
         s = self.stats
-        # From the short recent windows: this runs inside the tick loop, and a whole-run
-        # histogram's percentile walks 20,000 bins in Python (about a millisecond).
         recent = np.asarray(s.recent_lateness_ns, dtype=float)
         rtts = np.asarray(s.recent_rtt_s, dtype=float)
         return {"node": "plant", "ticks": s.ticks, "position_m": self._last_position,
-                "valve": self._u, "watchdog": self._tripped, "overruns": s.overruns,
+                "valve": self._u, "watchdog": self.gate.tripped, "owner": self.gate.owner,
+                "overruns": s.overruns,
                 "lateness_p99_us": float(np.percentile(recent, 99)) / 1e3 if recent.size
                 else None,
                 "rtt_s": s.last_rtt_s,
                 "rtt_p99_s": float(np.percentile(rtts, 99)) if rtts.size else None,
-                "rejected": sum(s.rejected.values()),
-                "recorder_dropped": self.recorder.stats.total_dropped if self.recorder
-                else 0}
+                "rejected": dict(s.rejected),
+                "recorder_dropped": getattr(self.recorder, "dropped_total", 0)}
 
     def tick(self) -> None:
-        if self._hello_seq == 0:
-            self._hello()  # announce the session on start (protocol.md, "Session start")
         t = self.ticker.wait()
-        clock, stats = self.clock, self.stats
-        now_wall = clock.wall_ns()
-        self._receive(now_wall, t.woke_ns)
-        # watchdog
-        status = 0
-        if t.woke_ns - self._last_valid_ns > self.watchdog_ns:
-            if not self._tripped:
-                self._tripped = True
-                stats.watchdog_trips += 1
-                self._event("watchdog_trip", f"no valid command for "
-                                             f"{(t.woke_ns - self._last_valid_ns) / 1e6:.1f} ms")
+        clock, stats, gate = self.clock, self.stats, self.gate
+        mono = clock.monotonic_ns
+        woke = t.woke_ns
+        peers = self.link.peers
+        if peers != self._peer_epoch:  # a new peer: our HELLO goes before its first STATE
+            self._peer_epoch = peers
+            self._hello()
+        self._receive(woke)
+        t_received = mono()
+        seq = wire.next_seq(self._seq)
+        tripped, released = gate.expire(t_received, seq)
+        if tripped:
+            stats.watchdog_trips += 1
+            quiet = gate.silence_ns(t_received) or 0
+            self._event("watchdog_trip", f"no accepted command for {quiet / 1e6:.1f} ms "
+                                         f"(watchdog {self.watchdog_ns / 1e6:.0f} ms)")
+        if released:
+            self._event("owner_released", f"controller {released:08x} lapsed")
+        if gate.tripped:
             self._u = 0.0
-            if self._owner:
-                self._event("owner_released", f"controller {self._owner:08x} lapsed")
-                self._owner = 0
-                self._free_since = wire.next_seq(self._seq)  # this tick's sample says so
-        if self._tripped:
-            status |= wire.STATUS_WATCHDOG
-        reading = self.driver.read(t.woke_ns, self.period_ns)
-        self._last_position = reading.position_m
-        self.driver.write(t.woke_ns, self.period_ns, self._u)
-        status |= reading.status
-        self._seq = wire.next_seq(self._seq)
-        seq = self._seq
-        self._stamps[seq % _RING] = now_wall
-        if stats.ticks % self.publish_every == 0:
-            frame = wire.State(seq=seq, stamp_ns=now_wall, position_m=reading.position_m,
-                               status=status, applied_seq=self._cmd_seq,
-                               velocity_m_s=reading.velocity_m_s,
-                               load_pressure_pa=reading.load_pressure_pa,
-                               spool=reading.spool, valve_applied=self._u,
-                               session=self.session_id, owner=self._owner)
-            self.link.send(frame.encode(self.key))
-        self._record("/plant/state", {
-            "seq": seq, "stamp_ns": now_wall, "position_m": reading.position_m,
-            "velocity_m_s": reading.velocity_m_s, "load_pressure_pa": reading.load_pressure_pa,
-            "spool": reading.spool, "valve_command": self._u, "status": status,
-            "command_seq": self._cmd_seq or -1}, now_wall, seq)
-        done = clock.monotonic_ns()
-        compute = done - t.woke_ns
-        overrun = done > t.deadline_ns + self.period_ns
+        period = self.period_ns
+        reading = self.driver.read(woke, period)
+        position = reading.position_m
+        valid = position - position == 0.0  # finite (False for NaN and ±Inf)
+        self.driver.write(woke, period, self._u if valid else 0.0)
+        t_driver = mono()
+        status = reading.status | (wire.STATUS_WATCHDOG if gate.tripped else 0)
+        self._seq = seq
+        now_wall = clock.wall_ns()
+        u = self._u
+        if valid:
+            self._last_position = position
+            if stats.ticks % self.publish_every == 0:
+                gate.sent(seq, now_wall)
+                self.link.send(self.encoder.encode(
+                    seq, now_wall, position, status, gate.applied_seq, gate.owner,
+                    reading.velocity_m_s, reading.load_pressure_pa, reading.spool, u))
+        else:
+            stats.invalid_readings += 1
+            n = stats.invalid_readings
+            if n & (n - 1) == 0:
+                self._event("invalid_reading", f"the driver gave position {position!r}; no "
+                                               f"STATE sent, valve closed for the tick", n)
+        t_sent = mono()
+        if self._rec_state is not None and valid:
+            self._rec_state(seq, now_wall, position, reading.velocity_m_s,
+                            reading.load_pressure_pa, reading.spool, u, status,
+                            gate.applied_seq)
+        done = mono()
+        compute = done - woke
+        overrun = done > t.deadline_ns + period or t.skipped > 0
         stats.ticks += 1 + t.skipped
         stats.skipped += t.skipped
-        if overrun or t.skipped:
+        lateness = t.lateness_ns
+        if overrun:
             stats.overruns += 1
             n = stats.overruns
             if n & (n - 1) == 0:  # warn at the 1st, 2nd, 4th, … overrun: counted, not spam
                 self._event("overrun", f"tick {t.index}: {compute / 1e3:.0f} us compute, "
-                                       f"{t.lateness_ns / 1e3:.0f} us late, {t.skipped} "
-                                       f"skipped", n)
-        stats.lateness.add(t.lateness_ns)
+                                       f"{lateness / 1e3:.0f} us late, {t.skipped} skipped", n)
+        stats.lateness.add(lateness)
         stats.compute.add(compute)
-        stats.recent_lateness_ns.append(t.lateness_ns)
-        self._record("/plant/timing", {
-            "seq": seq, "stamp_ns": now_wall, "lateness_ns": t.lateness_ns,
-            "compute_ns": compute, "overrun": bool(overrun or t.skipped),
-            "overruns_total": stats.overruns}, now_wall, seq)
+        stats.recent_lateness_ns.append(lateness)
+        if self._rec_timing is not None:
+            self._rec_timing(seq, now_wall, lateness, compute, t_received - woke,
+                             t_driver - t_received, t_sent - t_driver, done - t_sent,
+                             t.skipped, overrun, stats.overruns)
 
-    def _receive(self, now_wall: int, now_mono: int) -> None:
+    def _receive(self, woke_ns: int) -> None:
+        link, decoder, gate, stats = self.link, self.decoder, self.gate, self.stats
+        wall = self.clock.wall_ns
         newest: wire.Command | None = None
-        while (data := self.link.recv(0)) is not None:
-            frame = self.decoder.try_decode(data)
+        while (data := link.recv(0)) is not None:
+            arrived = wall()  # stamped when read: a stall earlier in the tick dates nothing
+            frame = decoder.try_decode(data)
             if frame is None:
-                err = self.decoder.last_error
-                if isinstance(err, FrameVersionError) and err.peer_version not in \
-                        self._versions_seen:
-                    self._versions_seen.add(err.peer_version)
-                    self._event("version_mismatch", f"peer speaks protocol "
-                                f"v{err.peer_version}, this plant v{wire.VERSION}")
-                    self._hello()
-                self._reject(err.reason if err else "decode")
+                self._rejected_frame(decoder.last_error)
                 continue
-            if isinstance(frame, wire.Hello):
-                self._hello()  # the answer tells the controller our session id (protocol.md)
+            if type(frame) is not wire.Command:
+                if type(frame) is wire.Hello:
+                    if frame.role == wire.ROLE_CONTROLLER:  # (never two plants ping-ponging)
+                        self._hello()  # the answer tells the controller our session id
+                else:
+                    self._reject("unexpected_type")
                 continue
-            if not isinstance(frame, wire.Command):
-                self._reject("unexpected_type")
+            stats.commands += 1
+            verdict = gate.check(frame, arrived)
+            if verdict.reason is not None:
+                if verdict.reason == "not_owner":
+                    self._refuse(frame.controller_id)
+                self._reject(verdict.reason)
                 continue
-            self.stats.commands += 1
-            echo_ok = (frame.echo_seq != 0
-                       and self._stamps[frame.echo_seq % _RING] == frame.echo_stamp_ns)
-            if echo_ok:
-                rtt = (now_wall - frame.echo_stamp_ns) / 1e9
-                self.stats.rtt.add(now_wall - frame.echo_stamp_ns)
-                self.stats.last_rtt_s = rtt
-                self.stats.recent_rtt_s.append(rtt)
-                self._record("/link/rtt", {"seq": frame.echo_seq, "stamp_ns": now_wall,
-                                           "rtt_s": rtt, "command_seq": frame.seq},
-                             now_wall, frame.seq)
-            if frame.session != self.session_id:
-                self._reject("session")
-                continue
-            if not echo_ok or now_wall - frame.echo_stamp_ns > self.stale_ns:
-                self._reject("stale")
-                continue
-            if frame.controller_id != self._owner and not self._claim(frame.controller_id,
-                                                                      frame.echo_seq):
-                continue
-            if self._cmd_seq and not wire.seq_newer(frame.seq, self._cmd_seq):
-                self._reject("out_of_order")
-                continue
-            self.stats.accepted += 1
+            if verdict.claim:
+                stats.owners += 1
+                self._event("owner", f"controller {frame.controller_id:08x} drives the plant")
+            stats.accepted += 1
+            rtt_ns = arrived - frame.echo_stamp_ns
+            stats.rtt.add(rtt_ns)
+            stats.last_rtt_s = rtt = rtt_ns / 1e9
+            stats.recent_rtt_s.append(rtt)
+            if self._rec_rtt is not None:
+                self._rec_rtt(frame.echo_seq, arrived, rtt, frame.seq)
             if newest is None or wire.seq_newer(frame.seq, newest.seq):
                 newest = frame
+        gate.end_receive()
         if newest is not None:
-            self.link.vouch()
+            link.vouch()
             self._u = newest.u
-            self._cmd_seq = newest.seq
-            self._last_valid_ns = now_mono
-            if self._tripped:
-                self._tripped = False
+            if gate.apply(newest, woke_ns):
                 self._event("watchdog_clear", f"commands resumed (seq {newest.seq})")
 
-    def _claim(self, controller_id: int, echo_seq: int) -> bool:
-        """A valid command from a controller that is not the owner: it takes the plant over
-        if nobody drives it and it answers a sample that showed the plant free, else it is
-        refused (counted, and logged once per controller)."""
-        if not self._owner:
-            if self._free_since and echo_seq != self._free_since and \
-                    not wire.seq_newer(echo_seq, self._free_since):
-                # Computed before the controller could see the valve closed: it would start
-                # from the old opening, not bumplessly from the safe state.
-                self._reject("early_claim")
-                return False
-            self._owner, self._cmd_seq = controller_id, 0  # its own sequence starts afresh
-            self.stats.owners += 1
-            self._event("owner", f"controller {controller_id:08x} drives the plant")
-            return True
-        if controller_id not in self._refused:
-            if len(self._refused) >= 1024:
-                self._refused.clear()
-            self._refused.add(controller_id)
-            self._event("controller_refused", f"controller {controller_id:08x}: the plant is "
-                                              f"driven by {self._owner:08x}")
-        self._reject("not_owner")
-        return False
+    def _rejected_frame(self, err: Exception | None) -> None:
+        if isinstance(err, FrameVersionError):
+            if err.peer_version not in self._versions_seen:
+                self._versions_seen.add(err.peer_version)
+                self._event("version_mismatch", f"peer speaks protocol v{err.peer_version}, "
+                                                f"this plant v{wire.VERSION}")
+            self._hello()  # so that the peer can report the mismatch in its own terms
+            self.link.drop_peer(f"peer speaks protocol v{err.peer_version}")
+        self._reject(getattr(err, "reason", "decode"))
+
+    def _refuse(self, controller_id: int) -> None:
+        if controller_id in self._refused:
+            return
+        if len(self._refused) >= 1024:
+            self._refused.clear()
+        self._refused.add(controller_id)
+        self._event("controller_refused", f"controller {controller_id:08x}: the plant is "
+                                          f"driven by {self.gate.owner:08x}")
 
     def _hello(self) -> None:
         self._hello_seq = wire.next_seq(self._hello_seq)

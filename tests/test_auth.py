@@ -5,7 +5,6 @@ generated inputs, each rejected and counted."""
 from __future__ import annotations
 
 import ipaddress
-import json
 import os
 import random
 import struct
@@ -16,6 +15,7 @@ import zlib
 from pathlib import Path
 
 import pytest
+from helpers import Node
 
 from hil import wire
 from hil.recording.read import read_tables
@@ -24,16 +24,35 @@ from hil.transport import free_tcp_port
 KEY = "6b" * 32
 
 
+def _tree(pid: int) -> list[int]:
+    """`pid` and its descendants (a node's link helper and recorder processes)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                todo += [int(c) for c in (task / "children").read_text().split()]
+            except OSError:
+                continue
+    return out
+
+
 def _listening(pid: int) -> list[ipaddress.IPv4Address | ipaddress.IPv6Address]:
-    """The address of every TCP socket process `pid` listens on, from /proc."""
+    """The address of every TCP socket process `pid` (or a child of it) listens on."""
     inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
+    for p in _tree(pid):
         try:
-            target = os.readlink(fd)
+            fds = list(Path(f"/proc/{p}/fd").iterdir())
         except OSError:
             continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
+        for fd in fds:
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
     found = []
     for table in ("/proc/net/tcp", "/proc/net/tcp6"):
         for line in Path(table).read_text().splitlines()[1:]:
@@ -102,24 +121,23 @@ def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -
     ep = f"127.0.0.1:{free_tcp_port()}"
     plant_env = dict(os.environ, HIL_KEY=KEY)
     rogue_env = {k: v for k, v in os.environ.items() if k != "HIL_KEY"}
-    plant = subprocess.Popen(
-        [sys.executable, "-m", "plant_node", "--transport", "tcp", "--listen", ep,
-         "--duration", "5", "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=plant_env)
-    time.sleep(1.0)
+    plant = Node(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "5",
+                  "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
+                 env=plant_env).ready()
     rogue = subprocess.run(  # a correct controller, with no key
         [sys.executable, "-m", "controller_node", "--transport", "tcp", "--connect", ep,
          "--duration", "3", "--profile", "const:0.15"],
         capture_output=True, text=True, timeout=60, env=rogue_env)
-    out, err = plant.communicate(timeout=60)
-    assert plant.returncode == 0, err
-    final = json.loads(out.strip().splitlines()[-1])["final"]
+    final = plant.final()
     assert rogue.returncode in (0, 2)
-    assert final["rejected"].get("flags", 0) + final["rejected"].get("auth", 0) > 100
+    # Over TCP it never held the plant's slot: its frames fail the admission test (P-23), so
+    # it got no sample to answer and none of its frames reached the valve's checks.
+    assert final["link"]["unadmitted"] >= 1 and final["link"]["refused"] >= 1
+    assert final["link"]["sent"] == 0  # not one sample went to it
     assert final["owners"] == 0 and final["accepted"] == 0  # it never got to own the plant
     state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
     assert state["position_m"].min() == state["position_m"].max() == pytest.approx(0.05)
-    assert (state["valve_command"] == 0).all()
+    assert (state["valve_applied"] == 0).all()
 
 
 @pytest.mark.slow
@@ -128,18 +146,16 @@ def test_a_zenoh_rogue_that_reads_the_states_but_signs_with_another_key_is_ignor
     from hil.transport import open_link
 
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    plant = subprocess.Popen(
-        [sys.executable, "-m", "plant_node", "--transport", "zenoh", "--listen", ep,
-         "--duration", "6", "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env=dict(os.environ, HIL_KEY=KEY))
+    plant = Node(["plant_node", "--transport", "zenoh", "--listen", ep, "--duration", "6",
+                  "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
+                 env=dict(os.environ, HIL_KEY=KEY)).ready()
     wrong = bytes.fromhex("5a" * 32)
     reader = wire.Decoder(verify=False)  # it can read the samples: they are not secret
     sent = 0
     with open_link("zenoh", "controller", connect=ep) as link:
         end = time.monotonic() + 3.0
         seq = 0
-        while time.monotonic() < end and plant.poll() is None:
+        while time.monotonic() < end and plant.proc.poll() is None:
             frame = reader.try_decode(link.recv(0.01) or b"")
             if isinstance(frame, wire.State):  # answer it exactly as a controller would
                 seq += 1
@@ -148,29 +164,23 @@ def test_a_zenoh_rogue_that_reads_the_states_but_signs_with_another_key_is_ignor
                                        session=frame.session, controller_id=77).encode(wrong))
                 sent += 1
                 time.sleep(0.005)
-    out, err = plant.communicate(timeout=60)
-    assert plant.returncode == 0, err
-    final = json.loads(out.strip().splitlines()[-1])["final"]
+    final = plant.final()
     assert sent > 100
     assert final["rejected"]["auth"] >= 0.9 * sent and final["owners"] == 0
     state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
     assert state["position_m"].min() == state["position_m"].max() == pytest.approx(0.05)
-    assert (state["valve_command"] == 0).all()
+    assert (state["valve_applied"] == 0).all()
 
 
 def test_the_keyed_controller_is_obeyed(tmp_path: Path) -> None:
     ep = f"127.0.0.1:{free_tcp_port()}"
     env = dict(os.environ, HIL_KEY=KEY)
-    plant = subprocess.Popen(
-        [sys.executable, "-m", "plant_node", "--transport", "tcp", "--listen", ep,
-         "--duration", "4", "--rt-priority", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    time.sleep(1.0)
+    plant = Node(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "4",
+                  "--rt-priority", "0"], env=env).ready()
     subprocess.run([sys.executable, "-m", "controller_node", "--transport", "tcp", "--connect",
                     ep, "--duration", "2", "--profile", "const:0.1"], capture_output=True,
                    text=True, timeout=60, env=env, check=True)
-    out, _ = plant.communicate(timeout=60)
-    final = json.loads(out.strip().splitlines()[-1])["final"]
+    final = plant.final()
     assert final["commands"] > 100 and not final["rejected"]
     assert final["accepted"] == final["commands"]
 

@@ -17,7 +17,7 @@ def test_defaults_reproduce_the_paper() -> None:
     s = load_session(None, env={})
     assert s["plant.tick_s"] == 0.0005 and s["controller.period_s"] == 0.01
     assert s["netem.delay"].startswith("gamma:")
-    assert s["plant.watchdog_s"] == 0.1
+    assert s["plant.watchdog_s"] == "auto"  # derived from the delay model (test_limits.py)
 
 
 def test_layers_later_wins_and_sources_are_kept(tmp_path: Path) -> None:
@@ -28,7 +28,8 @@ def test_layers_later_wins_and_sources_are_kept(tmp_path: Path) -> None:
                      overrides={"session.seed": 11, "session.duration_s": None})
     assert s["session.duration_s"] == 12.0 and s.sources["session.duration_s"] == str(f)
     assert s["session.seed"] == 11 and s.sources["session.seed"] == "flag"
-    assert s["plant.watchdog_s"] == 0.2 and s.sources["plant.watchdog_s"] == "$HIL_PLANT_WATCHDOG_S"
+    assert s["plant.watchdog_s"] == "0.2"
+    assert s.sources["plant.watchdog_s"] == "$HIL_PLANT_WATCHDOG_S"
     assert s["controller.antiwindup"] is False
     assert s["link.transport"] == "tcp"
 

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import os
+import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from helpers import Node
 
 from hil.recording.read import read_tables
 from hil.transport import free_tcp_port
@@ -23,19 +23,18 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_example_driver_runs_in_a_plant_process(tmp_path: Path) -> None:
     ep = f"127.0.0.1:{free_tcp_port()}"
     env = dict(os.environ, PYTHONPATH=str(ROOT / "examples"))
-    plant = subprocess.Popen(
-        [sys.executable, "-m", "plant_node", "--transport", "tcp", "--listen", ep,
-         "--driver", "integrator_driver:IntegratorDriver", "--duration", "4",
-         "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    time.sleep(1.0)
-    ctrl = subprocess.run([sys.executable, "-m", "controller_node", "--transport", "tcp",
-                           "--connect", ep, "--duration", "2.5"], capture_output=True,
-                          text=True, timeout=60)
-    out, err = plant.communicate(timeout=60)
-    assert plant.returncode == 0, err
-    assert ctrl.returncode == 0, ctrl.stderr
-    assert json.loads(out.strip().splitlines()[-1])["final"]["commands"] > 100
+    plant = Node(["plant_node", "--transport", "tcp", "--listen", ep, "--driver",
+                  "integrator_driver:IntegratorDriver", "--duration", "0", "--record",
+                  str(tmp_path / "plant.mcap"), "--rt-priority", "0"], env=env).ready()
+    try:
+        ctrl = subprocess.run([sys.executable, "-m", "controller_node", "--transport", "tcp",
+                               "--connect", ep, "--duration", "2.5"], capture_output=True,
+                              text=True, timeout=60)
+        plant.signal(signal.SIGTERM)
+        assert ctrl.returncode == 0, ctrl.stderr
+        assert plant.final()["commands"] > 100
+    finally:
+        plant.stop()
     state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
     assert state["position_m"].max() > 0.08            # it moved up with the pulse
     assert all(v != v for v in state["velocity_m_s"][:10])  # absent channels: recorded null

@@ -4,6 +4,7 @@ pulse; the position tracks the reference, asserted on the recorded files."""
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -11,36 +12,44 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import Node
 
 from hil.recording.read import read_tables
 from hil.transport import free_tcp_port
 
 
 def run_pair(tmp: Path, transport: str, extra_plant: list[str] | None = None,
-             extra_ctrl: list[str] | None = None, *,
-             plant_listens: bool = True) -> tuple[dict, dict]:
-    """The plant for 7 s and the controller for 5 s; the plant listens, or (plant_listens
-    False, a target that can only be a TCP client) the controller does."""
+             extra_ctrl: list[str] | None = None, *, plant_listens: bool = True,
+             seconds: float = 5.0) -> tuple[dict, dict]:
+    """Plant and controller until the controller has run the loop for `seconds` (the plant
+    listens, or, plant_listens False, a target that can only be a TCP client, the controller
+    does). Each side runs until stopped: a slow start-up on a busy host shortens nothing."""
     port = free_tcp_port()
     ep = f"127.0.0.1:{port}" if transport == "tcp" else f"tcp/127.0.0.1:{port}"
     prefix = ["--prefix", f"test/e2e{port}"] if transport == "zenoh" else []
     plant_side, ctrl_side = ("--listen", "--connect") if plant_listens else \
         ("--connect", "--listen")
-    plant = subprocess.Popen(
-        [sys.executable, "-m", "plant_node", "--transport", transport, plant_side, ep,
-         "--duration", "7", "--record", str(tmp / "plant.mcap"), "--rt-priority", "0",
-         *prefix, *(extra_plant or [])],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.0)
-    ctrl = subprocess.run(
-        [sys.executable, "-m", "controller_node", "--transport", transport, ctrl_side, ep,
-         "--duration", "5", "--record", str(tmp / "controller.mcap"), *prefix,
-         *(extra_ctrl or [])], capture_output=True, text=True, timeout=60)
-    out, err = plant.communicate(timeout=60)
-    assert plant.returncode == 0, err
-    assert ctrl.returncode == 0, ctrl.stderr
-    return json.loads(out.strip().splitlines()[-1]), json.loads(ctrl.stdout.strip()
-                                                                 .splitlines()[-1])
+    plant_args = ["plant_node", "--transport", transport, plant_side, ep, "--duration", "0",
+                  "--record", str(tmp / "plant.mcap"), "--rt-priority", "0", *prefix,
+                  *(extra_plant or [])]
+    ctrl_args = ["controller_node", "--transport", transport, ctrl_side, ep, "--duration",
+                 "0", "--record", str(tmp / "controller.mcap"), *prefix, *(extra_ctrl or [])]
+    first, second = (plant_args, ctrl_args) if plant_listens else (ctrl_args, plant_args)
+    nodes = [Node(first)]
+    try:
+        nodes[0].ready()
+        nodes.append(Node(second))
+        ctrl = nodes[1] if plant_listens else nodes[0]
+        plant = nodes[0] if plant_listens else nodes[1]
+        ctrl.until(lambda s: s.get("position_m") is not None)  # it has the plant's samples
+        time.sleep(seconds)
+        ctrl.signal(signal.SIGTERM)
+        ctrl_final = ctrl.final()
+        plant.signal(signal.SIGTERM)
+        return {"final": plant.final()}, {"final": ctrl_final}
+    finally:
+        for n in nodes:
+            n.stop()
 
 
 @pytest.mark.slow
@@ -72,17 +81,14 @@ def test_two_processes_track_the_square_pulse(tmp_path: Path, transport: str,
 def test_bus_recorder_records_the_frames_of_the_peers_it_joins(tmp_path: Path) -> None:
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
-    plant = subprocess.Popen([sys.executable, "-m", "plant_node", "--listen", ep,
-                              "--duration", "6", "--prefix", f"bus{port}/p",
-                              "--rt-priority", "0"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.0)
+    plant = Node(["plant_node", "--listen", ep, "--duration", "6", "--prefix", f"bus{port}/p",
+                  "--rt-priority", "0"]).ready()
     bus = subprocess.Popen([sys.executable, "-m", "hil.cli", "record-bus", "--connect", ep,
                             "--prefix", f"bus{port}", "--duration", "3",
                             "--record", str(tmp_path / "bus.mcap")],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out, err = bus.communicate(timeout=60)
-    plant.wait(timeout=60)
+    plant.wait()
     assert bus.returncode == 0, err
     assert json.loads(out.strip().splitlines()[-1])["final"]["frames"] > 1000
     state = read_tables(tmp_path / "bus.mcap")["/bus/state"]

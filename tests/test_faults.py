@@ -13,52 +13,46 @@ import json
 import re
 import signal
 import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import Node
 
+from hil import limits
+from hil.config import load_session
 from hil.recording.read import read_tables
 from hil.replay import watchdog_episodes
 from hil.transport import free_tcp_port
 
 pytestmark = pytest.mark.slow
 
-STALE_S = 0.5     # the plant's stale limit: 5 watchdog times
+STALE_S = limits.echo_max_age_s(load_session(env={}))  # the oldest echo a plant applies
 # A moving reference, so that a fault finds the valve open and a bump would show.
 MOVING = ["--profile", "sine:amplitude=0.04,offset=0.1,frequency=0.25"]
 
 
-def start(args: list[str]) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+def plant(ep: str, record: Path, transport: str = "tcp", *extra: str) -> Node:
+    """A plant that runs until stopped, ready (ticking) when this returns."""
+    return Node(["plant_node", "--transport", transport, "--listen", ep, "--duration", "0",
+                 "--record", str(record), "--rt-priority", "0", *extra]).ready()
 
 
-def plant(ep: str, seconds: float, record: Path, transport: str = "tcp",
-          *extra: str) -> subprocess.Popen[str]:
-    return start(["plant_node", "--transport", transport, "--listen", ep, "--duration",
-                  str(seconds), "--record", str(record), "--rt-priority", "0", *extra])
+def controller(ep: str, transport: str = "tcp", *extra: str) -> Node:
+    """A controller that runs until stopped, once it receives the plant's samples."""
+    return Node(["controller_node", "--transport", transport, "--connect", ep, "--duration",
+                 "0", *MOVING, *extra]).until(lambda s: s.get("position_m") is not None)
 
 
-def controller(ep: str, seconds: float, transport: str = "tcp",
-               *extra: str) -> subprocess.Popen[str]:
-    return start(["controller_node", "--transport", transport, "--connect", ep, "--duration",
-                  str(seconds), *MOVING, *extra])
+def final(node: Node) -> dict:
+    """Stop a node as compose or `hil lab` does (SIGTERM), and read its closing statistics."""
+    node.signal(signal.SIGTERM)
+    return node.final()
 
 
-def final(proc: subprocess.Popen[str], timeout: float = 60) -> dict:
-    out, err = proc.communicate(timeout=timeout)
-    assert proc.returncode == 0, err[-3000:]
-    return json.loads(out.strip().splitlines()[-1])["final"]
-
-
-def kill(proc: subprocess.Popen[str]) -> int:
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    return time.time_ns()
+def kill(node: Node) -> int:
+    return node.kill()
 
 
 class Outcome:
@@ -99,8 +93,8 @@ def no_stale_command_applied(record: Path, controller_record: Path) -> float:
     """The oldest sample any command answered, at the tick the valve took it up (s)."""
     state = read_tables(record)["/plant/state"]
     cmd = read_tables(controller_record)["/controller/command"]
-    seq = state["command_seq"]
-    taken = np.flatnonzero((seq > 0) & (np.diff(seq, prepend=-1) != 0))
+    seq = state["applied_seq"]
+    taken = np.flatnonzero((seq > 0) & (np.diff(seq, prepend=0) != 0))
     idx = np.searchsorted(cmd["seq"], seq[taken])
     assert np.all(cmd["seq"][idx] == seq[taken])
     age = (state["stamp_ns"][taken] - cmd["echo_stamp_ns"][idx]) / 1e9
@@ -110,33 +104,33 @@ def no_stale_command_applied(record: Path, controller_record: Path) -> float:
 def test_controller_killed_the_valve_closes_and_a_new_controller_takes_over(
         tmp_path: Path) -> None:
     ep = f"127.0.0.1:{free_tcp_port()}"
-    p = plant(ep, 10, tmp_path / "plant.mcap")
-    time.sleep(1.0)
-    first = controller(ep, 30)
+    p = plant(ep, tmp_path / "plant.mcap")
+    first = controller(ep)
     time.sleep(3.0)
     t_kill = kill(first)
     time.sleep(1.5)
-    second = controller(ep, 3)
+    second = controller(ep)
+    time.sleep(3.0)
     final(second)
     summary = final(p)
     out = Outcome(tmp_path / "plant.mcap", t_kill)
     out.check("controller killed")
     assert len(set(out.owners())) == 2  # the second controller drives the plant now
-    assert summary["watchdog_trips"] >= 2  # the first start (no controller yet) is not a trip
+    # the start (valve closed, no controller yet) is not a trip: every trip came after the kill
+    trips = out.events["stamp_ns"][out.events["kind"] == "watchdog_trip"]
+    assert summary["watchdog_trips"] == len(trips) >= 1 and (trips > t_kill).all()
 
 
 def test_controller_stopped_and_continued_takes_the_plant_back_bumplessly(
         tmp_path: Path) -> None:
     ep = f"127.0.0.1:{free_tcp_port()}"
-    p = plant(ep, 9, tmp_path / "plant.mcap")
-    time.sleep(1.0)
-    c = controller(ep, 7, "tcp", "--record", str(tmp_path / "controller.mcap"))
+    p = plant(ep, tmp_path / "plant.mcap")
+    c = controller(ep, "tcp", "--record", str(tmp_path / "controller.mcap"))
     time.sleep(3.0)
-    c.send_signal(signal.SIGSTOP)
-    t_stop = time.time_ns()
-    time.sleep(1.5)
-    c.send_signal(signal.SIGCONT)
-    t_cont = time.time_ns()
+    t_stop = c.signal(signal.SIGSTOP)
+    time.sleep(1.5)  # longer than the owner lapse: the plant is released meanwhile
+    t_cont = c.signal(signal.SIGCONT)
+    time.sleep(2.5)
     summary = final(c)
     final(p)
     out = Outcome(tmp_path / "plant.mcap", t_stop)
@@ -148,27 +142,26 @@ def test_controller_stopped_and_continued_takes_the_plant_back_bumplessly(
     print(f"controller stopped: oldest sample an applied command answered {oldest * 1e3:.0f} ms")
 
 
-def _netem(listen: str, connect: str, transport: str = "tcp", *extra: str):
-    return start(["netem", "--transport", transport, "--listen", listen, "--connect", connect,
-                  "--delay", "gamma:shape=2,scale=0.004,loc=0.004", "--duration", "30",
-                  "--rt-priority", "0", *extra])
+def _netem(listen: str, connect: str, transport: str = "tcp", *extra: str) -> Node:
+    return Node(["netem", "--transport", transport, "--listen", listen, "--connect", connect,
+                 "--delay", "gamma:shape=2,scale=0.004,loc=0.004", "--duration", "0",
+                 "--rt-priority", "0", *extra]).ready()
 
 
 def test_netem_killed_the_plant_is_safe_and_control_resumes_when_it_is_back(
         tmp_path: Path) -> None:
     ep_p, ep_n = f"127.0.0.1:{free_tcp_port()}", f"127.0.0.1:{free_tcp_port()}"
-    p = plant(ep_p, 11, tmp_path / "plant.mcap")
+    p = plant(ep_p, tmp_path / "plant.mcap")
     n = _netem(ep_n, ep_p)
-    time.sleep(1.0)
-    c = controller(ep_n, 9, "tcp", "--record", str(tmp_path / "controller.mcap"))
+    c = controller(ep_n, "tcp", "--record", str(tmp_path / "controller.mcap"))
     time.sleep(3.5)
     t_kill = kill(n)
     time.sleep(1.0)
     n2 = _netem(ep_n, ep_p)
+    time.sleep(3.0)
     summary = final(c)
     final(p)
-    n2.send_signal(signal.SIGTERM)
-    n2.communicate(timeout=30)
+    final(n2)
     out = Outcome(tmp_path / "plant.mcap", t_kill)
     out.check("netem killed")
     assert summary["link"]["reconnects"] >= 1 and summary["held"] > 10
@@ -189,19 +182,18 @@ def test_netem_partition_the_plant_is_safe_and_control_resumes(tmp_path: Path,
     z = "tcp/" if transport == "zenoh" else ""
     ep_p, ep_n = f"{z}127.0.0.1:{free_tcp_port()}", f"{z}127.0.0.1:{free_tcp_port()}"
     ctl = f"127.0.0.1:{free_tcp_port()}"
-    p = plant(ep_p, 10, tmp_path / "plant.mcap", transport)
+    p = plant(ep_p, tmp_path / "plant.mcap", transport)
     n = _netem(ep_n, ep_p, transport, "--control", ctl)
-    time.sleep(1.5)
     # on zenoh netem bridges the plant's prefix to its own (docs/netem.md)
     prefix = ["--prefix", "hil/session/netem"] if transport == "zenoh" else []
-    c = controller(ep_n, 8, transport, "--record", str(tmp_path / "controller.mcap"), *prefix)
+    c = controller(ep_n, transport, "--record", str(tmp_path / "controller.mcap"), *prefix)
     time.sleep(3.5)
     t_part = time.time_ns()
     reply = _send_control(ctl, {"partition_s": 1.0})
     assert reply["ok"], reply
+    time.sleep(4.0)
     summary = final(c)
     final(p)
-    n.send_signal(signal.SIGTERM)
     netem_final = final(n)
     out = Outcome(tmp_path / "plant.mcap", t_part)
     out.check(f"netem partition 1 s ({transport})")
@@ -214,13 +206,13 @@ def test_netem_partition_the_plant_is_safe_and_control_resumes(tmp_path: Path,
 def test_zenoh_a_second_controller_is_refused_then_takes_over_when_the_first_dies(
         tmp_path: Path) -> None:
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    p = plant(ep, 10, tmp_path / "plant.mcap", "zenoh")
-    time.sleep(1.0)
-    first = controller(ep, 30, "zenoh")
+    p = plant(ep, tmp_path / "plant.mcap", "zenoh")
+    first = controller(ep, "zenoh")
     time.sleep(2.0)
-    second = controller(ep, 6, "zenoh")
+    second = controller(ep, "zenoh")
     time.sleep(2.5)
     t_kill = kill(first)
+    time.sleep(3.5)  # the owner lapses (0.89 s), then the standby drives
     summary = final(second)
     final(p)
     out = Outcome(tmp_path / "plant.mcap", t_kill)
@@ -234,15 +226,18 @@ def test_zenoh_a_second_controller_is_refused_then_takes_over_when_the_first_die
     assert (rejected["kind"] == "frame_rejected").any()
 
 
-def test_plant_killed_the_controller_holds_and_reconnects_and_recover_restores_the_file(
+def test_plant_killed_the_controller_holds_and_reconnects_and_the_file_is_finished(
         tmp_path: Path) -> None:
     ep = f"127.0.0.1:{free_tcp_port()}"
-    ctrl = controller(ep, 9, "tcp", "--record", str(tmp_path / "controller.mcap"))
-    p = plant(ep, 30, tmp_path / "plant1.mcap")
+    p = plant(ep, tmp_path / "plant1.mcap")
+    ctrl = controller(ep, "tcp", "--record", str(tmp_path / "controller.mcap"))
     time.sleep(3.0)
+    first = ctrl.status()["plant_session"]
     t_kill = kill(p)
     time.sleep(1.0)
-    p2 = plant(ep, 4, tmp_path / "plant2.mcap")
+    p2 = plant(ep, tmp_path / "plant2.mcap")
+    ctrl.until(lambda s: s.get("plant_session") is not None and s["plant_session"] != first)
+    time.sleep(2.0)
     summary = final(ctrl)
     final(p2)
     assert summary["plant_sessions"] == 2       # it saw the new plant and started on it
@@ -252,15 +247,14 @@ def test_plant_killed_the_controller_holds_and_reconnects_and_recover_restores_t
     gaps = np.diff(cmd["stamp_ns"]) / 1e9
     assert gaps.max() > 0.8                     # no commands while there was no plant
     assert np.all(np.isfinite(cmd["i_term"]))
-    # The killed plant's recorder: `hil recover` rebuilds its file, gap-free to the last flush
-    rec = subprocess.run([sys.executable, "-m", "hil.cli", "recover", "--json", "-o",
-                          str(tmp_path / "plant1-fixed.mcap"), str(tmp_path / "plant1.mcap")],
-                         capture_output=True, text=True, timeout=120)
-    assert rec.returncode == 0, rec.stderr
-    state = read_tables(tmp_path / "plant1-fixed.mcap")["/plant/state"]
+    # The killed plant's recorder process saw it die, took what was in the ring and finished
+    # the file: readable as it is, gap-free up to the plant's last tick, the loss recorded.
+    tables = read_tables(tmp_path / "plant1.mcap")
+    state = tables["/plant/state"]
     assert np.all(np.diff(state["seq"]) == 1) and state["seq"][0] == 1
     lost_s = (t_kill - int(state["stamp_ns"][-1])) / 1e9
-    assert lost_s < 1.0  # the recorder flushes every 0.25 s
+    assert lost_s < 0.25  # what the plant had written when it died (its last ticks) is there
+    assert "producer_lost" in set(tables["/events"]["kind"])
     print(f"plant killed: controller held {summary['held']} periods, "
-          f"{summary['link']['reconnects']} reconnect(s), gap {gaps.max():.2f} s; recovered "
-          f"{len(state)} ticks, the last {lost_s * 1e3:.0f} ms before the kill lost")
+          f"{summary['link']['reconnects']} reconnect(s), gap {gaps.max():.2f} s; its file "
+          f"finished with {len(state)} ticks, {lost_s * 1e3:.0f} ms before the kill")

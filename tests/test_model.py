@@ -132,3 +132,25 @@ def test_bad_construction_is_a_clear_error() -> None:
         Cylinder(P, initial_position=0.5)
     with pytest.raises(ConfigError, match="substeps"):
         Cylinder(P, substeps=0)
+
+
+def test_the_compiled_tick_is_the_interpreted_tick() -> None:
+    """hil.hydraulics.kernel does the same arithmetic as the reference: equal to the bit over
+    a run that crosses the dead-zone, sticks, and hits both end stops."""
+    from hil.hydraulics import kernel
+
+    if not kernel.available():
+        pytest.skip("numba is not installed: the model runs interpreted")
+    params = HydraulicParams.load(None)
+    fast, ref = Cylinder(params, compiled=True), Cylinder(params, compiled=False)
+    assert fast.compiled and not ref.compiled
+    rng = np.random.default_rng(7)
+    commands = np.concatenate([np.repeat(rng.uniform(-1, 1, 300), 40), np.full(3000, 1.0),
+                               np.full(3000, -1.0), np.zeros(500), [np.nan, 2.0, -3.0]])
+    hit = set()
+    for u in commands:
+        a, b = fast.step(u), ref.step(u)
+        assert (a.position, a.velocity, a.load_pressure, a.spool) == \
+            (b.position, b.velocity, b.load_pressure, b.spool)
+        hit.add(round(a.position, 6))
+    assert 0.0 in hit and params.stroke in hit  # both end stops were exercised

@@ -50,39 +50,77 @@ def test_the_loop_tracks_the_reference_and_every_command_gives_an_rtt() -> None:
     assert plant.stats.rtt.count == ctrl.stats.commands
     # no network delay: the command sent after tick i is seen at tick i + 1, one tick later
     assert plant.stats.rtt.mean_ns == 500_000 and plant.stats.rtt.max_ns == 500_000
-    assert plant.stats.watchdog_trips == 0 and not plant._tripped
+    assert plant.stats.watchdog_trips == 0 and not plant.tripped
     assert plant.stats.overruns == 0
 
 
-def test_watchdog_closes_the_valve_and_reopens_when_commands_return() -> None:
+def test_watchdog_closes_the_valve_and_the_owner_reopens_it_bumplessly() -> None:
     session, clock, plant, ctrl, *_ = make_pair()
+    assert plant.limits["watchdog_s"] == 0.178  # derived from the default delay model
     run(plant, ctrl, 2000)  # 1 s: the pulse has started, the valve is open
-    assert plant._u != 0.0
-    run(plant, None, int(0.1 / 5e-4) + 2)  # controller silent for > 100 ms
-    assert plant._tripped and plant._u == 0.0 and plant.stats.watchdog_trips == 1
-    run(plant, ctrl, 40)
-    assert not plant._tripped and plant._u != 0.0
+    assert plant.valve != 0.0
+    owner = plant.owner
+    run(plant, None, int(plant.limits["watchdog_s"] / 5e-4) + 2)  # silent past the watchdog
+    assert plant.tripped and plant.valve == 0.0 and plant.stats.watchdog_trips == 1
+    assert plant.owner == owner  # the valve closed; the ownership lapses only much later
+    first = None
+    for _ in range(3):
+        run(plant, ctrl, 20)
+        if first is None and not plant.tripped:
+            first = plant.valve
+    assert not plant.tripped and plant.valve != 0.0
+    assert plant.stats.rejected["early_claim"] == 0 and plant.stats.owners == 1
+    # the controller tracked the closed valve: its first command reopens it from 0
+    assert first is not None and abs(first) < 0.05 and ctrl.stats.tracked_closed >= 1
+
+
+def test_the_owner_lapses_after_the_owner_lapse_time_and_a_new_claim_must_see_the_release(
+) -> None:
+    session, clock, plant, ctrl, *_ = make_pair()
+    run(plant, ctrl, 2000)
+    lapse_ticks = int(plant.limits["owner_lapse_s"] / 5e-4) + 2
+    run(plant, None, lapse_ticks)
+    assert plant.owner == 0 and plant.tripped
+    seq = plant.gate.free_since - 5  # a sample sent before the release
+    # A command that answers a sample from before the release is an early claim
+    old = wire.Command(seq=ctrl.stats.commands + 50, stamp_ns=1, u=0.5, echo_seq=seq,
+                       echo_stamp_ns=plant.gate.stamp_of(seq), session=plant.session_id,
+                       controller_id=ctrl.controller_id)
+    ctrl.link.send(old.encode())
+    plant.tick()
+    assert plant.stats.rejected["early_claim"] == 1, plant.stats.rejected
+    assert plant.owner == 0 and plant.valve == 0.0
+    run(plant, ctrl, 60)
+    assert plant.owner == ctrl.controller_id and plant.stats.owners == 2
 
 
 def _inject(link, frame_bytes: bytes) -> None:
     link.send(frame_bytes)
 
 
-def test_malformed_stale_and_foreign_commands_never_reach_the_valve() -> None:
+def test_malformed_stale_and_foreign_commands_never_reach_the_valve_nor_the_rtt() -> None:
     session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
     run(plant, ctrl, 2000)
-    u_before = plant._u
-    seq = plant._seq
-    good_echo = dict(echo_seq=seq, echo_stamp_ns=int(plant._stamps[seq % len(plant._stamps)]),
+    u_before = plant.valve
+    rtt_before = plant.stats.rtt.count
+    seq = plant.seq
+    old = seq - int(plant.limits["echo_max_age_s"] / 5e-4) - 10  # older than the echo limit
+    good_echo = dict(echo_seq=seq, echo_stamp_ns=plant.gate.stamp_of(seq),
                      controller_id=ctrl.controller_id)
+    applied = plant.gate.applied_seq
     bad = [
         wire.Command(seq=10_000, stamp_ns=1, u=1.0, echo_seq=seq, echo_stamp_ns=123,
                      session=plant.session_id),  # echoes a stamp this plant never sent
+        wire.Command(seq=10_004, stamp_ns=1, u=1.0, echo_seq=old,
+                     echo_stamp_ns=plant.gate.stamp_of(old), session=plant.session_id,
+                     controller_id=ctrl.controller_id),  # answers a sample too old
         wire.Command(seq=10_002, stamp_ns=1, u=1.0, **good_echo),  # no session id
         wire.Command(seq=10_001, stamp_ns=1, u=-1.0, session=plant.session_id ^ 1,
                      **good_echo),  # another session
         wire.Command(seq=1, stamp_ns=1, u=-1.0, session=plant.session_id,
                      **good_echo),  # older than the applied command
+        wire.Command(seq=applied, stamp_ns=1, u=-1.0, session=plant.session_id,
+                     **good_echo),  # the applied command's own seq again
         wire.Command(seq=10_003, stamp_ns=1, u=1.0, session=plant.session_id,
                      **(good_echo | {"controller_id": ctrl.controller_id ^ 1})),  # not the owner
     ]
@@ -92,22 +130,57 @@ def test_malformed_stale_and_foreign_commands_never_reach_the_valve() -> None:
     corrupt[20] ^= 0xFF
     ctrl_link.send(bytes(corrupt))
     plant.tick()
-    assert plant._u == u_before
+    assert plant.valve == u_before
+    assert plant.stats.rejected["unknown_echo"] == 1
     assert plant.stats.rejected["stale"] == 1
     assert plant.stats.rejected["session"] == 2
-    assert plant.stats.rejected["out_of_order"] == 1
+    assert plant.stats.rejected["out_of_order"] == 2
     assert plant.stats.rejected["not_owner"] == 1
     assert plant.stats.rejected["crc"] == 1
+    assert plant.stats.rtt.count == rtt_before  # only accepted commands give a round trip
+
+
+def test_a_duplicate_within_one_tick_is_out_of_order_not_accepted() -> None:
+    session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
+    run(plant, ctrl, 200)
+    accepted = plant.stats.accepted
+    seq = plant.seq
+    cmd = wire.Command(seq=plant.gate.applied_seq + 1, stamp_ns=1, u=0.2, echo_seq=seq,
+                       echo_stamp_ns=plant.gate.stamp_of(seq), session=plant.session_id,
+                       controller_id=ctrl.controller_id).encode()
+    for _ in range(30):
+        ctrl_link.send(cmd)
+    plant.tick()
+    assert plant.stats.accepted == accepted + 1
+    assert plant.stats.rejected["out_of_order"] == 29
+    assert plant.valve == 0.2
+
+
+def test_the_last_applied_seq_is_not_applied_again_after_the_owner_lapses() -> None:
+    session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
+    run(plant, ctrl, 2000)
+    applied = plant.gate.applied_seq
+    run(plant, None, int(plant.limits["owner_lapse_s"] / 5e-4) + 50)
+    assert plant.owner == 0
+    seq = plant.seq  # a sample after the release: the claim itself would be in time
+    again = wire.Command(seq=applied, stamp_ns=1, u=1.0, echo_seq=seq,
+                         echo_stamp_ns=plant.gate.stamp_of(seq), session=plant.session_id,
+                         controller_id=ctrl.controller_id)
+    for _ in range(20):
+        ctrl_link.send(again.encode())
+        plant.tick()
+    assert plant.valve == 0.0 and plant.owner == 0
+    assert plant.stats.rejected["out_of_order"] == 20
 
 
 def test_one_controller_drives_a_second_stands_by_and_takes_over_when_the_first_lapses() -> None:
     session, clock, plant, first, plant_link, ctrl_link = make_pair()
     run(plant, first, 2000)
-    assert plant._owner == first.controller_id and plant.stats.owners == 1
+    assert plant.owner == first.controller_id and plant.stats.owners == 1
     # A second controller on the same link: it sees the plant owned by the first
     second = ControllerNode(session, ctrl_link, ControllerConfig.load(None), clock)
     second.hello()
-    u_owner = plant._u
+    u_owner = plant.valve
     for _ in range(4):  # both controllers answer the same samples
         for _ in range(20):
             plant.tick()
@@ -118,22 +191,23 @@ def test_one_controller_drives_a_second_stands_by_and_takes_over_when_the_first_
         first.step()
         second.step()
     assert second._standby and second.stats.standby == 4
-    assert plant._owner == first.controller_id
+    assert plant.owner == first.controller_id
     assert plant.stats.rejected["not_owner"] >= 3
-    assert plant._u != 0.0 and abs(plant._u - u_owner) < 0.2  # the first one still drives
-    # The first goes silent: the watchdog releases the plant and the second takes it over
+    assert plant.valve != 0.0 and abs(plant.valve - u_owner) < 0.2  # the first one still drives
+    # The first goes silent: the watchdog closes the valve, its lapse releases the plant, and
+    # the second takes it over
     first_u = None
-    for _ in range(30):
+    for _ in range(int(plant.limits["owner_lapse_s"] / 0.01) + 10):
         for _ in range(20):
             plant.tick()
             clock.advance(0.0005)
-            if first_u is None and plant._owner == second.controller_id:
-                first_u = plant._u
+            if first_u is None and plant.owner == second.controller_id:
+                first_u = plant.valve
         second._take(ctrl_link.recv_latest())
         second.step()
     assert plant.stats.watchdog_trips == 1 and plant.stats.owners == 2
-    assert plant._owner == second.controller_id and not second._standby
-    assert not plant._tripped
+    assert plant.owner == second.controller_id and not second._standby
+    assert not plant.tripped
     # bumpless: its law tracked the valve while standing by, and the valve was closed
     assert first_u is not None and abs(first_u) < 0.01
 
@@ -142,8 +216,8 @@ def test_controller_holds_when_samples_stop_and_restarts_bumplessly_on_a_new_pla
     session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
     run(plant, ctrl, 2000)
     i_before = float(ctrl.law.state.integral)
-    # no samples for longer than stale_s (0.1 s): periods are held, no commands go out
-    clock.advance(150_000_000)
+    # no samples for longer than stale_s (the watchdog time): periods are held, nothing sent
+    clock.advance(int(ctrl.stale_ns + 10_000_000))
     sent = ctrl.stats.commands
     for _ in range(20):
         clock.advance(10_000_000)
@@ -151,7 +225,7 @@ def test_controller_holds_when_samples_stop_and_restarts_bumplessly_on_a_new_pla
     assert ctrl.stats.commands == sent and ctrl.stats.held == 20
     assert float(ctrl.law.state.integral) == i_before
     # a new plant session (a restarted plant): the law restarts from the reported valve state
-    plant.session_id ^= 0x5A5A
+    plant = PlantNode(session, plant_link, SimulatedCylinder(session), clock)
     run(plant, ctrl, 200)
     assert ctrl.stats.restarts == 2
 
@@ -211,7 +285,7 @@ def test_session_start_hello_and_version_mismatch() -> None:
     alien[2] = 9
     ctrl_link.send(bytes(alien))
     plant.tick()
-    assert plant.stats.rejected["version"] == 1 and plant._u == 0.0
+    assert plant.stats.rejected["version"] == 1 and plant.valve == 0.0
     assert 9 in plant._versions_seen
     # the controller stops with a clear error on a plant of another version
     bad_state = bytearray(wire.State(seq=1, stamp_ns=1, position_m=0.05).encode())

@@ -378,7 +378,7 @@ def test_writer_failure_is_reported_at_close(tmp_path: Path) -> None:
     def broken(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    rec._writer.add_message = broken  # what a full disk looks like to the writer thread
+    rec._sink._writer.add_message = broken  # what a full disk looks like to the writer thread
     rec.write("/events", example_message("/events"), publish_time_ns=1, sequence=0)
     assert rec.flush(timeout_s=30) is False  # returns as soon as the writer thread is gone
     with pytest.raises(RecordingError, match="No space left"):

@@ -96,7 +96,7 @@ def node_session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[s
             plant.write("/plant/state", {
                 "seq": i + 1, "stamp_ns": stamp, "position_m": float(position[i]),
                 "velocity_m_s": 0.0, "load_pressure_pa": 0.0, "spool": 0.0,
-                "valve_command": 0.1, "status": 0, "command_seq": i // ratio},
+                "valve_applied": 0.1, "status": 0, "applied_seq": i // ratio},
                 publish_time_ns=stamp, sequence=i + 1)
             overruns += bool(lateness[i] > TICK_NS)
             plant.write("/plant/timing", {

@@ -121,6 +121,9 @@ class Cylinder:
         Velocity scale of the regularised sign(v) of the ``rk4`` integrator (m/s).
     seed : int or None
         Seed of the sensor noise.
+    compiled : bool
+        One cylinder, semi-implicit: step with the compiled kernel (`hil.hydraulics.kernel`,
+        the same arithmetic) when numba is there. False: the interpreted reference.
     """
 
     def __init__(
@@ -134,6 +137,7 @@ class Cylinder:
         n: int | None = None,
         v_reg: float = 1e-4,
         seed: int | None = None,
+        compiled: bool = True,
     ) -> None:
         if integrator not in INTEGRATORS:
             raise ConfigError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
@@ -155,6 +159,34 @@ class Cylinder:
         self._ops = _ScalarOps if n is None else _ArrayOps
         self._rng = np.random.default_rng(seed)
         self.state = self._initial_state(initial_position)
+        self._kernel = None
+        if compiled and n is None and integrator == "semi-implicit":
+            from hil.hydraulics import kernel
+
+            if kernel.available():
+                kernel.warm()  # compile or load now: never inside a tick
+                self._kernel = kernel.step
+                self._kernel_state = np.zeros(4)
+                self._kernel_params = self._params_vector(kernel)
+
+    def _params_vector(self, kernel: Any) -> np.ndarray:
+        p, h = self.params, self.tick_s / self.substeps
+        v = np.zeros(kernel.N_PARAMS)
+        v[kernel.P_H] = h
+        v[kernel.P_DECAY] = math.exp(-h / p.valve_time_constant)
+        v[kernel.P_A], v[kernel.P_M] = p.mean_area, p.mass
+        v[kernel.P_PS], v[kernel.P_BETA] = p.supply_pressure, p.hydraulic_stiffness
+        v[kernel.P_K], v[kernel.P_DELTA] = p.flow_coefficient, p.overlap
+        v[kernel.P_STROKE], v[kernel.P_FC] = p.stroke, p.coulomb_force
+        v[kernel.P_DFS] = p.static_force - p.coulomb_force
+        v[kernel.P_VS], v[kernel.P_DS] = p.stribeck_velocity, p.stribeck_exponent
+        v[kernel.P_VISC] = 1.0 + h * p.viscous_friction / p.mass
+        return v
+
+    @property
+    def compiled(self) -> bool:
+        """True when `step` runs the compiled kernel."""
+        return self._kernel is not None
 
     def _initial_state(self, x0: float) -> CylinderState:
         if self.n is None:
@@ -172,7 +204,12 @@ class Cylinder:
             u = 0.0 if u != u else (-1.0 if u < -1.0 else 1.0 if u > 1.0 else float(u))
         else:
             u = np.clip(np.nan_to_num(np.asarray(u, dtype=float), nan=0.0), -1.0, 1.0)
-        if self.integrator == "semi-implicit":
+        if self._kernel is not None:
+            st, buf = self.state, self._kernel_state
+            buf[0], buf[1], buf[2], buf[3] = st.position, st.velocity, st.load_pressure, st.spool
+            self._kernel(buf, u, self.substeps, self._kernel_params)
+            st.position, st.velocity, st.load_pressure, st.spool = buf.tolist()
+        elif self.integrator == "semi-implicit":
             self._step_semi_implicit(u)
         else:
             self._step_rk4(u)

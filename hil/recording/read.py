@@ -343,11 +343,23 @@ def read_tables(
             raise RecordingError(f"{path}: a message on {topic} is not JSON: {exc}") from exc
         times = np.array(stamps, dtype=np.int64).reshape(-1, 3)
         order = np.argsort(times[:, 0], kind="stable")
+        columns = {name: col[order] for name, col in _columns(decoded).items()}
         tables[topic] = TopicTable(
             topic=topic,
             log_time_ns=times[order, 0],
             publish_time_ns=times[order, 1],
             sequence=times[order, 2],
-            columns={name: col[order] for name, col in _columns(decoded).items()},
+            columns=_renamed(topic, columns),
         )
     return tables
+
+
+def _renamed(topic: str, columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Files recorded before /plant/state took the wire's names (`valve_command`,
+    `command_seq` with -1 for none) read as files recorded since (`valve_applied`,
+    `applied_seq` with 0 for none)."""
+    if topic == "/plant/state" and "valve_command" in columns and "valve_applied" not in columns:
+        columns["valve_applied"] = columns.pop("valve_command")
+        if "command_seq" in columns:
+            columns["applied_seq"] = np.maximum(columns.pop("command_seq"), 0)
+    return columns

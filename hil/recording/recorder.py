@@ -1,15 +1,19 @@
-"""The MCAP recorder: a non-blocking `write()` for real-time loops, the file work on a thread.
+"""Writing MCAP files: a synchronous sink, and a non-blocking recorder on a thread.
 
-The caller's side of `write()` stamps the message with the recorder's clock and appends one
-tuple to a bounded deque; nothing else (no JSON, no locks, no I/O). A background thread drains
-the deque, JSON-encodes, adds the messages to the MCAP writer (chunking, zstd/lz4 compression)
-and every `flush_interval_s` closes the current chunk, flushes and fsyncs the file and records
-the recorder's own counters on `/recorder/stats`. A killed process therefore loses at most the
-last interval (plus what was still queued), and `hil recover` rebuilds an indexed file from
-what reached the disk.
+`McapSink` is the file side, used from one thread: it registers a channel per topic (json +
+jsonschema), JSON-encodes and adds each message, and at every checkpoint records the counters
+on `/recorder/stats` (and a `recorder_drop` event on `/events` when there are new drops),
+closes the current chunk, flushes and fsyncs. A killed process therefore loses at most what
+came after the last checkpoint, and `hil recover` rebuilds an indexed file from what reached
+the disk. The recorder process behind the nodes' shared-memory rings
+(`hil.recording.service`) drives a sink directly.
 
-When the deque is full, `write()` returns False and counts the message as dropped; the count
-goes into the file (`/recorder/stats`, and a `recorder_drop` event on `/events`).
+`Recorder` is for code that is not real time (the simulator, tools, tests): `write()` stamps
+the message with the recorder's clock and appends one tuple to a bounded deque (no JSON, no
+locks, no I/O); a background thread drains the deque into a sink and checkpoints every
+`flush_interval_s`. When the deque is full, `write()` returns False and counts the drop. The
+real-time nodes do not use it: a Python thread that encodes JSON holds the GIL their tick needs
+(docs/recording.md); they write to a `hil.recording.ring` instead.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from hil import __version__
 from hil.clock import Clock, SystemClock
 from hil.errors import ConfigError, RecordingError
 from hil.recording import topics as _topics
+from hil.recording.messages import MESSAGES, Message
 
 log = logging.getLogger(__name__)
 
@@ -50,11 +55,6 @@ COMPRESSIONS = {
 }
 
 _UINT32 = 0xFFFFFFFF
-# The writer thread sleeps briefly every _YIELD_EVERY messages (about 0.4 ms of work) so that a
-# real-time thread waking up gets the GIL at once instead of after the interpreter's switch
-# interval (5 ms by default); it costs the writer about a tenth of its throughput.
-_YIELD_EVERY = 32
-_YIELD_S = 20e-6
 
 
 @dataclass(frozen=True)
@@ -181,8 +181,177 @@ def software_metadata(node: str) -> dict[str, str]:
     }
 
 
+class McapSink:
+    """The file side of a recording, used from one thread.
+
+    Parameters
+    ----------
+    path
+        The MCAP file to write (overwritten; parent directories are created).
+    node
+        Name of the recording node (in `/recorder/stats` and the `software` metadata).
+    schemas
+        Topic -> JSON Schema of every channel to register at `open()`.
+    compression, chunk_size
+        Chunk compression ("zstd", "lz4", "none") and the uncompressed size at which a chunk is
+        closed early.
+    clock
+        Stamps the sink's own messages (`/recorder/stats`, drop events): its `wall_ns`.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, node: str,
+                 schemas: Mapping[str, Mapping[str, Any]], compression: str = "zstd",
+                 chunk_size: int = 1 << 20, clock: Clock | None = None) -> None:
+        if not isinstance(node, str) or not node:
+            raise ConfigError(f"node must be a non-empty string, got {node!r}")
+        if compression not in COMPRESSIONS:
+            raise ConfigError(
+                f"compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}"
+            )
+        if not isinstance(chunk_size, int) or chunk_size < 1024:
+            raise ConfigError(f"chunk_size must be an integer >= 1024 bytes, got {chunk_size!r}")
+        self.path = Path(path)
+        self.node = node
+        self.compression = compression
+        self._chunk_size = chunk_size
+        self._clock = clock if clock is not None else SystemClock()
+        self.schemas: dict[str, dict[str, Any]] = {k: dict(v) for k, v in schemas.items()}
+        self.written: dict[str, int] = dict.fromkeys(self.schemas, 0)
+        self.failed: dict[str, int] = dict.fromkeys(self.schemas, 0)
+        self._file: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self._stats_seq = 0
+        self._event_seq = 0
+        self._dropped_reported = 0
+
+    def open(self) -> McapSink:
+        """Create the file; write the header, every schema and channel, and the `software`
+        metadata. Raises `RecordingError` if the file cannot be created."""
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")  # noqa: SIM115 - closed by finish()
+        except OSError as exc:
+            raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
+        self._writer = Writer(self._file, chunk_size=self._chunk_size,
+                              compression=COMPRESSIONS[self.compression])
+        self._writer.start(profile="", library=f"hydraulic-hil {__version__}")
+        for name, schema in self.schemas.items():
+            self._register_channel(name, schema)
+        self._writer.add_metadata(_topics.METADATA_SOFTWARE, software_metadata(self.node))
+        self._file.flush()
+        return self
+
+    def register(self, name: str, schema: dict[str, Any]) -> None:
+        """Add a channel (a topic beyond those given at construction)."""
+        if name in self._channels:
+            return
+        self.schemas[name] = schema
+        self.written.setdefault(name, 0)
+        self.failed.setdefault(name, 0)
+        if self._writer is not None:
+            self._register_channel(name, schema)
+
+    def _register_channel(self, name: str, schema: dict[str, Any]) -> None:
+        assert self._writer is not None
+        schema_id = self._writer.register_schema(
+            name=_topics.schema_name(name, schema),
+            encoding=SchemaEncoding.JSONSchema,
+            data=json.dumps(schema).encode(),
+        )
+        self._channels[name] = self._writer.register_channel(
+            topic=name, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+        )
+
+    def add(self, topic: str, log_time: int, publish_time: int, sequence: int,
+            message: Mapping[str, Any]) -> bool:
+        """Encode and add one message; False (counted in `failed`, logged once per topic)
+        when it cannot be recorded (a type JSON does not know, a bad stamp or sequence)."""
+        assert self._writer is not None
+        try:
+            # Checked before add_message: a bad field must not leave half a record behind.
+            publish_time = operator.index(publish_time)
+            if not 0 <= publish_time < 1 << 64:
+                raise ValueError(f"publish_time_ns {publish_time} out of range")
+            sequence = operator.index(sequence) & _UINT32
+            data = encode_message(message)
+        except (TypeError, ValueError) as exc:
+            self.failed[topic] += 1
+            if self.failed[topic] == 1:
+                log.error("cannot record a message on %s (%s); counting failures", topic, exc)
+            return False
+        self._writer.add_message(channel_id=self._channels[topic], log_time=log_time,
+                                 data=data, publish_time=publish_time, sequence=sequence)
+        self.written[topic] += 1
+        return True
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        assert self._writer is not None
+        self._writer.add_metadata(name, dict(data))
+
+    def event(self, kind: str, detail: str, count: int = 1) -> None:
+        """The recorder's own event on `/events` (source "recorder")."""
+        now = self._clock.wall_ns()
+        self._own("/events", {"seq": self._event_seq, "stamp_ns": now, "source": "recorder",
+                              "kind": kind, "detail": detail, "count": count}, self._event_seq)
+        self._event_seq += 1
+
+    def _own(self, topic: str, message: dict[str, Any], seq: int) -> None:
+        assert self._writer is not None
+        self._writer.add_message(channel_id=self._channels[topic], log_time=message["stamp_ns"],
+                                 data=encode_message(message), publish_time=message["stamp_ns"],
+                                 sequence=seq & _UINT32)
+        self.written[topic] += 1
+
+    def checkpoint(self, dropped: Mapping[str, int], *, queued: int = 0,
+                   sync: bool = True) -> None:
+        """Record new drops and the counters, close the chunk, flush and fsync.
+
+        `dropped` holds the totals so far per topic (what the caller's queue or ring refused).
+        """
+        now = self._clock.wall_ns()
+        total_dropped = sum(dropped.values())
+        if total_dropped > self._dropped_reported:
+            new = total_dropped - self._dropped_reported
+            per_topic = ", ".join(f"{t}: {n}" for t, n in dropped.items() if n)
+            self.event("recorder_drop", f"{new} messages dropped since the last report "
+                                        f"(queue or ring full); totals {per_topic}", new)
+            self._dropped_reported = total_dropped
+        self._own("/recorder/stats", {
+            "seq": self._stats_seq, "stamp_ns": now, "node": self.node,
+            "written": sum(self.written.values()), "dropped": total_dropped,
+            "dropped_by_topic": {t: n for t, n in dropped.items() if n},
+            "failed": sum(self.failed.values()), "queued": queued}, self._stats_seq)
+        self._stats_seq += 1
+        if sync:
+            assert self._writer is not None
+            self._writer.flush()
+            self._sync()
+
+    def _sync(self) -> None:
+        assert self._file is not None
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def finish(self, dropped: Mapping[str, int], *, queued: int = 0) -> None:
+        """A last checkpoint, then the summary and footer; closes the file."""
+        try:
+            self.checkpoint(dropped, queued=queued, sync=False)
+            assert self._writer is not None
+            self._writer.finish()
+            self._sync()
+        finally:
+            self.close_file()
+
+    def close_file(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
 class Recorder:
-    """Record messages to an MCAP file without blocking the caller.
+    """Record messages to an MCAP file without blocking the caller (not for real-time loops:
+    the writer thread runs Python code that holds the GIL).
 
     Parameters
     ----------
@@ -212,6 +381,7 @@ class Recorder:
     --------
     >>> with Recorder("run.mcap", node="plant") as rec:            # doctest: +SKIP
     ...     rec.write("/link/rtt", {...}, publish_time_ns=t, sequence=n)
+    ...     rec.channel("/link/rtt").write(seq, stamp_ns, rtt_s, command_seq)
     """
 
     def __init__(
@@ -225,25 +395,18 @@ class Recorder:
         compression: str = "zstd",
         chunk_size: int = 1 << 20,
     ):
-        if not isinstance(node, str) or not node:
-            raise ConfigError(f"node must be a non-empty string, got {node!r}")
         if not isinstance(queue_size, int) or isinstance(queue_size, bool) or queue_size < 1:
             raise ConfigError(f"queue_size must be a positive integer, got {queue_size!r}")
         if not isinstance(flush_interval_s, int | float) or not 0 < flush_interval_s <= 60:
             raise ConfigError(f"flush_interval_s must be in (0, 60] s, got {flush_interval_s!r}")
-        if compression not in COMPRESSIONS:
-            raise ConfigError(
-                f"compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}"
-            )
-        if not isinstance(chunk_size, int) or chunk_size < 1024:
-            raise ConfigError(f"chunk_size must be an integer >= 1024 bytes, got {chunk_size!r}")
-        self.path = Path(path)
+        self._clock = clock if clock is not None else SystemClock()
+        self._sink = McapSink(path, node=node, schemas=_topics.TOPICS, compression=compression,
+                              chunk_size=chunk_size, clock=self._clock)
+        self.path = self._sink.path
         self.node = node
         self.compression = compression
         self.queue_size = queue_size
         self.flush_interval_s = float(flush_interval_s)
-        self._chunk_size = chunk_size
-        self._clock = clock if clock is not None else SystemClock()
         # The system clock's wall_ns is time.time_ns: call it directly, one call less per write.
         self._wall_ns: Callable[[], int] = (
             time.time_ns if type(self._clock) is SystemClock else self._clock.wall_ns
@@ -254,17 +417,9 @@ class Recorder:
         self._state = "new"  # new -> open -> closing -> closed
         self._dropped: dict[str, int] = dict.fromkeys(self._schemas, 0)
         self._drop_lock = threading.Lock()
-        self._written: dict[str, int] = dict.fromkeys(self._schemas, 0)
-        self._failed: dict[str, int] = dict.fromkeys(self._schemas, 0)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
-        self._file: IO[bytes] | None = None
-        self._writer: Writer | None = None
-        self._channels: dict[str, int] = {}
-        self._stats_seq = 0
-        self._event_seq = 0
-        self._dropped_reported = 0
 
     # -- caller side ---------------------------------------------------------------------------
 
@@ -303,6 +458,15 @@ class Recorder:
             raise ConfigError(f"unknown topic {topic!r}: register it first (register_topic)")
         return self._refuse(topic)
 
+    def channel(self, topic: str) -> _Channel:
+        """A writer of one declared message type (`hil.recording.messages`): its
+        `write(*values)` takes the field values in order, as a ring's channel does."""
+        message = MESSAGES.get(topic)
+        if message is None:
+            raise ConfigError(f"{topic!r} is not a declared message type; known: "
+                              f"{sorted(MESSAGES)}")
+        return _Channel(self, message)
+
     def _refuse(self, topic: str) -> bool:
         if topic not in self._schemas:
             raise ConfigError(f"unknown topic {topic!r}: register it first (register_topic)")
@@ -326,8 +490,7 @@ class Recorder:
             if existing != checked:
                 raise ConfigError(f"topic {name} is already registered with another schema")
             return
-        for counters in (self._dropped, self._written, self._failed):
-            counters.setdefault(name, 0)
+        self._dropped.setdefault(name, 0)
         # The registration reaches the writer thread before any message on the topic can.
         self._queue.append(_Control("topic", (name, checked)))
         self._schemas[name] = checked
@@ -380,9 +543,9 @@ class Recorder:
     def stats(self) -> RecorderStats:
         """A snapshot of the counters."""
         return RecorderStats(
-            written=dict(self._written),
+            written=dict(self._sink.written),
             dropped=dict(self._dropped),
-            failed=dict(self._failed),
+            failed=dict(self._sink.failed),
             queued=len(self._queue),
         )
 
@@ -402,21 +565,7 @@ class Recorder:
         """
         if self._state != "new":
             raise RecordingError(f"recorder for {self.path} was already started")
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")  # noqa: SIM115 - closed by the writer thread
-        except OSError as exc:
-            raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
-        self._writer = Writer(
-            self._file,
-            chunk_size=self._chunk_size,
-            compression=COMPRESSIONS[self.compression],
-        )
-        self._writer.start(profile="", library=f"hydraulic-hil {__version__}")
-        for name, schema in self._schemas.items():
-            self._register_channel(name, schema)
-        self._writer.add_metadata(_topics.METADATA_SOFTWARE, software_metadata(self.node))
-        self._file.flush()
+        self._sink.open()
         self._state = "open"
         self._accepting = True
         self._thread = threading.Thread(
@@ -474,22 +623,12 @@ class Recorder:
 
     # -- writer thread -------------------------------------------------------------------------
 
-    def _register_channel(self, name: str, schema: dict[str, Any]) -> None:
-        assert self._writer is not None
-        schema_id = self._writer.register_schema(
-            name=_topics.schema_name(name, schema),
-            encoding=SchemaEncoding.JSONSchema,
-            data=json.dumps(schema).encode(),
-        )
-        self._channels[name] = self._writer.register_channel(
-            topic=name, message_encoding=MessageEncoding.JSON, schema_id=schema_id
-        )
-
     def _run(self) -> None:
         # The flush cadence is real time (it bounds what a crash loses on disk); the injected
         # clock only stamps the messages.
         poll_s = min(0.02, self.flush_interval_s / 4)
         next_flush = time.monotonic() + self.flush_interval_s
+        sink = self._sink
         try:
             while True:
                 stopping = self._stop.is_set() if self._queue else self._stop.wait(poll_s)
@@ -498,137 +637,45 @@ class Recorder:
                 self._drain(next_flush)
                 now = time.monotonic()
                 if now >= next_flush:
-                    self._checkpoint()
+                    sink.checkpoint(self._dropped, queued=len(self._queue))
                     next_flush = now + self.flush_interval_s
             self._drain(None)
             self._count_leftovers()
-            self._checkpoint(sync=False)
-            assert self._writer is not None
-            self._writer.finish()
-            self._sync()
+            sink.finish(self._dropped)
         except BaseException as exc:  # recorded, re-raised by close(); the loop must not hang
             self._error = exc
             self._accepting = False
             log.error("recorder for %s failed: %s", self.path, exc)
         finally:
-            if self._file is not None:
-                try:
-                    self._file.close()
-                except OSError as exc:
-                    self._error = self._error or exc
+            try:
+                sink.close_file()
+            except OSError as exc:
+                self._error = self._error or exc
 
     def _drain(self, deadline: float | None) -> None:
         queue = self._queue
-        writer = self._writer
-        assert writer is not None
-        channels = self._channels
-        written = self._written
+        add = self._sink.add
         n = 0
         while queue:
             item = queue.popleft()
             if type(item) is _Control:
                 self._control(item)
                 continue
-            topic, log_time, publish_time, sequence, message = item
-            try:
-                # Checked before add_message: a bad field must not leave half a record behind.
-                publish_time = operator.index(publish_time)
-                if not 0 <= publish_time < 1 << 64:
-                    raise ValueError(f"publish_time_ns {publish_time} out of range")
-                sequence = operator.index(sequence) & _UINT32
-                data = encode_message(message)
-            except (TypeError, ValueError) as exc:
-                self._failed[topic] += 1
-                if self._failed[topic] == 1:
-                    log.error("cannot record a message on %s (%s); counting failures", topic, exc)
-                continue
-            writer.add_message(
-                channel_id=channels[topic],
-                log_time=log_time,
-                data=data,
-                publish_time=publish_time,
-                sequence=sequence,
-            )
-            written[topic] += 1
+            add(*item)
             n += 1
-            if n % _YIELD_EVERY == 0:
-                time.sleep(_YIELD_S)
             # Check the time now and then so a backlog does not delay the periodic flush.
             if deadline is not None and n % 512 == 0 and time.monotonic() >= deadline:
                 return
 
     def _control(self, item: _Control) -> None:
-        assert self._writer is not None
         if item.kind == "topic":
-            name, schema = item.payload
-            if name not in self._channels:
-                self._register_channel(name, schema)
+            self._sink.register(*item.payload)
         elif item.kind == "metadata":
-            name, data = item.payload
-            self._writer.add_metadata(name, data)
+            self._sink.add_metadata(*item.payload)
         elif item.kind == "flush":
-            self._checkpoint()
+            self._sink.checkpoint(self._dropped, queued=len(self._queue))
             if item.done is not None:
                 item.done.set()
-
-    def _own_message(self, topic: str, message: dict[str, Any], seq: int) -> None:
-        assert self._writer is not None
-        self._writer.add_message(
-            channel_id=self._channels[topic],
-            log_time=message["stamp_ns"],
-            data=encode_message(message),
-            publish_time=message["stamp_ns"],
-            sequence=seq & _UINT32,
-        )
-        self._written[topic] += 1
-
-    def _checkpoint(self, sync: bool = True) -> None:
-        """Record drops and counters, close the chunk, flush and fsync."""
-        now = self._wall_ns()
-        dropped = dict(self._dropped)
-        total_dropped = sum(dropped.values())
-        if total_dropped > self._dropped_reported:
-            new = total_dropped - self._dropped_reported
-            per_topic = ", ".join(f"{t}: {n}" for t, n in dropped.items() if n)
-            self._own_message(
-                "/events",
-                {
-                    "seq": self._event_seq,
-                    "stamp_ns": now,
-                    "source": "recorder",
-                    "kind": "recorder_drop",
-                    "detail": f"queue full ({self.queue_size}): {new} messages dropped since "
-                    f"the last report; totals {per_topic}",
-                    "count": new,
-                },
-                self._event_seq,
-            )
-            self._event_seq += 1
-            self._dropped_reported = total_dropped
-        self._own_message(
-            "/recorder/stats",
-            {
-                "seq": self._stats_seq,
-                "stamp_ns": now,
-                "node": self.node,
-                "written": sum(self._written.values()),
-                "dropped": total_dropped,
-                "dropped_by_topic": {t: n for t, n in dropped.items() if n},
-                "failed": sum(self._failed.values()),
-                "queued": len(self._queue),
-            },
-            self._stats_seq,
-        )
-        self._stats_seq += 1
-        if sync:
-            assert self._writer is not None
-            self._writer.flush()
-            self._sync()
-
-    def _sync(self) -> None:
-        assert self._file is not None
-        self._file.flush()
-        os.fsync(self._file.fileno())
 
     def _count_leftovers(self) -> None:
         # A write() racing close() can append after the final drain: count it as dropped.
@@ -639,6 +686,20 @@ class Recorder:
                     self._dropped[item[0]] += 1
                 elif item.done is not None:
                     item.done.set()
+
+
+class _Channel:
+    """`Recorder.channel(topic)`: one declared message type, values in field order."""
+
+    __slots__ = ("_recorder", "message", "_topic")
+
+    def __init__(self, recorder: Recorder, message: Message) -> None:
+        self._recorder, self.message, self._topic = recorder, message, message.topic
+
+    def write(self, *values: Any) -> bool:
+        msg = self.message.as_dict(values)
+        return self._recorder.write(self._topic, msg, publish_time_ns=msg["stamp_ns"],
+                                    sequence=msg["seq"])
 
 
 def install_signal_handlers(

@@ -22,6 +22,7 @@ import importlib
 import threading
 from abc import ABC, abstractmethod
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from importlib.metadata import entry_points
 from typing import Any, ClassVar, Literal
@@ -55,7 +56,11 @@ class LinkCounters:
     reconnects : int
         Connections (re-)established after the first one.
     refused : int
-        Connection attempts refused (a second client while one is connected).
+        Connection attempts refused (a second client while one is connected, or a client
+        that never proved it holds the key).
+    unadmitted : int
+        Frames from connections that had not been admitted yet (`Link.set_admission`),
+        never returned to the caller.
     """
 
     sent: int = 0
@@ -65,6 +70,7 @@ class LinkCounters:
     rejected: int = 0
     reconnects: int = 0
     refused: int = 0
+    unadmitted: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -84,6 +90,9 @@ class Link(ABC):
     name: ClassVar[str] = "abstract"
     #: True if every frame `send` accepts reaches a connected peer (no silent drops)
     lossless: bool = True
+    #: True if the back-end runs threads of its own that a caller's `send` or `recv` may wait
+    #: for: a real-time loop then runs it in a helper process (`hil.transport.process`)
+    threaded: ClassVar[bool] = False
 
     def __init__(self, role: str):
         if role not in ROLES:
@@ -91,6 +100,9 @@ class Link(ABC):
         self.role: str = role
         self.counters = LinkCounters()
         self._closed = False
+        #: how many peers this link has had so far (each new connection or matched peer
+        #: adds one): a node sends its HELLO to each new peer before anything else
+        self.peers = 0
 
     # --- what a back-end implements -------------------------------------------------------
 
@@ -120,6 +132,15 @@ class Link(ABC):
         """True while a peer is there to exchange frames with."""
 
     # --- shared behaviour -----------------------------------------------------------------
+
+    def set_admission(self, admit: Callable[[bytes], bool] | None) -> None:  # noqa: B027
+        """Require a new peer to prove itself before it holds the link: back-ends with a
+        single peer slot (tcp) hold a new connection apart, send it nothing and return none
+        of its frames until one passes `admit` (docs/protocol.md, P-23); the others, where
+        nobody holds a slot, ignore it."""
+
+    def drop_peer(self, reason: str) -> None:  # noqa: B027 - a no-op without a connection
+        """End the connection to the current peer (tcp: close it, freeing the slot)."""
 
     def vouch(self) -> None:  # noqa: B027 - a no-op unless the back-end has a peer slot
         """The caller found the peer's latest frame valid (decoded, authenticated, its own

@@ -61,6 +61,7 @@ class LoopbackLink(Link):
         if self._ever_connected:
             self.counters.reconnects += 1
         self._ever_connected = True
+        self.peers += 1
 
     @property
     def connected(self) -> bool:

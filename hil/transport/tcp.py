@@ -8,11 +8,17 @@ with one `poll`, in the caller's thread, so a frame reaches the caller with no t
 - Framing: the stream is cut into frames by their header (magic and length field,
   `hil.wire.frame_length`), whatever the read boundaries. Bytes that do not start a frame are
   skipped up to the next magic and counted once per garbage run in `rejected`.
-- Server: one client at a time. A second one is accepted and closed at once (`refused`, and a
-  warning in the log); when the client goes away the next one is accepted. A client the node
-  has not vouched for (`Link.vouch`: a valid frame) for `idle_s` only holds the slot (it sends
-  nothing, garbage, or frames without the key, or it vanished without a FIN): the next client
-  to connect replaces it.
+- Server: one client at a time. With admission (`Link.set_admission`, what the nodes use), a
+  new connection holds no slot: it is a candidate that is read but sent nothing, and none of
+  its frames reach the caller, until one passes the admission test (it decodes and carries a
+  valid tag for the session key). It then takes the slot if the slot is free or its client
+  has not been vouched for (`Link.vouch`: the node found a frame of it valid and applied it)
+  for `idle_s`; a proven candidate waits for that (it replaces a half-open connection as soon
+  as that goes idle). At most `max_candidates` wait; a new one pushes out the oldest, and one
+  that proves nothing within `admit_timeout_s` is closed (`refused`). So clients that connect
+  and reconnect without the key never keep a keyed client out. Without admission the first
+  client holds the slot, a second one is refused, and one idle for `idle_s` is replaced by
+  the next to connect.
 - Client: a non-blocking connect; on failure or loss it retries with exponential backoff
   (`backoff_initial_s` doubling up to `backoff_max_s`), counted in `reconnects`.
 - TCP_NODELAY on both ends. `send` never waits: when the socket buffer is full, the unsent
@@ -89,6 +95,9 @@ class TcpLink(Link):
     max_pending : int
         Received frames kept for the caller; beyond it the oldest are discarded (default
         65536).
+    max_candidates, admit_timeout_s : int, float
+        Server with admission: connections waiting to prove themselves (default 4), and how
+        long one may take (default 2 s).
     """
 
     name: ClassVar[str] = "tcp"
@@ -97,7 +106,8 @@ class TcpLink(Link):
                  backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
                  connect_timeout_s: float = 1.0, send_timeout_s: float = 0.05,
                  max_pending: int = 65536, idle_s: float = 1.0,
-                 accept_interval_s: float = 0.1, **options: Any):
+                 accept_interval_s: float = 0.1, max_candidates: int = 4,
+                 admit_timeout_s: float = 2.0, **options: Any):
         if options:
             raise ConfigError(f"tcp link: unknown option(s) {sorted(options)}")
         super().__init__(role)
@@ -123,6 +133,12 @@ class TcpLink(Link):
                               "> 0")
         self._idle_s = idle_s
         self._vouched = 0.0  # monotonic time of the last `vouch` (or of the connection)
+        if max_candidates < 1 or admit_timeout_s <= 0:
+            raise ConfigError("tcp link: max_candidates must be >= 1 and admit_timeout_s > 0")
+        self._max_candidates = max_candidates
+        self._admit_timeout = admit_timeout_s
+        self._admit: Any = None  # Link.set_admission's test; None: first come holds the slot
+        self._candidates: list[_Candidate] = []
         if accept_interval_s <= 0:
             raise ConfigError(f"tcp link: accept_interval_s={accept_interval_s} must be > 0")
         self._accept_interval = accept_interval_s
@@ -191,6 +207,13 @@ class TcpLink(Link):
 
     def vouch(self) -> None:
         self._vouched = time.monotonic()
+
+    def set_admission(self, admit: Any) -> None:
+        self._admit = admit
+
+    def drop_peer(self, reason: str) -> None:
+        if self._sock is not None:
+            self._lost(reason)
 
     def send(self, frame: bytes) -> None:
         self._check_outgoing(frame)
@@ -354,6 +377,12 @@ class TcpLink(Link):
                 self._accept()
             elif sock is self._pending:
                 self._finish_connect(ev)
+            else:
+                cand = next((c for c in self._candidates if c.sock is sock), None)
+                if cand is not None:
+                    self._read_candidate(cand)
+        if self._candidates:
+            self._admit_candidates()
         if self._pending is not None and time.monotonic() >= self._pending_deadline:
             self._connect_failed(f"timed out after {self._connect_timeout} s")
 
@@ -382,6 +411,75 @@ class TcpLink(Link):
         if lost:
             self._lost(lost)
 
+    # --- admission (server) -----------------------------------------------------------------
+
+    def _read_candidate(self, cand: _Candidate) -> None:
+        """Read what a candidate sent; remember the newest frame that passes the test."""
+        gone = False
+        while True:
+            try:
+                data = cand.sock.recv(_READ_SIZE)
+            except BlockingIOError:
+                break
+            except OSError:
+                gone = True
+                break
+            if not data:
+                gone = True
+                break
+            cand.buf += data
+            if len(cand.buf) > 4 * wire.MAX_FRAME_SIZE + _READ_SIZE:
+                del cand.buf[:-4 * wire.MAX_FRAME_SIZE]  # a flood: keep the tail only
+            if len(data) < _READ_SIZE:
+                break
+        for frame in _cut(cand.buf):
+            if self._admit(frame):
+                cand.proof = frame
+            else:
+                self.counters.unadmitted += 1
+        if gone:
+            self._drop_candidate(cand, refused=cand.proof is None)
+
+    def _admit_candidates(self) -> None:
+        now = time.monotonic()
+        for cand in list(self._candidates):
+            if cand.proof is None and now - cand.since > self._admit_timeout:
+                self._drop_candidate(cand, refused=True)
+        proven = [c for c in self._candidates if c.proof is not None]
+        if not proven:
+            return
+        idle = now - self._vouched
+        if self._sock is not None and idle <= self._idle_s:
+            return  # the client in the slot is working: the proven candidate waits
+        cand = proven[-1]  # the newest proof
+        self._candidates.remove(cand)
+        self._unwatch(cand.sock)
+        if self._sock is not None:
+            self._lost(f"replaced by {cand.peer}, which proved the key: nothing valid from "
+                       f"the client for {idle:.1f} s")
+            log.warning("tcp %s link: a client that proved the key replaced one idle for "
+                        "%.1f s", self.role, idle)
+        self._adopt(cand.sock, cand.peer)
+        self._buf += cand.buf
+        self._deliver(cand.proof)
+        if self._buf:
+            self._cut_frames()
+
+    def _drop_candidate(self, cand: _Candidate, *, refused: bool) -> None:
+        if cand in self._candidates:
+            self._candidates.remove(cand)
+        self._unwatch(cand.sock)
+        cand.sock.close()
+        if refused:
+            self._count_refused(cand.peer, "it proved nothing")
+
+    def _count_refused(self, peer: Any, why: str) -> None:
+        self.counters.refused += 1
+        n = self.counters.refused
+        if n & (n - 1) == 0:  # the 1st, 2nd, 4th, ...: counted, not a log line each
+            log.warning("tcp %s link: refused %s, %s (%d refused so far)", self.role, peer,
+                        why, n)
+
     def _adopt(self, sock: socket.socket, peer: Any) -> None:
         _tune(sock)
         if self._listener is not None:
@@ -395,6 +493,7 @@ class TcpLink(Link):
         if self._ever_connected:
             self.counters.reconnects += 1
         self._ever_connected = True
+        self.peers += 1
         self._vouched = time.monotonic()
         self._backoff = self._backoff_initial
         log.info("tcp %s link connected to %s", self.role, peer)
@@ -408,6 +507,14 @@ class TcpLink(Link):
             except OSError as e:  # e.g. EMFILE: keep serving the current client
                 log.warning("tcp %s link: accept failed: %s", self.role, e)
                 return
+            if self._admit is not None:  # a candidate until it proves itself
+                _tune(sock)
+                if len(self._candidates) >= self._max_candidates:
+                    oldest = self._candidates[0]
+                    self._drop_candidate(oldest, refused=oldest.proof is None)
+                self._candidates.append(_Candidate(sock, peer, time.monotonic()))
+                self._watch(sock, _POLL_IN)
+                continue
             idle = time.monotonic() - self._vouched
             if self._sock is not None and idle > self._idle_s:
                 self._lost(f"replaced by {peer}: nothing valid from the client for "
@@ -418,11 +525,7 @@ class TcpLink(Link):
                 self._adopt(sock, peer)
             else:
                 sock.close()
-                self.counters.refused += 1
-                n = self.counters.refused
-                if n & (n - 1) == 0:  # the 1st, 2nd, 4th, ...: counted, not a log line each
-                    log.warning("tcp %s link: refused %s, a client is already connected "
-                                "(%d refused so far)", self.role, peer, n)
+                self._count_refused(peer, "a client is already connected")
 
     def _start_connect(self) -> None:
         sock = socket.socket(self._family, socket.SOCK_STREAM)
@@ -474,8 +577,38 @@ class TcpLink(Link):
             self._watch(self._listener, _POLL_IN)  # the slot is free: accept at once
 
     def _close(self) -> None:
+        for cand in list(self._candidates):
+            self._drop_candidate(cand, refused=False)
         for sock in (self._sock, self._pending, self._listener):
             if sock is not None:
                 self._unwatch(sock)
                 sock.close()
         self._sock = self._pending = self._listener = None
+
+
+class _Candidate:
+    """A connection that has not proved itself yet (server with admission)."""
+
+    __slots__ = ("sock", "peer", "since", "buf", "proof")
+
+    def __init__(self, sock: socket.socket, peer: Any, since: float) -> None:
+        self.sock, self.peer, self.since = sock, peer, since
+        self.buf = bytearray()
+        self.proof: bytes | None = None  # the newest frame that passed the test
+
+
+def _cut(buf: bytearray) -> list[bytes]:
+    """Cut the complete frames off the front of `buf` (garbage skipped)."""
+    frames = []
+    while len(buf) >= wire.PREFIX_SIZE:
+        try:
+            n = wire.frame_length(buf[:wire.PREFIX_SIZE])
+        except FrameError:
+            j = buf.find(wire.MAGIC, 1)
+            del buf[:j if j > 0 else len(buf)]
+            continue
+        if len(buf) < n:
+            break
+        frames.append(bytes(buf[:n]))
+        del buf[:n]
+    return frames

@@ -144,6 +144,7 @@ class ZenohLink(Link):
     """
 
     name: ClassVar[str] = "zenoh"
+    threaded: ClassVar[bool] = True  # a put waits on zenoh's runtime threads
 
     def __init__(self, role: str, *, listen: str | list[str] | None = None,
                  connect: str | list[str] | None = None, mode: str = "peer",
@@ -231,6 +232,7 @@ class ZenohLink(Link):
                 if self._matched_once:
                     self.counters.reconnects += 1
                 self._matched_once = True
+                self.peers += 1
             self._was_matched = event.matching
         return self._was_matched
 
