@@ -1,4 +1,5 @@
-"""docs/protocol.md cannot drift from the code: its layout tables and hex examples are checked.
+"""docs/protocol.md cannot drift from the code: its layout tables, hex examples and C
+declarations are checked.
 
 Regenerate the blocks with ``.venv/bin/python tests/test_wire_doc.py`` and paste them in.
 """
@@ -114,6 +115,28 @@ def _header_rows() -> list:
     return [r for r in table(wire.FrameType.STATE) if r[0] < wire.HEADER_SIZE]
 
 
+def doc_c_declarations() -> str:
+    m = re.search(r"<!-- generated: c-declarations -->\n```c\n(.*?)```", DOC.read_text(), re.S)
+    assert m, "docs/protocol.md has no '<!-- generated: c-declarations -->' block"
+    return m.group(1).strip("\n")
+
+
+def test_c_declarations_match_the_code() -> None:
+    assert doc_c_declarations() == wire.c_declarations(), f"regenerate: python {__file__}"
+
+
+def test_c_declarations_name_every_field() -> None:
+    """Every layout field is a struct member under its Python name (no `reserved` standing in
+    for `owner` or `controller_id`, the defect of the hand-written struct this replaced)."""
+    text = wire.c_declarations()
+    for ftype in wire.FrameType:
+        body = re.search(rf"typedef struct {{\n([^}}]*)\n}} hil_{ftype.name.lower()}_t;", text,
+                         re.S)
+        assert body, ftype
+        members = re.findall(r"^\s+\w+\s+(\w+)(?:\[\d+\])?;", body.group(1), re.M)
+        assert members == [f for _, _, _, f in wire.layout(ftype)]
+
+
 def test_sizes_quoted_in_the_doc() -> None:
     text = DOC.read_text()
     for ftype, size in wire.FRAME_SIZES.items():
@@ -123,3 +146,4 @@ def test_sizes_quoted_in_the_doc() -> None:
 if __name__ == "__main__":
     for n in EXAMPLES:
         print(f"<!-- example: {n} -->\n```text\n{dump(n)}\n```\n")
+    print(f"<!-- generated: c-declarations -->\n```c\n{wire.c_declarations()}\n```")
