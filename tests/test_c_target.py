@@ -1,0 +1,478 @@
+"""The C reference target (targets/c/): an outside engineer's board built from the docs.
+
+Built with the strict C99 line of targets/c/README.md into pytest's tmp dir. The codec is
+compared with hil.wire in both directions and on corpora of bad frames (fixed and generated):
+same fields, same bytes, same rejection reason. The header's generated block must be
+`wire.c_declarations()`.
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+import select
+import shutil
+import struct
+import subprocess
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hil import wire
+from hil.errors import FrameError, FrameVersionError
+
+ROOT = Path(__file__).resolve().parents[1]
+C_DIR = ROOT / "targets" / "c"
+CC = shutil.which("cc") or shutil.which("gcc")
+CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
+BEGIN = '/* BEGIN GENERATED: python -c "from hil import wire; print(wire.c_declarations())" */'
+END = "/* END GENERATED */"
+
+KEY = bytes(range(32))
+OTHER_KEY = bytes(range(1, 33))
+SESSION = 0x5EED0001
+
+
+def build(out: Path, name: str, *sources: str, extra: tuple[str, ...] = ()) -> Path:
+    if CC is None:
+        pytest.skip("no C compiler on PATH (cc or gcc): the C target cannot be built")
+    exe = out / name
+    run = subprocess.run([CC, *CFLAGS, *extra, "-o", str(exe), *(str(C_DIR / s) for s in sources)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    return exe
+
+
+@pytest.fixture(scope="module")
+def codec_bin(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build(tmp_path_factory.mktemp("ctarget"), "test_hil_wire", "test_hil_wire.c",
+                 "hil_wire.c")
+
+
+class Filter:
+    """One `test_hil_wire decode|encode` process, asked one line at a time (it flushes per
+    line); every read is bounded by a timeout so a hung process fails the test."""
+
+    def __init__(self, exe: Path, *args: str) -> None:
+        self.proc = subprocess.Popen([str(exe), *args], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, bufsize=1)
+
+    def ask(self, line: str, timeout_s: float = 10.0) -> str:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        assert ready, f"no answer from {self.proc.args} within {timeout_s} s"
+        answer = self.proc.stdout.readline()
+        assert answer, f"{self.proc.args} exited ({self.proc.poll()})"
+        return answer.strip()
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def c_filters(codec_bin: Path) -> Iterator[dict[str, Filter]]:
+    """Decoders with the options a plant uses (key, verify, its session) and a keyless one, and
+    encoders with and without the key."""
+    filters = {"decode-keyed": Filter(codec_bin, "decode", KEY.hex(), "--session", str(SESSION)),
+               "decode-keyless": Filter(codec_bin, "decode", "-"),
+               "encode-keyed": Filter(codec_bin, "encode", KEY.hex()),
+               "encode-keyless": Filter(codec_bin, "encode", "-")}
+    try:
+        yield filters
+    finally:
+        for f in filters.values():
+            f.close()
+
+
+# --- the records the filter speaks -----------------------------------------------------------
+
+def _bits(x: float) -> int:
+    return struct.unpack("<Q", struct.pack("<d", x))[0]
+
+
+def raw_fields(data: bytes) -> tuple[str, dict[str, int | str]]:
+    """Every field of a frame straight from its bytes, by `wire.layout`, in the filter's
+    notation: integers as ints, doubles as their bit pattern, byte arrays as hex."""
+    ftype = wire.FrameType(data[3])
+    out: dict[str, int | str] = {}
+    for offset, size, ctype, name in wire.layout(ftype):
+        raw = data[offset:offset + size]
+        if ctype.startswith("uint8_t["):
+            out[name] = raw.hex()
+        elif ctype == "double":
+            out[name] = struct.unpack("<Q", raw)[0]
+        else:
+            fmt = {"uint8_t": "<B", "uint16_t": "<H", "uint32_t": "<I", "uint64_t": "<Q",
+                   "int64_t": "<q"}[ctype]
+            out[name] = struct.unpack(fmt, raw)[0]
+    return ftype.name.lower(), out
+
+
+def parse_ok(answer: str) -> tuple[str, dict[str, int | str]]:
+    """`ok TYPE name=value ...` from the C decoder, typed like `raw_fields`."""
+    word, kind, *tokens = answer.split()
+    assert word == "ok", answer
+    ctypes = {name: ctype for _, _, ctype, name in wire.layout(wire.FrameType[kind.upper()])}
+    out: dict[str, int | str] = {}
+    for tok in tokens:
+        name, value = tok.split("=")
+        ctype = ctypes[name]
+        out[name] = value if ctype.startswith("uint8_t[") else int(
+            value, 16 if ctype == "double" else 10)
+    assert list(out) == list(ctypes), "fields missing or out of layout order"
+    return kind, out
+
+
+def record(frame: wire.Frame) -> str:
+    """A frame dataclass as the C encoder's input line (absent channels: NaN bits)."""
+    kind = frame.TYPE.name.lower()
+    values: dict[str, int | float] = {"seq": frame.seq, "session": frame.session,
+                                      "stamp_ns": frame.stamp_ns}
+    if isinstance(frame, wire.State):
+        channels = 0
+        for name, bit in (("velocity_m_s", wire.CHANNEL_VELOCITY),
+                          ("load_pressure_pa", wire.CHANNEL_LOAD_PRESSURE),
+                          ("spool", wire.CHANNEL_SPOOL), ("valve_applied", wire.CHANNEL_VALVE)):
+            v = getattr(frame, name)
+            channels |= bit if v is not None else 0
+            values[name] = math.nan if v is None else v
+        values.update(position_m=frame.position_m, status=frame.status,
+                      applied_seq=frame.applied_seq, channels=channels, owner=frame.owner)
+    elif isinstance(frame, wire.Command):
+        values.update(u=frame.u, echo_seq=frame.echo_seq, controller_id=frame.controller_id,
+                      echo_stamp_ns=frame.echo_stamp_ns)
+    else:
+        values.update(role=frame.role, proto_min=frame.proto_min, proto_max=frame.proto_max,
+                      period_ns=frame.period_ns, nonce=frame.nonce)
+    parts = [kind] + [f"{k}={_bits(v):016x}" if isinstance(v, float) else f"{k}={v}"
+                      for k, v in values.items()]
+    return " ".join(parts)
+
+
+def py_verdict(data: bytes, key: bytes | None, session: int | None = None,
+               verify: bool | None = None) -> str:
+    """What hil.wire says, in the C filter's words (`ok` or `reject REASON ...`)."""
+    try:
+        wire.decode(data, key, verify=verify, session=session)
+    except FrameVersionError as e:
+        return f"reject version peer_version={e.peer_version}"
+    except FrameError as e:
+        return f"reject {e.reason}"
+    return "ok"
+
+
+def c_verdict(answer: str) -> str:
+    return "ok" if answer.startswith("ok ") else answer
+
+
+# --- the header and the self-test -------------------------------------------------------------
+
+def test_header_block_is_the_generated_declarations() -> None:
+    text = (C_DIR / "hil_wire.h").read_text()
+    assert text.count(BEGIN) == 1 and text.count(END) == 1, "markers missing or repeated"
+    block = text.split(BEGIN, 1)[1].split(END, 1)[0].strip("\n")
+    assert block == wire.c_declarations(), \
+        'regenerate: python -c "from hil import wire; print(wire.c_declarations())"'
+
+
+def test_self_test_passes(codec_bin: Path) -> None:
+    run = subprocess.run([str(codec_bin)], capture_output=True, text=True, timeout=30)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "RFC 4231 case 7" in run.stdout and "all passed" in run.stdout
+    assert "FAIL" not in run.stdout
+
+
+def test_the_docs_examples_decode_in_c(c_filters: dict[str, Filter]) -> None:
+    from test_wire_doc import EXAMPLES
+
+    for name, (frame, key) in EXAMPLES.items():
+        data = frame.encode(key)
+        f = c_filters["decode-keyed" if key else "decode-keyless"]
+        assert parse_ok(f.ask(data.hex())) == raw_fields(data), name
+        enc = c_filters["encode-keyed" if key else "encode-keyless"].ask(record(frame))
+        assert enc == f"ok {data.hex()}", name
+
+
+# --- Python -> C and C -> Python ------------------------------------------------------------
+
+u32 = st.integers(1, 2**32 - 1)
+u32_0 = st.integers(0, 2**32 - 1)
+stamps = st.integers(0, 2**63 - 1)
+finite = st.floats(allow_nan=False, allow_infinity=False)
+unit = st.floats(-1.0, 1.0, allow_nan=False)
+optional = st.none() | finite
+states = st.builds(wire.State, seq=u32, stamp_ns=stamps, position_m=finite,
+                   status=st.integers(0, wire.STATUS_ALL), applied_seq=u32_0,
+                   velocity_m_s=optional, load_pressure_pa=optional, spool=st.none() | unit,
+                   valve_applied=st.none() | unit, session=u32_0, owner=u32_0)
+commands = st.builds(wire.Command, seq=u32, stamp_ns=stamps, u=unit, session=u32_0,
+                     controller_id=u32, echo_seq=st.just(0), echo_stamp_ns=st.just(0)) | \
+    st.builds(wire.Command, seq=u32, stamp_ns=stamps, u=unit, echo_seq=u32,
+              echo_stamp_ns=stamps, session=u32_0, controller_id=u32)
+hellos = st.builds(wire.Hello, seq=u32, stamp_ns=stamps,
+                   role=st.sampled_from([wire.ROLE_PLANT, wire.ROLE_CONTROLLER]),
+                   period_ns=u32, nonce=st.integers(0, 2**64 - 1), session=u32_0,
+                   proto_min=st.just(1), proto_max=st.integers(1, 255))
+frames = states | commands | hellos
+keys = st.sampled_from([None, KEY])
+FAST = settings(max_examples=300, deadline=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@FAST
+@given(frame=frames, key=keys)
+def test_python_frames_decode_in_c_to_the_same_fields(c_filters: dict[str, Filter],
+                                                      frame: wire.Frame,
+                                                      key: bytes | None) -> None:
+    data = frame.encode(key)
+    f = c_filters["decode-keyless"] if key is None else \
+        c_filters["decode-keyed"]
+    answer = f.ask(data.hex())
+    if key is not None and not isinstance(frame, wire.Hello) and frame.session != SESSION:
+        assert answer == "reject session"  # the keyed filter expects the plant's session
+        return
+    kind, fields = parse_ok(answer)
+    assert (kind, fields) == raw_fields(data)
+    assert fields["seq"] == frame.seq and fields["session"] == frame.session
+
+
+@FAST
+@given(frame=frames, key=keys)
+def test_c_frames_are_the_python_bytes(c_filters: dict[str, Filter], frame: wire.Frame,
+                                       key: bytes | None) -> None:
+    answer = c_filters["encode-keyless" if key is None else "encode-keyed"].ask(record(frame))
+    assert answer.startswith("ok "), answer
+    data = bytes.fromhex(answer[3:])
+    assert data == frame.encode(key)  # byte for byte, tag and CRC included
+    assert wire.decode(data, key) == frame
+
+
+def test_c_encoder_refuses_what_python_refuses(c_filters: dict[str, Filter]) -> None:
+    enc = c_filters["encode-keyless"]
+    refused = {
+        "command seq=1 stamp_ns=1 u=7ff8000000000000 controller_id=5": "value",  # NaN u
+        "command seq=1 stamp_ns=1 u=3ff8000000000000 controller_id=5": "value",  # u = 1.5
+        "command seq=1 stamp_ns=1 u=0 controller_id=0": "value",
+        "command seq=0 stamp_ns=1 u=0 controller_id=5": "value",
+        "command seq=1 stamp_ns=1 u=0 controller_id=5 echo_stamp_ns=3": "value",
+        "state seq=1 stamp_ns=1 position_m=7ff0000000000000 velocity_m_s=7ff8000000000000 "
+        "load_pressure_pa=7ff8000000000000 spool=7ff8000000000000 "
+        "valve_applied=7ff8000000000000": "value",  # +Inf position
+        "state seq=1 stamp_ns=1 channels=0": "value",  # absent channels must be NaN, not 0
+        "hello seq=1 stamp_ns=1 role=3 proto_min=1 proto_max=1 period_ns=1": "value",
+    }
+    for line, reason in refused.items():
+        assert enc.ask(line) == f"reject {reason}", line
+    assert c_filters["encode-keyless"].ask("command seq=1 stamp_ns=1 u=0 controller_id=5") \
+        .startswith("ok ")
+
+
+# --- bad frames: the same reason from both decoders ------------------------------------------
+
+def reseal(data: bytes | bytearray, key: bytes | None = None) -> bytes:
+    """Recompute the tag (with `key`, setting FLAG_AUTH) and the CRC of a patched frame, so
+    that a later check is the one that sees the patch."""
+    b = bytearray(data)
+    n = len(b)
+    if key is not None:
+        b[6] |= wire.FLAG_AUTH
+        b[n - 20:n - 4] = hmac.digest(key, bytes(b[:n - 20]), "sha256")[:16]
+    b[n - 4:] = struct.pack("<I", zlib.crc32(bytes(b[:n - 4])))
+    return bytes(b)
+
+
+def patch(data: bytes, ftype: wire.FrameType, field: str, value: bytes,
+          key: bytes | None = None) -> bytes:
+    offset, size, _, _ = next(r for r in wire.layout(ftype) if r[3] == field)
+    assert len(value) == size
+    b = bytearray(data)
+    b[offset:offset + size] = value
+    return reseal(b, key)
+
+
+def _d(x: float) -> bytes:
+    return struct.pack("<d", x)
+
+
+def _u32(x: int) -> bytes:
+    return struct.pack("<I", x)
+
+
+def corpus() -> list[tuple[str, bytes, bytes | None, str]]:
+    """(name, frame, key, the reason hil.wire gives): every rejection reason at least once."""
+    S, C, H = wire.FrameType.STATE, wire.FrameType.COMMAND, wire.FrameType.HELLO
+    cmd = wire.Command(seq=7, stamp_ns=10**18, u=0.5, echo_seq=3, echo_stamp_ns=10**18 - 5,
+                       session=SESSION, controller_id=0xC0DE0042)
+    state = wire.State(seq=9, stamp_ns=10**18, position_m=0.1, velocity_m_s=0.0,
+                       valve_applied=0.2, session=SESSION, owner=1)
+    hello = wire.Hello(seq=1, stamp_ns=10**18, role=wire.ROLE_PLANT, period_ns=500_000,
+                       nonce=99, session=SESSION)
+    c0, ck, s0, h0 = cmd.encode(None), cmd.encode(KEY), state.encode(None), hello.encode(None)
+    v2 = bytearray(ck)
+    v2[2] = 2
+    v2_hello = bytearray(h0)
+    v2_hello[2] = 2
+    unknown_type = bytearray(c0)
+    unknown_type[3] = 9
+    cases = [
+        ("good command", c0, None, "ok"),
+        ("good signed command", ck, KEY, "ok"),
+        ("good state", s0, None, "ok"),
+        ("good hello", h0, None, "ok"),
+        ("empty", b"", None, "size"),
+        ("10 bytes", c0[:10], None, "size"),
+        ("truncated command", c0[:-1], None, "size"),
+        ("truncated to the minimum", c0[:44], None, "size"),
+        ("oversized command", c0 + b"\x00", None, "size"),
+        ("513 bytes", c0 + bytes(445), None, "size"),
+        ("length field of a state", patch(c0, C, "length", struct.pack("<H", 100)), None, "size"),
+        ("bad magic", b"XL" + c0[2:], None, "magic"),
+        ("v2 frame", reseal(v2, KEY), KEY, "version"),
+        ("v2 hello keyless", reseal(v2_hello), None, "version"),
+        ("v0 frame", reseal(bytes([*c0[:2], 0, *c0[3:]])), None, "version"),
+        ("unknown type", reseal(unknown_type), None, "type"),
+        ("bit flip", c0[:30] + bytes([c0[30] ^ 1]) + c0[31:], None, "crc"),
+        ("crc of another frame", c0[:-4] + s0[-4:], None, "crc"),
+        ("unknown flag", patch(c0, C, "flags", struct.pack("<H", 2)), None, "flags"),
+        ("tag without flag", patch(c0, C, "tag", b"\x01" * 16), None, "flags"),
+        ("flag on a zero tag", patch(c0, C, "flags", struct.pack("<H", 1)), None, "flags"),
+        ("unknown status bit", patch(s0, S, "status", _u32(0x20)), None, "flags"),
+        ("unknown channel bit", patch(s0, S, "channels", _u32(0x10 | 0x9)), None, "flags"),
+        ("hello reserved", patch(h0, H, "reserved", b"\x01"), None, "flags"),
+        ("unsigned with a key", c0, KEY, "auth"),
+        ("wrong key", cmd.encode(OTHER_KEY), KEY, "auth"),
+        ("forged tag", patch(ck, C, "tag", b"\x55" * 16), KEY, "auth"),
+        ("wrong session", wire.Command(seq=7, stamp_ns=1, u=0.0, session=SESSION + 1,
+                                       controller_id=5).encode(KEY), KEY, "session"),
+        ("NaN u", patch(c0, C, "u", _d(math.nan)), None, "value"),
+        ("+Inf u", patch(c0, C, "u", _d(math.inf)), None, "value"),
+        ("-Inf u", patch(c0, C, "u", _d(-math.inf)), None, "value"),
+        ("u 1.5", patch(c0, C, "u", _d(1.5)), None, "value"),
+        ("u just past -1", patch(c0, C, "u", _d(math.nextafter(-1.0, -2.0))), None, "value"),
+        ("NaN u signed", patch(ck, C, "u", _d(math.nan), KEY), KEY, "value"),
+        ("controller_id 0", patch(c0, C, "controller_id", _u32(0)), None, "value"),
+        ("controller_id 0 signed", patch(ck, C, "controller_id", _u32(0), KEY), KEY, "value"),
+        ("seq 0", patch(c0, C, "seq", _u32(0)), None, "value"),
+        ("negative stamp", patch(c0, C, "stamp_ns", struct.pack("<q", -1)), None, "value"),
+        ("echo stamp without echo seq", patch(c0, C, "echo_seq", _u32(0)), None, "value"),
+        ("negative echo stamp", patch(c0, C, "echo_stamp_ns", struct.pack("<q", -5)), None,
+         "value"),
+        ("NaN position", patch(s0, S, "position_m", _d(math.nan)), None, "value"),
+        ("absent channel not NaN", patch(s0, S, "spool", _d(0.0)), None, "value"),
+        ("present channel NaN", patch(s0, S, "velocity_m_s", _d(math.nan)), None, "value"),
+        ("present channel Inf", patch(s0, S, "velocity_m_s", _d(-math.inf)), None, "value"),
+        ("valve_applied 2", patch(s0, S, "valve_applied", _d(2.0)), None, "value"),
+        ("role 3", patch(h0, H, "role", b"\x03"), None, "value"),
+        ("proto range 2..3", patch(patch(h0, H, "proto_max", b"\x03"), H, "proto_min", b"\x02"),
+         None, "value"),
+        ("proto_min 0", patch(h0, H, "proto_min", b"\x00"), None, "value"),
+        ("period 0", patch(h0, H, "period_ns", _u32(0)), None, "value"),
+        # the order of the checks: each pair fails two of them, the earlier one wins
+        ("short and bad magic", b"XL" + c0[2:20], None, "size"),
+        ("bad magic and v2", b"XL\x02" + c0[3:], None, "magic"),
+        ("v2 and unknown type", reseal(bytes([*c0[:2], 2, 9, *c0[4:]])), None, "version"),
+        ("unknown type and wrong size", reseal(bytes([*s0[:3], 9, *s0[4:]])), None, "type"),
+        ("wrong size and bad crc", c0[:-1], None, "size"),
+        ("bad crc and unknown flag", patch(c0, C, "flags", struct.pack("<H", 2))[:-4] + b"\0" * 4,
+         None, "crc"),
+        ("unknown flag and wrong tag", patch(ck, C, "flags", struct.pack("<H", 3)), KEY, "flags"),
+        ("wrong tag and wrong session", patch(ck, C, "session", _u32(1)), KEY, "auth"),
+        ("tag without flag and wrong session",
+         patch(patch(c0, C, "tag", b"\x01" * 16), C, "session", _u32(1)), None, "flags"),
+        ("wrong session and NaN u", patch(wire.Command(
+            seq=7, stamp_ns=1, u=0.0, session=SESSION + 1, controller_id=5).encode(KEY), C, "u",
+            _d(math.nan), KEY), KEY, "session"),
+        ("seq 0 and an unknown status bit",
+         patch(patch(s0, S, "seq", _u32(0)), S, "status", _u32(0x40)), None, "value"),
+        ("unknown status bit and NaN position",
+         patch(patch(s0, S, "status", _u32(0x40)), S, "position_m", _d(math.nan)), None,
+         "flags"),
+        ("unknown channel bit and NaN position",
+         patch(patch(s0, S, "channels", _u32(0x40)), S, "position_m", _d(math.nan)), None,
+         "flags"),
+        ("hello reserved and role 0", patch(patch(h0, H, "reserved", b"\x07"), H, "role", b"\0"),
+         None, "flags"),
+        ("negative stamp and hello reserved",
+         patch(patch(h0, H, "stamp_ns", struct.pack("<q", -1)), H, "reserved", b"\x01"), None,
+         "value"),
+    ]
+    return cases
+
+
+CORPUS = corpus()
+
+
+@pytest.mark.parametrize(("frame", "key", "reason"), [c[1:] for c in CORPUS],
+                         ids=[c[0] for c in CORPUS])
+def test_bad_frames_get_the_same_reason(codec_bin: Path, frame: bytes, key: bytes | None,
+                                        reason: str) -> None:
+    session = SESSION if key is not None else None
+    expected = py_verdict(frame, key, session)
+    assert expected.split(" peer_version")[0] == ("ok" if reason == "ok" else f"reject {reason}")
+    args = ["decode", key.hex() if key else "-"] + (["--session", str(session)] if session
+                                                    else [])
+    run = subprocess.run([str(codec_bin), *args], input=frame.hex() + "\n", capture_output=True,
+                         text=True, timeout=30)
+    assert run.returncode == 0, run.stderr
+    assert c_verdict(run.stdout.strip()) == expected
+
+
+def test_corpus_covers_every_reason() -> None:
+    reasons = {c[3] for c in CORPUS}
+    assert reasons == {"ok", "size", "magic", "version", "type", "crc", "flags", "auth",
+                       "session", "value"}
+
+
+# A generated corpus: valid frames with fields overwritten by arbitrary bytes (NaN and ±Inf
+# doubles among them), resealed or not, re-signed or not, cut or extended.
+SPECIALS = [_d(x) for x in (math.nan, math.inf, -math.inf, -0.0, 1.0, -1.0, 1.0000000000000002)]
+
+
+@st.composite
+def mutated(draw: st.DrawFn) -> tuple[bytes, bool]:
+    frame = draw(frames)
+    keyed = draw(st.booleans())
+    data = bytearray(frame.encode(KEY if keyed else None))
+    rows = wire.layout(frame.TYPE)
+    for _ in range(draw(st.integers(0, 4))):
+        offset, size, ctype, _ = draw(st.sampled_from(rows))
+        if ctype == "double" and draw(st.booleans()):
+            value = draw(st.sampled_from(SPECIALS))
+        elif ctype != "double" and draw(st.booleans()):  # the edges of an integer field
+            value = draw(st.sampled_from([0, 1, 2, 3, 0x10, 0x20, 0x40, 2**(8 * size) - 1])) \
+                .to_bytes(size, "little")
+        else:
+            value = draw(st.binary(min_size=size, max_size=size))
+        data[offset:offset + size] = value
+    how = draw(st.sampled_from(["reseal", "resign", "raw"]))
+    if how == "resign":
+        data = bytearray(reseal(data, KEY))
+    elif how == "reseal":
+        data = bytearray(reseal(data))
+    cut = draw(st.sampled_from([None, None, None, "short", "long"]))
+    if cut == "short":
+        data = data[:draw(st.integers(0, len(data) - 1))]
+    elif cut == "long":
+        data += draw(st.binary(min_size=1, max_size=8))
+    return bytes(data), keyed
+
+
+@settings(max_examples=1000, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(case=mutated())
+def test_generated_bad_frames_get_the_same_reason(c_filters: dict[str, Filter],
+                                                  case: tuple[bytes, bool]) -> None:
+    data, _ = case
+    keyed = c_verdict(c_filters["decode-keyed"].ask(data.hex()))
+    assert keyed == py_verdict(data, KEY, SESSION)
+    keyless = c_filters["decode-keyless"].ask(data.hex())
+    assert c_verdict(keyless) == py_verdict(data, None)
+    if keyless.startswith("ok "):
+        assert parse_ok(keyless) == raw_fields(data)
