@@ -9,21 +9,31 @@ same fields, same bytes, same rejection reason. The header's generated block mus
 from __future__ import annotations
 
 import hmac
+import json
 import math
+import os
+import secrets
 import select
 import shutil
+import signal
+import socket
 import struct
 import subprocess
+import sys
+import time
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hil import wire
 from hil.errors import FrameError, FrameVersionError
+from hil.recording.read import read_tables
+from hil.transport import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 C_DIR = ROOT / "targets" / "c"
@@ -476,3 +486,272 @@ def test_generated_bad_frames_get_the_same_reason(c_filters: dict[str, Filter],
     assert c_verdict(keyless) == py_verdict(data, None)
     if keyless.startswith("ok "):
         assert parse_ok(keyless) == raw_fields(data)
+
+
+# --- the plant target against real processes -------------------------------------------------
+
+PYTHON_CONTROLLER = [sys.executable, "-m", "controller_node", "--transport", "tcp"]
+
+
+@pytest.fixture(scope="module")
+def plant_bin(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build(tmp_path_factory.mktemp("ctarget"), "example_plant", "example_plant.c",
+                 "hil_wire.c")
+
+
+def test_plant_builds_as_plain_posix(tmp_path: Path) -> None:
+    """Without the Linux extras (CPU pinning, timer slack) it is POSIX.1-2008 and C99 only."""
+    build(tmp_path, "example_plant_posix", "example_plant.c", "hil_wire.c",
+          extra=("-DHIL_POSIX_ONLY", "-pedantic"))
+
+
+class Plant:
+    """example_plant as a child process: started, its endpoint read from its start-up line,
+    stopped with SIGTERM (it then prints its stats JSON), killed in any case."""
+
+    def __init__(self, exe: Path, *args: str, key: str | None = None) -> None:
+        env = {k: v for k, v in os.environ.items() if k not in ("HIL_KEY", "HIL_KEY_FILE")}
+        if key is not None:
+            env["HIL_KEY"] = key
+        self.proc = subprocess.Popen([str(exe), *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, env=env)
+        self.err = b""
+        self.endpoint = ""
+        if "--connect" not in args:
+            line = self._wait_for(b"listening on ")
+            self.endpoint = line.split(b"listening on ")[1].split(b",")[0].decode()
+
+    def _wait_for(self, what: bytes, timeout_s: float = 10.0) -> bytes:
+        assert self.proc.stderr is not None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in self.err.splitlines():
+                if what in line:
+                    return line
+            ready, _, _ = select.select([self.proc.stderr], [], [], 0.1)
+            if ready:
+                chunk = os.read(self.proc.stderr.fileno(), 65536)
+                assert chunk, f"example_plant exited: {self.err.decode()}"
+                self.err += chunk
+        raise AssertionError(f"example_plant did not log {what!r}: {self.err.decode()}")
+
+    @property
+    def port(self) -> int:
+        return int(self.endpoint.rsplit(":", 1)[1])
+
+    def stop(self) -> tuple[dict, str]:
+        """SIGTERM, then the `final` stats from the last stdout line, and the whole log."""
+        self.proc.send_signal(signal.SIGTERM)
+        out, err = self.proc.communicate(timeout=10)
+        log = (self.err + err).decode()
+        assert self.proc.returncode == 0, log
+        return json.loads(out.decode().strip().splitlines()[-1])["final"], log
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=10)
+
+
+class Peer:
+    """A raw TCP client of the plant, built on hil.wire alone: what a conformance kit is."""
+
+    def __init__(self, port: int, key: bytes | None = KEY) -> None:
+        self.key = key
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.buf = bytearray()
+        self.eof = False
+        self.received = 0  # bytes
+        self.hellos: list[wire.Hello] = []
+        self.session = 0
+        self.seq = 0
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, data: bytes) -> int:
+        """Send raw bytes; returns the wall clock after the send (what STATE stamps compare
+        with: the same clock on the same machine)."""
+        self.sock.sendall(data)
+        return time.time_ns()
+
+    def hello(self) -> int:
+        return self.send(wire.Hello(seq=1, stamp_ns=time.time_ns(), role=wire.ROLE_CONTROLLER,
+                                    period_ns=10_000_000, nonce=7).encode(self.key))
+
+    def frames(self, timeout_s: float) -> list[bytes]:
+        """The whole frames there are, waiting up to `timeout_s` for the first bytes."""
+        out: list[bytes] = []
+        wait = timeout_s
+        while not self.eof:
+            ready, _, _ = select.select([self.sock], [], [], wait)
+            if not ready:
+                break
+            wait = 0.0  # then only what is already there
+            try:
+                chunk = self.sock.recv(65536)
+            except ConnectionResetError:
+                chunk = b""
+            if not chunk:
+                self.eof = True
+            self.received += len(chunk)
+            self.buf += chunk
+            while len(self.buf) >= wire.PREFIX_SIZE:
+                n = wire.frame_length(self.buf[:wire.PREFIX_SIZE])
+                if len(self.buf) < n:
+                    break
+                out.append(bytes(self.buf[:n]))
+                del self.buf[:n]
+        return out
+
+    def states(self, n: int, *, after_ns: int = 0, timeout_s: float = 10.0) -> list[wire.State]:
+        """The next `n` STATEs stamped after `after_ns` (earlier ones, already queued, are
+        read and dropped); fewer only if the plant closes the connection. HELLOs are kept."""
+        got: list[wire.State] = []
+        deadline = time.monotonic() + timeout_s
+        while len(got) < n and not self.eof:
+            assert time.monotonic() < deadline, f"only {len(got)} of {n} STATEs"
+            for data in self.frames(0.2):
+                frame = wire.decode(data, self.key)
+                if isinstance(frame, wire.Hello):
+                    self.hellos.append(frame)
+                    self.session = frame.session
+                elif isinstance(frame, wire.State):
+                    self.session = frame.session
+                    if frame.stamp_ns > after_ns:
+                        got.append(frame)
+        return got[:n]
+
+    def command(self, echo: wire.State, u: float, *, cid: int = 0xC1, seq: int | None = None,
+                key: bytes | None | str = "mine", **fields: int) -> bytes:
+        """A COMMAND answering `echo` (encoded, with this peer's key unless `key` says)."""
+        if seq is None:
+            self.seq += 1
+            seq = self.seq
+        values = dict(seq=seq, stamp_ns=time.time_ns(), u=u, echo_seq=echo.seq,
+                      echo_stamp_ns=echo.stamp_ns, session=echo.session, controller_id=cid)
+        values.update(fields)
+        return wire.Command(**values).encode(self.key if key == "mine" else key)
+
+
+def applied(states: list[wire.State], seq: int) -> bool:
+    return any(s.applied_seq == seq for s in states)
+
+
+def run_controller_session(plant_bin: Path, tmp_path: Path, *,
+                           plant_listens: bool) -> tuple[dict, dict, Path]:
+    key = secrets.token_hex(32)
+    env = dict(os.environ, HIL_KEY=key)
+    rec = tmp_path / "controller.mcap"
+    ctrl_args = ["--duration", "5", "--record", str(rec)]
+    plant = ctrl = None
+    try:
+        if plant_listens:
+            plant = Plant(plant_bin, "--listen", "127.0.0.1:0", key=key)
+            ctrl = subprocess.Popen([*PYTHON_CONTROLLER, "--connect", plant.endpoint,
+                                     *ctrl_args], stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True, env=env)
+        else:
+            ep = f"127.0.0.1:{free_tcp_port()}"
+            ctrl = subprocess.Popen([*PYTHON_CONTROLLER, "--listen", ep, *ctrl_args],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                    env=env)
+            plant = Plant(plant_bin, "--connect", ep, key=key)  # retries until it listens
+        out, err = ctrl.communicate(timeout=60)
+        assert ctrl.returncode == 0, err
+        final, log = plant.stop()
+    finally:
+        for p in (ctrl, plant):
+            if p is not None:
+                p.kill()
+    return final, json.loads(out.strip().splitlines()[-1])["final"], rec
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("plant_listens", [True, False], ids=["plant-listens", "plant-connects"])
+def test_python_controller_drives_the_c_plant(plant_bin: Path, tmp_path: Path,
+                                              plant_listens: bool) -> None:
+    plant, ctrl, rec = run_controller_session(plant_bin, tmp_path, plant_listens=plant_listens)
+    cmd = read_tables(rec)["/controller/command"]
+    assert len(cmd) > 300 and ctrl["plant_sessions"] == 1
+    # every command the controller sent was accepted: one owner, nothing rejected
+    assert plant["accepted"] == plant["commands"] == ctrl["commands"]
+    assert plant["owners"] == 1 and plant["rejected"] == {} and ctrl["rejected"] == {}
+    assert plant["rtt_n"] == plant["accepted"]
+    x, r, t = cmd["measured_m"], cmd["reference_m"], cmd["stamp_ns"]
+    assert x[0] == pytest.approx(0.05)  # where the integrator starts
+    t_up = t[np.argmax(r > 0.1)]
+    settled = (t > t_up + 2.5e9) & (r > 0.1)
+    assert settled.sum() > 20
+    # The controller's inverse dead-zone (meant for the real valve's overlap) makes the
+    # integrator chatter around the reference by about a millimetre; 1 cm holds with margin.
+    assert np.all(np.abs(x[settled] - 0.15) < 0.01)
+    assert x.max() < 0.15 + 0.01  # no more than a centimetre over
+
+
+@pytest.mark.slow
+def test_clients_without_the_key_are_never_admitted(plant_bin: Path) -> None:
+    plant = Plant(plant_bin, "--listen", "127.0.0.1:0", key=KEY.hex())
+    rogues: list[Peer] = []
+    observer = None
+    try:
+        rogues = [Peer(plant.port, key=None), Peer(plant.port, key=OTHER_KEY)]
+        for rogue in rogues:  # they say hello as a controller would
+            rogue.hello()
+        observer = Peer(plant.port)  # holds the key; proves it, then only reads
+        observer.hello()
+        seen = observer.states(10)
+        sent = len(rogues)
+        for _ in range(10):  # the rogues answer real samples: everything right but the key
+            echo = seen[-1]
+            for rogue in rogues:
+                t_sent = rogue.send(rogue.command(echo, 1.0, cid=0xBAD))
+                sent += 1
+            seen = observer.states(20, after_ns=t_sent)
+            assert all(s.valve_applied == 0.0 and s.applied_seq == 0 and s.owner == 0
+                       for s in seen)
+        for rogue in rogues:
+            rogue.frames(0.1)
+            assert rogue.received == 0  # a candidate that proved nothing hears nothing
+    finally:
+        for p in [*rogues, observer]:
+            if p is not None:
+                p.close()
+        final, log = plant.stop()
+        plant.kill()
+    assert final["accepted"] == 0 and final["owners"] == 0 and final["admitted"] == 1
+    assert final["rejected"] == {"auth": sent}  # every rogue frame was read and refused
+
+
+@pytest.mark.slow
+def test_killing_the_controller_closes_the_valve(plant_bin: Path) -> None:
+    key = secrets.token_hex(32)
+    plant = Plant(plant_bin, "--listen", "127.0.0.1:0", key=key)
+    ctrl = subprocess.Popen([*PYTHON_CONTROLLER, "--connect", plant.endpoint, "--status",
+                             "--profile", "const:0.15", "--duration", "30"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env=dict(os.environ, HIL_KEY=key))
+    observer = None
+    try:
+        assert ctrl.stdout is not None
+        for line in ctrl.stdout:  # until it has driven the plant for a while
+            if json.loads(line).get("commands", 0) > 50:
+                break
+        ctrl.kill()
+        ctrl.wait(timeout=10)
+        observer = Peer(plant.port, key=bytes.fromhex(key))  # the freed slot takes it
+        observer.hello()
+        states = observer.states(3000)  # 1.5 s of samples
+    finally:
+        if observer is not None:
+            observer.close()
+        ctrl.kill()
+        ctrl.wait(timeout=10)
+        final, log = plant.stop()
+        plant.kill()
+    assert final["owners"] == 1 and final["accepted"] > 50 and final["watchdog_trips"] == 1
+    closed = [s for s in states if s.status & wire.STATUS_WATCHDOG]
+    assert closed and all(s.valve_applied == 0.0 for s in closed)
+    assert closed[0].applied_seq > 50  # it had been driven, and is no longer
+    assert closed[-1].owner == 0  # and the controller's ownership lapsed after it
