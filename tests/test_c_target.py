@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -566,6 +566,7 @@ class Peer:
         self.hellos: list[wire.Hello] = []
         self.session = 0
         self.seq = 0
+        self.first: wire.Frame | None = None  # the first frame the plant sent
 
     def close(self) -> None:
         self.sock.close()
@@ -614,6 +615,7 @@ class Peer:
             assert time.monotonic() < deadline, f"only {len(got)} of {n} STATEs"
             for data in self.frames(0.2):
                 frame = wire.decode(data, self.key)
+                self.first = self.first or frame
                 if isinstance(frame, wire.Hello):
                     self.hellos.append(frame)
                     self.session = frame.session
@@ -755,3 +757,249 @@ def test_killing_the_controller_closes_the_valve(plant_bin: Path) -> None:
     assert closed and all(s.valve_applied == 0.0 for s in closed)
     assert closed[0].applied_seq > 50  # it had been driven, and is no longer
     assert closed[-1].owner == 0  # and the controller's ownership lapsed after it
+
+
+# --- each plant rule, and the --break switch that disables it --------------------------------
+# A probe drives the plant through a raw socket with hil.wire, as a conformance kit would, and
+# says whether the rule held. Run on the plant as it is, every rule must hold; with its
+# `--break` switch, the probe must see it broken: the switch disables exactly what it names
+# and the probe can tell.
+
+Probe = Callable[[Plant, list[Peer]], bool]
+COMMAND = wire.FrameType.COMMAND
+
+
+def _admitted(plant: Plant, peers: list[Peer]) -> tuple[Peer, list[wire.State]]:
+    """A peer with the key that proved it (a HELLO) and has read the first samples."""
+    peer = Peer(plant.port)
+    peers.append(peer)
+    peer.hello()
+    return peer, peer.states(5)
+
+
+def _takes(peer: Peer, data: bytes) -> bool:
+    """Send one frame; True if the valve applies the COMMAND in it."""
+    seq = struct.unpack_from("<I", data, 8)[0]
+    t = peer.send(data)
+    return applied(peer.states(40, after_ns=t), seq)
+
+
+def _probe_damaged(damage: Callable[[Peer, wire.State], bytes]) -> Probe:
+    """The rule holds if a command, right but for one thing, is not applied."""
+    def probe(plant: Plant, peers: list[Peer]) -> bool:
+        peer, st = _admitted(plant, peers)
+        return not _takes(peer, damage(peer, st[-1]))
+    return probe
+
+
+def _flip_crc(peer: Peer, echo: wire.State) -> bytes:
+    data = bytearray(peer.command(echo, 0.5))
+    data[-1] ^= 0xFF
+    return bytes(data)
+
+
+def _probe_stale_echo(plant: Plant, peers: list[Peer]) -> bool:
+    peer, st = _admitted(plant, peers)
+    peer.states(400)  # 0.2 s of samples: st[0] is now older than --echo-max-age 0.05
+    return not _takes(peer, peer.command(st[0], 0.5))
+
+
+def _probe_owner(plant: Plant, peers: list[Peer]) -> bool:
+    peer, st = _admitted(plant, peers)
+    assert _takes(peer, peer.command(st[-1], 0.1, cid=0xA))  # A owns the plant
+    last = peer.states(1)[-1]
+    return not _takes(peer, peer.command(last, -0.3, cid=0xB, seq=1000))
+
+
+def _probe_early_claim(plant: Plant, peers: list[Peer]) -> bool:
+    peer, st = _admitted(plant, peers)
+    assert _takes(peer, peer.command(st[-1], 0.1, cid=0xA))  # A owns it, then goes silent
+    before = None
+    for _ in range(100):
+        batch = peer.states(10)
+        free = [s for s in batch if s.owner == 0]
+        if free:
+            i = batch.index(free[0])
+            before = batch[i - 1] if i else before
+            break
+        before = batch[-1]
+    assert free and before is not None and before.owner == 0xA, "the owner did not lapse"
+    early = not _takes(peer, peer.command(before, -0.2, cid=0xB, seq=500))
+    if early:  # a claim that saw the release is applied
+        assert _takes(peer, peer.command(free[0], -0.2, cid=0xB, seq=501))
+    return early
+
+
+def _probe_seq(plant: Plant, peers: list[Peer]) -> bool:
+    peer, st = _admitted(plant, peers)
+    assert _takes(peer, peer.command(st[-1], 0.1, seq=10))
+    return not _takes(peer, peer.command(peer.states(1)[-1], -0.2, seq=5))
+
+
+def _probe_version(plant: Plant, peers: list[Peer]) -> bool:
+    peer, _ = _admitted(plant, peers)
+    v2 = bytearray(wire.Hello(seq=2, stamp_ns=time.time_ns(), role=wire.ROLE_CONTROLLER,
+                              period_ns=10_000_000, proto_max=2).encode(KEY))
+    v2[2] = 2
+    t = peer.send(reseal(v2, KEY))
+    hellos = len(peer.hellos)
+    peer.states(400, after_ns=t)  # stops early when the plant closes the connection
+    assert len(peer.hellos) > hellos, "the plant did not answer with its HELLO"
+    return peer.eof
+
+
+def _probe_watchdog(plant: Plant, peers: list[Peer]) -> bool:
+    peer, st = _admitted(plant, peers)
+    data = peer.command(st[-1], 0.4)
+    t = peer.send(data)
+    after = peer.states(400, after_ns=t)  # 0.2 s with nothing more: --watchdog 0.05
+    assert applied(after, 1)
+    return any(s.status & wire.STATUS_WATCHDOG and s.valve_applied == 0.0 for s in after)
+
+
+def _probe_admission(plant: Plant, peers: list[Peer]) -> bool:
+    rogue = Peer(plant.port, key=None)
+    peers.append(rogue)
+    rogue.frames(0.3)  # it proves nothing and says nothing
+    return rogue.received == 0
+
+
+def _probe_framing(plant: Plant, peers: list[Peer]) -> bool:
+    peer, st = _admitted(plant, peers)
+    peer.send(b"\x00garbage\xffHX\x01")
+    return _takes(peer, peer.command(st[-1], 0.3)) and not peer.eof
+
+
+def _probe_hello(plant: Plant, peers: list[Peer]) -> bool:
+    peer, _ = _admitted(plant, peers)
+    peer.states(50)
+    # one HELLO (the admitting HELLO's answer), before the first STATE, on its own counter
+    return isinstance(peer.first, wire.Hello) and [h.seq for h in peer.hellos] == [1]
+
+
+def _probe_period(plant: Plant, peers: list[Peer]) -> bool:
+    peer, _ = _admitted(plant, peers)
+    stamps = np.array([s.stamp_ns for s in peer.states(400)])
+    announced = peer.hellos[0].period_ns
+    return float(np.median(np.diff(stamps))) < 1.5 * announced  # 0.5 ms, not 1 ms
+
+
+PROBES: dict[str, tuple[tuple[str, ...], Probe, str | None]] = {
+    # rule: (plant options, probe, the rejection reason counted when the rule holds)
+    "crc": ((), _probe_damaged(_flip_crc), "crc"),
+    "auth": ((), _probe_damaged(lambda p, e: p.command(e, 0.5, key=OTHER_KEY)), "auth"),
+    "session": ((), _probe_damaged(lambda p, e: p.command(e, 0.5, session=e.session ^ 1)),
+                "session"),
+    "forged-echo": ((), _probe_damaged(lambda p, e: p.command(e, 0.5,
+                                                              echo_stamp_ns=e.stamp_ns + 1)),
+                    "stale"),
+    "stale-echo": (("--echo-max-age", "0.05"), _probe_stale_echo, "stale"),
+    "owner": ((), _probe_owner, "not_owner"),
+    "early-claim": (("--watchdog", "0.05", "--owner-lapse", "0.1"), _probe_early_claim,
+                    "early_claim"),
+    "seq": ((), _probe_seq, "out_of_order"),
+    "value": ((), _probe_damaged(lambda p, e: patch(p.command(e, 0.5), COMMAND, "u", _d(1.5),
+                                                    KEY)), "value"),
+    "version": ((), _probe_version, "version"),
+    "watchdog": (("--watchdog", "0.05"), _probe_watchdog, None),
+    "admission": ((), _probe_admission, None),
+    "framing": ((), _probe_framing, "garbage"),
+    "hello": ((), _probe_hello, None),
+    "period": ((), _probe_period, None),
+}
+
+
+def test_every_break_switch_has_a_probe(plant_bin: Path) -> None:
+    run = subprocess.run([str(plant_bin), "--help"], capture_output=True, text=True, timeout=10)
+    rules = run.stderr.split("RULE:")[1].split()
+    assert sorted(rules) == sorted(PROBES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rule", sorted(PROBES))
+def test_each_rule_holds_and_its_break_switch_breaks_it(plant_bin: Path, rule: str) -> None:
+    options, probe, reason = PROBES[rule]
+    for broken in (False, True):
+        peers: list[Peer] = []
+        plant = Plant(plant_bin, "--listen", "127.0.0.1:0", *options,
+                      *(("--break", rule) if broken else ()), key=KEY.hex())
+        try:
+            held = probe(plant, peers)
+        finally:
+            for peer in peers:
+                peer.close()
+            final, log = plant.stop()
+            plant.kill()
+        assert held is not broken, f"--break {rule}" if broken else f"{rule} broken: {log}"
+        if reason and not broken:
+            assert final["rejected"].get(reason, 0) >= 1, final
+        assert final["rtt_n"] == final["accepted"]  # only an accepted command is a sample
+
+
+@pytest.mark.slow
+def test_a_controller_seq_is_remembered_across_an_ownership_lapse(plant_bin: Path) -> None:
+    """After its lapse, the same controller_id cannot come back with an older seq (a replay
+    of its own commands), but it can with a newer one."""
+    plant = Plant(plant_bin, "--listen", "127.0.0.1:0", "--watchdog", "0.05", "--owner-lapse",
+                  "0.1", key=KEY.hex())
+    peers: list[Peer] = []
+    try:
+        peer, st = _admitted(plant, peers)
+        assert _takes(peer, peer.command(st[-1], 0.1, cid=0xA, seq=100))
+        for _ in range(100):  # until the owner lapses
+            released = [s for s in peer.states(10) if s.owner == 0]
+            if released:
+                break
+        assert released
+        replay = _takes(peer, peer.command(released[-1], 0.2, cid=0xA, seq=99))
+        newer = _takes(peer, peer.command(peer.states(1)[-1], 0.2, cid=0xA, seq=101))
+    finally:
+        for peer in peers:
+            peer.close()
+        final, _ = plant.stop()
+        plant.kill()
+    assert not replay and newer
+    assert final["rejected"] == {"out_of_order": 1} and final["owners"] == 2
+
+
+@pytest.mark.slow
+def test_admission_of_tcp_clients(plant_bin: Path) -> None:
+    """An active peer keeps its slot against a client that proves the key; an idle one (no
+    accepted command for 1 s) is replaced; a fifth silent candidate evicts the oldest, and
+    silent candidates are closed."""
+    plant = Plant(plant_bin, "--listen", "127.0.0.1:0", key=KEY.hex())
+    peers: list[Peer] = []
+
+    def client(key: bytes | None = KEY) -> Peer:
+        peers.append(Peer(plant.port, key=key))
+        return peers[-1]
+
+    try:
+        a, st = _admitted(plant, peers)
+        assert _takes(a, a.command(st[-1], 0.1))  # A is active
+        b = client()
+        b.hello()  # proves the key, but the slot is A's
+        b.frames(5.0)
+        assert b.eof and b.received == 0
+        a.states(2400)  # 1.2 s: A reads on but commands nothing
+        c = client()
+        c.hello()
+        assert c.states(5)  # C takes the slot: A's is closed
+        a.states(10_000)
+        assert a.eof
+        silent = [client(None) for _ in range(4)]
+        c.frames(0)
+        fifth = client(None)
+        ready, _, _ = select.select([d.sock for d in [*silent, fifth]], [], [], 5.0)
+        assert [r.fileno() for r in ready] == [silent[0].sock.fileno()]  # the oldest goes
+        for d in silent[1:]:
+            c.frames(0)
+            d.frames(5.0)  # the others are closed when their 2 s are up
+            assert d.eof and d.received == 0
+        assert not c.eof
+    finally:
+        for peer in peers:
+            peer.close()
+        final, log = plant.stop()
+        plant.kill()
+    assert final["admitted"] == 2 and final["refused"] == 1, log
