@@ -192,6 +192,14 @@ def test_header_block_is_the_generated_declarations() -> None:
         'regenerate: python -c "from hil import wire; print(wire.c_declarations())"'
 
 
+def test_readme_builds_with_the_flags_tested() -> None:
+    lines = [ln for ln in (C_DIR / "README.md").read_text().splitlines()
+             if ln.startswith("cc ")]
+    assert len(lines) == 2
+    for line in lines:
+        assert line.split()[1:1 + len(CFLAGS)] == CFLAGS
+
+
 def test_self_test_passes(codec_bin: Path) -> None:
     run = subprocess.run([str(codec_bin)], capture_output=True, text=True, timeout=30)
     assert run.returncode == 0, run.stdout + run.stderr
