@@ -162,6 +162,7 @@ typedef struct {
     uint64_t ticks, overruns, skipped, commands, accepted, watchdog_trips, owners;
     uint64_t rejected[R_COUNT];
     uint64_t rtt_n, refused, admitted, hellos, dropped;
+    int64_t worst_late_ns;  /* from the deadline missed, before skipping to the grid */
     double rtt_sum_s;
     histogram_t lateness;
 } stats_t;
@@ -1116,6 +1117,9 @@ static void json_stats(const plant_t *p, char *buf, size_t size)
             hist_percentile_us(&s->lateness, 99.9), hist_percentile_us(&s->lateness, 100));
     else
         PUT("\"lateness_us\": {\"p50\": null, \"p99\": null, \"p99.9\": null, \"max\": null}, ");
+    /* lateness_us is from the deadline a late tick skipped to (hil.rt.Ticker's); this is
+     * from the one it missed */
+    PUT("\"worst_late_us\": %.1f, ", (double)s->worst_late_ns / 1e3);
     PUT("\"commands\": %llu, \"accepted\": %llu, \"rejected\": {",
         (unsigned long long)s->commands, (unsigned long long)s->accepted);
     for (r = 1; r < R_COUNT; r++) {
@@ -1222,6 +1226,8 @@ int main(int argc, char **argv)
         if (g_stop)
             break;
         woke = mono_ns();
+        if (woke - deadline > p->stats.worst_late_ns)
+            p->stats.worst_late_ns = woke - deadline;
         if (woke >= deadline + p->period_ns) {  /* missed whole periods: stay on the grid */
             skipped = (woke - deadline) / p->period_ns;
             deadline += skipped * p->period_ns;
