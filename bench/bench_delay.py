@@ -51,7 +51,7 @@ def part1() -> None:
         ("independent", None, {}),
         ("ar1", 0.1, {}),
         ("hold", 0.1, {}),
-        ("fifo", None, {"interval_s": 0.0005}),
+        ("fifo", None, {}),
     ):
         proc = make_process(model, mode, tau, seed=1, **kw)
         rows.append(
@@ -84,8 +84,7 @@ def part2() -> None:
             f"{model.mean() * 1e3:.1f} / {model.ppf(0.99) * 1e3:.1f})"
         )
         for mode, tau in cases:
-            kw = {"interval_s": interval} if mode == "fifo" else {}
-            delays = make_process(model, mode, tau, seed=7, **kw).sample_path(times)
+            delays = make_process(model, mode, tau, seed=7).sample_path(times)
             in_order = float(np.mean(np.diff(times + delays) >= -1e-15))
             released = ordered_release(times, delays) - times
             ks = stats.kstest(released, model.cdf).statistic

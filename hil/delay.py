@@ -61,7 +61,7 @@ defaults it is the simple Gilbert model: loss rate ``P/(P+R)``, mean burst lengt
 Ordered delay processes
 -----------------------
 `make_process` (or `parse_process` from ``independent``, ``ar1:tau=S``, ``hold:tau=S``,
-``fifo:interval=S``) turns a model into a seeded per-message delay sequence:
+``fifo``) turns a model into a seeded per-message delay sequence:
 
 ``independent``
     Independent draws; messages may overtake each other (fine for zenoh, which may reorder).
@@ -71,8 +71,10 @@ Ordered delay processes
 ``hold``
     A draw held for exponentially distributed times of mean ``tau``.
 ``fifo``
-    The delays an order-keeping queue releases, built so that they have exactly the model's
-    distribution (per-message draws from ``G(x)/G(x+dt)``, then FIFO); never reorders.
+    The delays an order-keeping link releases, with exactly the model's distribution at any
+    message times: a continuous-time process in which each message's window of length ``dt``
+    (its actual gap) contributes a draw from ``G(x)/G(x+dt)``, then FIFO; never reorders, and
+    needs no message interval.
 
 `ordered_release` applies FIFO order to any delay sequence (what a TCP link does to it).
 """
@@ -81,6 +83,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -1058,81 +1061,359 @@ class HoldProcess(DelayProcess):
         return np.take_along_axis(draws, segment, axis=1)
 
 
-class FifoProcess(DelayProcess):
-    """The delays a FIFO link releases, with exactly the model's distribution.
+class _ContinuousLaw:
+    """Cdf, pdf and quantile function of a continuous model on ``[lo, inf)``, built from
+    `scipy.special` and `math`: the fifo process evaluates them a few times per message, where
+    the generic `DelayModel.cdf` costs 2-180 us a call (the truncated normal goes through
+    scipy.stats). ``cdf``/``pdf``/``ppf`` take arrays, ``cdf1``/``pdf1``/``ppf1`` floats.
+    Callers keep ``x >= lo`` (``x > lo`` for the pdf)."""
 
-    A link that keeps order delays message ``k`` by ``e_k = max(d_k, e_{k-1} - dt_k)``: it
-    waits for its own draw ``d_k`` or for the message before it. If the draws came from the
-    target ``G`` the queueing would push the delays up; here they come from
-    ``F(x) = G(x) / G(x + dt)`` for the nominal message interval ``dt``, the distribution
-    for which the stationary law of ``e`` is exactly ``G`` (``G(x) = F(x) G(x + dt)``), and
-    ``e_0`` is drawn from ``G`` itself, so every ``e_k`` has the law ``G`` while
-    ``arrival_k + e_k`` never decreases. ``F`` is a distribution whenever ``G`` is
-    log-concave, which holds for every parametric model here. The path rises in jumps and
-    falls at slope -1 (messages queued behind a late one, like TCP head-of-line blocking);
-    its correlation time follows from the distribution (about the mean minus the minimum).
-    With irregular arrivals the order is still kept, and the marginal is exact only for
-    gaps equal to ``interval_s``.
+    lo: float
+    cdf: Callable[[np.ndarray], np.ndarray]
+    pdf: Callable[[np.ndarray], np.ndarray]
+    ppf: Callable[[np.ndarray], np.ndarray]
+    cdf1: Callable[[float], float]
+    pdf1: Callable[[float], float]
+    ppf1: Callable[[float], float]
+
+    def __init__(self, model: DelayModel) -> None:
+        f = model.factor
+        self.lo = float(model.ppf(0.0))
+        if isinstance(model, GammaDelay):
+            k, theta, loc = model.shape, model.scale * f, model.loc * f
+            inv, log_norm = 1.0 / theta, math.lgamma(k)
+            self.cdf = lambda x: special.gammainc(k, (x - loc) * inv)
+            self.cdf1 = lambda x: float(special.gammainc(k, (x - loc) * inv))
+            self.pdf = lambda x: np.exp(
+                special.xlogy(k - 1.0, (x - loc) * inv) - (x - loc) * inv - log_norm) * inv
+            self.pdf1 = lambda x: math.exp(
+                (k - 1.0) * math.log((x - loc) * inv) - (x - loc) * inv - log_norm) * inv
+            self.ppf = lambda u: loc + theta * special.gammaincinv(k, u)
+            self.ppf1 = lambda u: loc + theta * float(special.gammaincinv(k, u))
+        elif isinstance(model, UniformDelay):
+            a, b = model.low * f, model.high * f
+            inv = 1.0 / (b - a)
+            self.cdf = lambda x: np.minimum((x - a) * inv, 1.0)
+            self.cdf1 = lambda x: min((x - a) * inv, 1.0)
+            self.pdf = lambda x: np.where(x < b, inv, 0.0)
+            self.pdf1 = lambda x: inv if x < b else 0.0
+            self.ppf = lambda u: a + u * (b - a)
+            self.ppf1 = lambda u: a + u * (b - a)
+        elif isinstance(model, NormalDelay):
+            mu, sd = model.mu * f, model.sd * f
+            below = float(special.ndtr(-mu / sd))  # the mass the truncation at 0 removes
+            kept = float(special.ndtr(mu / sd))
+            dens = 1.0 / (sd * math.sqrt(2.0 * math.pi) * kept)
+            self.cdf = lambda x: (special.ndtr((x - mu) / sd) - below) / kept
+            self.cdf1 = lambda x: (float(special.ndtr((x - mu) / sd)) - below) / kept
+            self.pdf = lambda x: np.exp(-0.5 * ((x - mu) / sd) ** 2) * dens
+            self.pdf1 = lambda x: math.exp(-0.5 * ((x - mu) / sd) ** 2) * dens
+            self.ppf = lambda u: mu + sd * special.ndtri(below + u * kept)
+            self.ppf1 = lambda u: mu + sd * float(special.ndtri(below + u * kept))
+        elif isinstance(model, LognormalDelay):
+            loc, mu, sigma = model.loc * f, model.mu + math.log(f), model.sigma
+            dens = 1.0 / (sigma * math.sqrt(2.0 * math.pi))
+
+            def cdf(x: np.ndarray) -> np.ndarray:
+                with np.errstate(divide="ignore"):  # x == loc: log 0 = -inf, cdf 0
+                    return special.ndtr((np.log(x - loc) - mu) / sigma)
+
+            self.cdf = cdf
+            self.cdf1 = lambda x: float(special.ndtr((math.log(x - loc) - mu) / sigma)) \
+                if x > loc else 0.0
+            self.pdf = lambda x: np.exp(
+                -0.5 * ((np.log(x - loc) - mu) / sigma) ** 2) * dens / (x - loc)
+            self.pdf1 = lambda x: math.exp(
+                -0.5 * ((math.log(x - loc) - mu) / sigma) ** 2) * dens / (x - loc)
+            self.ppf = lambda u: loc + np.exp(mu + sigma * special.ndtri(u))
+            self.ppf1 = lambda u: loc + math.exp(mu + sigma * float(special.ndtri(u)))
+        else:
+            raise ConfigError(f"fifo mode has no continuous law for {model.spec!r}")
+
+
+class FifoProcess(DelayProcess):
+    """The delays an order-keeping link releases, with exactly the model's law ``G`` at every
+    message, for any message times.
+
+    The link is a continuous-time process: marks ``(s, y)`` of a Poisson process with intensity
+    ``ds nu(dy)``, ``nu((y, inf)) = N(y) = g(y)/G(y)`` (the reverse hazard; decreasing when
+    ``G`` is log-concave, as for every parametric model here), and the delay a message sent at
+    ``t`` gets is ``e(t) = sup over marks with s <= t of (y - (t - s))``: each mark is a draw
+    that ages at slope -1 while it waits. Then ``P(e(t) <= x) = exp(-int_x^inf N) = G(x)`` at
+    every ``t``, and ``t + e(t)`` never decreases, so messages leave in order. Between two
+    messages ``gap`` apart, ``e_k = max(e_{k-1} - gap, M_k)`` with ``M_k`` the best mark of the
+    window, independent of the past, ``P(M_k <= x) = F_gap(x) = G(x) / G(x + gap)``: the law
+    is exact for the actual gap of every message, whatever the gaps (as long as they do not
+    depend on the delays drawn); nothing about the message rate is configured.
+
+    Per message, with ``U`` uniform: if ``U <= F_gap(c) = G(c) / G(e_{k-1})`` for
+    ``c = e_{k-1} - gap``, no mark of the window beats the decayed delay and ``e_k = c`` (one
+    evaluation of ``G``: ``G(e_{k-1})`` is kept from the step before); otherwise ``e_k`` is the
+    root of ``log G(x) - log G(x + gap) = log U`` in ``(c, G^-1(U)]``, found by Newton's method
+    in ``log(x - min)`` inside that bracket (a few evaluations). The root is located to a
+    relative ``1e-10`` of ``x - min``; an error ``delta`` in a root moves every later delay by
+    at most ``delta`` (``max`` is 1-Lipschitz: errors do not add up), so the law of each delay
+    is ``G`` to within ``1e-10 * sup (x - min) g(x)`` (5e-11 for the default gamma). The
+    first message gets ``G^-1(U)``. No tables: `next` needs nothing at start-up.
+
+    ``next(t)`` with ``t`` at or before the latest time seen (the same anchor twice, or one
+    that comes late) returns ``e - (t - t_latest)``: the message leaves with the latest one,
+    so order is kept, and the process does not advance; such a delay is longer than ``G``
+    says by the anchor's lateness. `sample_path` takes the same steps from the same uniforms
+    on the actual gaps of each row, vectorised (`_path`).
+
+    Traces and quantised models are refused (the queue's delays would fall off their values).
+    There is no interval parameter: the former ``fifo:interval=S`` drew every window from
+    ``F_S`` whatever the real gaps, which is exact only when the gaps are ``S``.
     """
 
     mode = "fifo"
-    # F is tabulated on a fine uniform grid (20 points per interval) over the first 400
-    # intervals above the minimum, where F rises from 0 on the scale of dt, joined with 20,001
-    # quantiles of G and 200 log-spaced tail quantiles down to 1e-12, which resolve the rest
-    # on the distribution's own scale.
-    _PER_INTERVAL = 20
-    _FINE_INTERVALS = 400
-    _QUANTILES = 20_001
+    _TOL = 1e-10  # relative tolerance of the root in x - min
+    _MAX_ITER = 200  # Newton with bisection always converges long before this
+    # sample_path's brackets: tables of F^-1 at CELLS equal steps of probability, for gaps
+    # GAP_MIN * GAP_RATIO**j (between two neighbouring grid gaps F lies between theirs)
+    _CELLS = 1024
+    _GAP_MIN = 1e-6
+    _GAP_RATIO = 2.0**0.25
 
-    def __init__(self, model: DelayModel, interval_s: float, seed: Any = None) -> None:
+    def __init__(self, model: DelayModel, seed: Any = None) -> None:
         super().__init__(model, seed)
         if isinstance(model, TraceDelay) or model.quantum > 0:
             raise ConfigError(
                 f"fifo mode needs a continuous delay model, not {model.spec!r} (its released "
                 "delays fall off the trace's or the quantum's values); use ar1 or hold"
             )
-        self.interval_s = float(interval_s)
-        self._e: float | None = None
-        lo = float(model.ppf(0.0))
-        hi = float(model._isf_base(np.asarray(1e-12))) * model.factor
-        if hi <= lo:  # a constant: the draws are the constant
-            self._x = np.array([lo, lo])
-            self._f = np.array([0.0, 1.0])
-            return
-        dt = self.interval_s
-        fine = lo + np.arange(self._PER_INTERVAL * self._FINE_INTERVALS + 1) * (
-            dt / self._PER_INTERVAL
-        )
-        u = np.linspace(0.0, 1.0, self._QUANTILES)[1:-1]
-        tail = np.logspace(-12, math.log10(u[0]), 200)  # upper tail probabilities
-        upper = np.concatenate([1.0 - u[u > 0.5], tail])
-        coarse = np.concatenate(
-            [model.ppf(u[u <= 0.5]), model._isf_base(upper) * model.factor, [hi]]
-        )
-        x = np.unique(np.concatenate([fine[fine < hi], coarse, [lo]]))
-        g = np.asarray(model.cdf(x))
-        g_next = np.asarray(model.cdf(x + self.interval_s))
-        f = np.divide(g, g_next, out=np.zeros_like(g), where=g_next > 0)
-        self._x = x
-        self._f = np.maximum.accumulate(np.clip(f, 0.0, 1.0))  # guards float noise only
+        self._const = float(model.mean()) if isinstance(model, ConstDelay) else None
+        self._law = None if self._const is not None else _ContinuousLaw(model)
+        self._tables: dict[float, np.ndarray] = {}
+        self._t: float | None = None  # the process's clock: the latest message time
+        self._e = 0.0
+        self._ge = 0.0  # G(e)
 
-    def draw_f(self, size: int | tuple[int, ...]) -> np.ndarray:
-        """Draws from ``F``, the law of the link's own per-message delay before queueing."""
-        return np.interp(self.rng.random(size), self._f, self._x)
+    # -- one sequence ---------------------------------------------------------------------------
+    def _uniform(self) -> float:
+        u = self.rng.random()
+        return u if u > 0.0 else 2.0**-54  # (0, 1): log U and G^-1(U) stay finite
 
     def next(self, arrival_time_s: float) -> float:
-        dt = self._dt(arrival_time_s)
-        if self._e is None or math.isinf(dt):
-            self._e = float(self.model.sample(self.rng, 1)[0])
-        else:
-            self._e = max(float(self.draw_f(())), self._e - dt)
+        t = float(arrival_time_s)
+        if self._const is not None:
+            return self._const
+        law = self._law
+        assert law is not None
+        if self._t is None:
+            self._t = t
+            self._e = law.ppf1(self._uniform())
+            self._ge = law.cdf1(self._e)
+            return self._e
+        u = self._uniform()  # one per message, used or not, as in sample_path
+        gap = t - self._t
+        if gap <= 0.0:  # leaves with the latest message; the clock does not go back
+            return self._e - gap
+        self._t = t
+        self._e, self._ge = self._step(self._e, self._ge, gap, u)
         return self._e
 
+    def _step(self, e: float, ge: float, gap: float, u: float) -> tuple[float, float]:
+        """``(e_k, G(e_k))`` from ``(e_{k-1}, G(e_{k-1}))``, a gap > 0 and a uniform."""
+        law = self._law
+        assert law is not None
+        c = e - gap
+        if c > law.lo:
+            gc = law.cdf1(c)
+            if u * ge <= gc:  # no mark of the window beats the decayed delay
+                return c, gc
+            if gc > 0.0:
+                return self._root(c, gap, u, gc, ge)  # G(c + gap) = G(e) is known
+        return self._root(max(c, law.lo), gap, u, None, None)
+
+    def _root(self, a: float, gap: float, u: float, ga: float | None,
+              gad: float | None) -> tuple[float, float]:
+        """``(x, G(x))`` for the root of ``h(x) = log G(x) - log G(x + gap) - log u`` in
+        ``(a, G^-1(u)]``: safeguarded Newton in ``y = log(x - min)``, where ``log G`` is close
+        to linear near the minimum. Starts at ``a`` when ``G(a), G(a + gap)`` are given."""
+        law = self._law
+        assert law is not None
+        lo = law.lo
+        log_u = math.log(u)
+        y_hi = math.log(max(law.ppf1(u) - lo, 1e-300))  # G <= u there: h >= 0
+        y_lo = math.log(a - lo) if a > lo else -math.inf
+        if ga is not None and gad is not None:
+            y, x, gx, gxd = y_lo, a, ga, gad
+        else:
+            y = y_hi
+            x = lo + math.exp(y)
+            gx, gxd = law.cdf1(x), law.cdf1(x + gap)
+        for _ in range(self._MAX_ITER):
+            h = math.log(gx) - math.log(gxd) - log_u if gx > 0.0 else -math.inf
+            if h < 0.0:
+                y_lo = y
+            elif h > 0.0:
+                y_hi = y
+            else:
+                break
+            y_new = math.nan
+            if gx > 0.0 and math.isfinite(h):
+                slope = (x - lo) * (law.pdf1(x) / gx - law.pdf1(x + gap) / gxd)
+                if slope > 0.0:
+                    y_new = y - h / slope
+            if abs(y_new - y) <= self._TOL:  # converged (a step this small stays inside)
+                y = min(max(y_new, y_lo), y_hi)
+                break
+            if not y_lo < y_new <= y_hi:  # Newton left the bracket: bisect (in log space)
+                y_new = 0.5 * (y_lo + y_hi) if y_lo > -math.inf else y_hi - 2.0
+            if y_hi - y_lo <= self._TOL:
+                y = y_new
+                break
+            y = y_new
+            x = lo + math.exp(y)
+            gx, gxd = law.cdf1(x), law.cdf1(x + gap)
+        x = max(lo + math.exp(y), a)
+        return x, law.cdf1(x)
+
+    # -- whole arrays ---------------------------------------------------------------------------
     def _path(self, rows: np.ndarray) -> np.ndarray:
-        d = self.draw_f(rows.shape)
-        d[:, 0] = self.model.sample(self.rng, rows.shape[0])
-        release = np.maximum.accumulate(rows + d, axis=1)
+        """The same steps, in release times ``r_k = t_k + e_k = max(r_{k-1}, t_k + M_k)``
+        (``M_k = F_gap^-1(U_k)`` from the same uniforms as `next`), vectorised along the
+        messages too: every ``M_k`` gets a bracket from tables of ``F`` at gaps on a grid
+        around its own (``F_gap`` falls as the gap grows), and only the ``M_k`` whose bracket
+        reaches above the running maximum of the brackets' lower ends can matter; those are
+        solved exactly, the rest never reach the release."""
+        if self._const is not None:
+            return np.full(rows.shape, self._const)
+        # Rows are independent: blocks of about 2**20 messages bound the memory, and the
+        # uniforms come out of the generator in the same order as for the whole array.
+        step = max(1, 2**20 // rows.shape[1])
+        return np.concatenate([self._block(rows[i:i + step])
+                               for i in range(0, rows.shape[0], step)])
+
+    def _block(self, rows: np.ndarray) -> np.ndarray:
+        law = self._law
+        assert law is not None
+        u = self.rng.random(rows.shape)
+        u[u == 0.0] = 2.0**-54
+        gaps = np.diff(rows, axis=1)
+        w = u[:, 1:]
+        m_lo, m_hi = self._brackets(gaps, w)
+        first = rows[:, :1] + law.ppf(u[:, :1])
+        floor = np.maximum.accumulate(np.concatenate([first, rows[:, 1:] + m_lo], axis=1),
+                                      axis=1)
+        maybe = np.flatnonzero(rows[:, 1:] + m_hi > floor[:, :-1])
+        m = m_lo.ravel()
+        if maybe.size:
+            bottom, top, wm = m_lo.ravel()[maybe], m_hi.ravel()[maybe], w.ravel()[maybe]
+            open_top = np.isinf(top)  # the last cell of a table: G^-1(U) bounds it
+            top[open_top] = law.ppf(wm[open_top])
+            within = wm * self._CELLS % 1.0  # where U lies in its cell: a first guess
+            m[maybe] = self._solve(bottom, top, gaps.ravel()[maybe], wm,
+                                   bottom + within * (top - bottom))
+        release = np.maximum.accumulate(
+            np.concatenate([first, rows[:, 1:] + m.reshape(gaps.shape)], axis=1), axis=1)
         return release - rows
+
+    def _brackets(self, gaps: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of ``F_gap^-1(u)`` (-inf for a zero gap: no window)."""
+        k = self._CELLS
+        cell = np.minimum((u * k).astype(np.intp), k - 1)
+        positive = gaps[gaps > 0.0]
+        if not positive.size:
+            return np.full(gaps.shape, -math.inf), np.full(gaps.shape, -math.inf)
+        g_min, g_max = float(positive.min()), float(positive.max())
+        if g_max - g_min <= 1e-9 * g_max:
+            # Regular gaps (up to float noise): the tables of the smallest and the largest
+            lo_, hi_ = self._table(g_min)[cell], self._table(g_max)[cell + 1]
+        else:
+            with np.errstate(divide="ignore"):
+                j = np.floor(np.log(gaps / self._GAP_MIN) / math.log(self._GAP_RATIO))
+            n_grid = self._grid_size()
+            below = np.clip(j, -1, n_grid).astype(np.intp)  # -1: under the grid; n_grid: G
+            above = np.minimum(below + 1, n_grid)
+            needed = np.unique(np.concatenate([below.ravel(), above.ravel()]))
+            table = np.stack([self._table(self._grid_gap(int(g))) for g in needed])
+            lo_ = table[np.searchsorted(needed, below), cell]
+            hi_ = table[np.searchsorted(needed, above), cell + 1]
+        zero = ~(gaps > 0.0)
+        lo_[zero] = -math.inf
+        hi_[zero] = -math.inf
+        return lo_, hi_
+
+    def _grid_size(self) -> int:
+        """Grid gaps ``GAP_MIN * GAP_RATIO**j`` for j below this reach the gap beyond which
+        ``F_gap`` is ``G`` to 1e-12 (every mark older than that has aged below the minimum)."""
+        law = self._law
+        assert law is not None
+        span = float(self.model._isf_base(np.asarray(1e-12))) * self.model.factor - law.lo
+        return int(math.ceil(math.log(max(span, self._GAP_MIN) / self._GAP_MIN)
+                             / math.log(self._GAP_RATIO))) + 1
+
+    def _grid_gap(self, j: int) -> float:
+        """Grid gap j; 0 under the grid (``F_0 = 1``: ``min`` bounds below), inf beyond it
+        (``F_inf = G``: ``G^-1`` bounds above)."""
+        if j < 0:
+            return 0.0
+        if j >= self._grid_size():
+            return math.inf
+        return self._GAP_MIN * self._GAP_RATIO**j
+
+    def _table(self, gap: float) -> np.ndarray:
+        """``F_gap^-1(i / CELLS)`` for i = 0..CELLS (``min`` ... inf), cached by gap."""
+        cached = self._tables.get(gap)
+        if cached is not None:
+            return cached
+        law = self._law
+        assert law is not None
+        k = self._CELLS
+        q = np.arange(1, k) / k
+        if gap <= 0.0:
+            inner = np.full(k - 1, law.lo)
+        elif math.isinf(gap):
+            inner = np.asarray(law.ppf(q), dtype=float)
+        else:
+            inner = self._solve(np.full(k - 1, law.lo), np.asarray(law.ppf(q), dtype=float),
+                                np.full(k - 1, gap), q)
+        table = np.concatenate([[law.lo], inner, [math.inf]])
+        self._tables[gap] = table
+        return table
+
+    def _solve(self, x_lo: np.ndarray, x_hi: np.ndarray, gap: np.ndarray, u: np.ndarray,
+               start: np.ndarray | None = None) -> np.ndarray:
+        """``F_gap^-1(u)`` inside ``[x_lo, x_hi]`` across arrays: safeguarded Newton in
+        ``y = log(x - min)`` on ``h(x) = log G(x) - log G(x + gap) - log u``, from ``start``
+        (default: the bracket's middle in y)."""
+        law = self._law
+        assert law is not None
+        lo = law.lo
+        log_u = np.log(u)
+        with np.errstate(divide="ignore"):
+            y_lo = np.log(np.maximum(x_lo - lo, 0.0))
+            y_hi = np.log(np.maximum(x_hi - lo, 1e-300))
+            y = np.where(np.isfinite(y_lo), 0.5 * (y_lo + y_hi), y_hi) if start is None \
+                else np.clip(np.log(np.maximum(start - lo, 1e-300)), y_lo, y_hi)
+        active = np.arange(u.size)
+        for _ in range(self._MAX_ITER):
+            ya, yb, yy, d = y_lo[active], y_hi[active], y[active], gap[active]
+            z = np.exp(yy)
+            x = lo + z
+            g0 = np.asarray(law.cdf(x), dtype=float)
+            g1 = np.asarray(law.cdf(x + d), dtype=float)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                h = np.where(g0 > 0.0, np.log(g0) - np.log(g1) - log_u[active], -np.inf)
+                slope = z * (law.pdf(x) / g0 - law.pdf(x + d) / g1)
+                y_new = yy - h / slope
+            ya = np.where(h < 0.0, yy, ya)
+            yb = np.where(h > 0.0, yy, yb)
+            ok = (slope > 0.0) & np.isfinite(h) & np.isfinite(y_new)
+            small = ok & (np.abs(y_new - yy) <= self._TOL)  # converged
+            newton = ok & (ya < y_new) & (y_new <= yb)
+            y_new = np.where(small, np.clip(y_new, ya, yb), np.where(
+                newton, y_new, np.where(np.isfinite(ya), 0.5 * (ya + yb), yb - 2.0)))
+            y_new = np.where(h == 0.0, yy, y_new)
+            done = small | (h == 0.0) | (yb - ya <= self._TOL)
+            y_lo[active], y_hi[active], y[active] = ya, yb, y_new
+            active = active[~done]
+            if not active.size:
+                break
+        return np.clip(lo + np.exp(y), x_lo, x_hi)
 
 
 _MODES = ("independent", "ar1", "hold", "fifo")
@@ -1143,8 +1424,6 @@ def make_process(
     mode: str = "independent",
     correlation_time_s: float | None = None,
     seed: Any = None,
-    *,
-    interval_s: float | None = None,
 ) -> DelayProcess:
     """A seeded per-message delay process.
 
@@ -1155,15 +1434,12 @@ def make_process(
     mode : {"independent", "ar1", "hold", "fifo"}
         ``independent`` draws (messages may overtake each other), ``ar1`` (Gaussian copula
         over AR(1)), ``hold`` (draws held for exponential times), ``fifo`` (the delays of an
-        order-keeping queue whose output has the model's distribution).
+        order-keeping link with the model's law at any message times).
     correlation_time_s : float
         tau > 0, required for ``ar1`` and ``hold``: the latent's correlation between messages
         ``dt`` apart is ``exp(-dt/tau)``.
     seed
         Anything `numpy.random.default_rng` accepts.
-    interval_s : float
-        The nominal message interval, required for ``fifo`` (e.g. 0.0005 for the 2 kHz
-        uplink).
     """
     if isinstance(model, str):
         model = parse_delay(model)
@@ -1172,11 +1448,7 @@ def make_process(
     if mode == "fifo":
         if correlation_time_s is not None:
             raise ConfigError("fifo mode takes no correlation time (it follows from the model)")
-        if interval_s is None:
-            raise ConfigError("fifo mode needs the nominal message interval interval_s")
-        if not (math.isfinite(interval_s) and interval_s > 0):
-            raise ConfigError(f"message interval must be positive seconds, got {interval_s!r}")
-        return FifoProcess(model, interval_s, seed)
+        return FifoProcess(model, seed)
     if mode == "independent":
         return IndependentProcess(model, seed)
     if correlation_time_s is None:
@@ -1190,8 +1462,8 @@ def make_process(
 
 
 def parse_process(spec: str, model: DelayModel | str, seed: Any = None) -> DelayProcess:
-    """A delay process from an order spec: ``independent``, ``ar1:tau=S``, ``hold:tau=S`` or
-    ``fifo:interval=S`` (seconds), e.g. for a ``--order`` flag."""
+    """A delay process from an order spec: ``independent``, ``ar1:tau=S``, ``hold:tau=S`` (S
+    in seconds) or ``fifo``, e.g. for an ``--order`` flag."""
     name, bare, kw = _split(spec, "order")
     if bare:
         raise ConfigError(f"order spec {spec!r}: {name} takes key=value parameters")
@@ -1204,10 +1476,13 @@ def parse_process(spec: str, model: DelayModel | str, seed: Any = None) -> Delay
         tau = _number(spec, "tau", kw["tau"], strict=True)
         return make_process(model, name, tau, seed)
     if name == "fifo":
-        _check_keys(spec, kw, ("interval",))
-        _require(spec, kw, ("interval",))
-        interval = _number(spec, "interval", kw["interval"], strict=True)
-        return make_process(model, "fifo", seed=seed, interval_s=interval)
+        if "interval" in kw:
+            raise ConfigError(
+                f"order spec {spec!r}: fifo takes no interval any more, it follows the message "
+                "times (use plain 'fifo')"
+            )
+        _check_keys(spec, kw, ())
+        return make_process(model, "fifo", seed=seed)
     raise ConfigError(f"order spec {spec!r}: unknown mode {name!r} (known: {', '.join(_MODES)})")
 
 

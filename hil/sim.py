@@ -173,11 +173,10 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
         up_model, down_model = parse_delay(s.delay).scaled(s.delay_scale).split(
             s.uplink_fraction)
         if s.order == "fifo":
-            # Delays an order-keeping link releases, with exactly the model's marginal.
-            d_up = make_process(up_model, "fifo", seed=rng, interval_s=dt).sample_path(
-                t, runs=runs)
-            d_dn = make_process(down_model, "fifo", seed=rng, interval_s=ts).sample_path(
-                t_ctrl, runs=runs)
+            # Delays an order-keeping link releases, with exactly the model's marginal at
+            # these message times.
+            d_up = make_process(up_model, "fifo", seed=rng).sample_path(t, runs=runs)
+            d_dn = make_process(down_model, "fifo", seed=rng).sample_path(t_ctrl, runs=runs)
         else:
             d_up = np.asarray(up_model.sample(rng, (runs, n_ticks)), dtype=float)
             d_dn = np.asarray(down_model.sample(rng, (runs, n_ctrl)), dtype=float)

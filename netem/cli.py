@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                    "docs/delay-models.md)")
     p.add_argument("--loss", help="loss model: none, bernoulli:p=P, gilbert:p=P,r=R[,h=H][,k=K]")
     p.add_argument("--order", help="auto (fifo on tcp, independent on zenoh), independent, "
-                                   "ar1[:tau=S], hold[:tau=S], fifo[:interval=S]")
+                                   "ar1[:tau=S], hold[:tau=S], fifo")
     p.add_argument("--split", help="rtt (default: the whole round trip on the downlink, "
                                    "against the echoed sample's stamp) or the uplink fraction "
                                    "0..1 of a per-direction split")
@@ -148,17 +148,11 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
     if transport not in ("tcp", "zenoh"):
         raise ConfigError(f"netem runs over tcp or zenoh, not {transport!r}")
     tick = session["plant.tick_s"]
-    publish = tick * session["plant.publish_every"]
-    periodic = session["controller.mode"] == "periodic"
     split = parse_split(session["netem.split"])
     clock = SystemClock()
+    # The processes follow the frames' own times: nothing about the controller is needed.
     shaper = Shaper(session["netem.delay"], session["netem.loss"], session["netem.order"],
                     split, keeps_order=transport == "tcp", seed=session["session.seed"],
-                    uplink_interval_s=publish,
-                    # One command per controller period (its echo stamps one period apart,
-                    # in rtt mode too), or one per sample in every-sample mode.
-                    downlink_interval_s=session["controller.period_s"] if periodic
-                    else publish,
                     lead_s=tick / 2 if args.lead is None else args.lead)
     default_listen, default_connect = DEFAULT_TCP if transport == "tcp" else DEFAULT_ZENOH
     listen = session["netem.listen"] or default_listen

@@ -16,12 +16,13 @@ partition) or released at a scheduled wall-clock time. Two ways to apply the rou
   (gamma shapes that add up), each direction drawn on its own from its arrival time.
 
 Order (`order`): a process spec of `hil.delay.parse_process` (``independent``,
-``ar1:tau=S``, ``hold:tau=S``, ``fifo`` / ``fifo:interval=S``) or ``auto``: ``fifo`` on a
-link that keeps order (TCP), ``independent`` on one that may reorder (zenoh). ``fifo`` is fed
-a virtual clock of one nominal interval per message, so its released delays have exactly the
-model's law; a link that keeps order also never releases a frame before the one ahead of it
-in the same direction (``max(release, previous release)``), which is what distorts the other
-modes on TCP.
+``ar1:tau=S``, ``hold:tau=S``, ``fifo``) or ``auto``: ``fifo`` on a link that keeps order
+(TCP), ``independent`` on one that may reorder (zenoh). Every process is fed the real anchor
+times (in "rtt" mode the echo stamp of each COMMAND, else the arrival), so ``fifo``'s
+released delays have exactly the model's law whatever the controller's rate: netem needs to
+know nothing about the controller. A link that keeps order also never releases a frame
+before the one ahead of it in the same direction (``max(release, previous release)``), which
+is what distorts the other modes on TCP.
 
 Times are integer wall-clock nanoseconds (the plant's stamps are wall clock).
 """
@@ -116,8 +117,7 @@ class _Direction:
     model: DelayModel
     process: DelayProcess | None  # None: no delay at all (the uplink in "rtt" mode)
     loss: Any
-    virtual_step_s: float | None  # fifo: one nominal interval per message
-    virtual_t: float = 0.0
+    epoch_ns: int | None = None  # the first anchor: process times are seconds after it
     last_t: float = -math.inf
 
 
@@ -138,9 +138,6 @@ class Shaper:
         The transport delivers in order (TCP): never release a frame before its predecessor.
     seed : int
         Seeds every draw (each reconfiguration draws new, reproducible streams).
-    uplink_interval_s, downlink_interval_s : float
-        Nominal message intervals for ``fifo`` (the plant's publish interval; the controller's
-        period, or the publish interval when it answers every sample).
     lead_s : float
         "rtt" mode: release this much earlier than ``echo + d`` (half the plant tick centres
         the plant's rounding of arrivals up to its next tick).
@@ -148,11 +145,8 @@ class Shaper:
 
     def __init__(self, delay: str = DEFAULT_DELAY_SPEC, loss: str = "none", order: str = "auto",
                  split: str | float = "rtt", *, keeps_order: bool, seed: int = 0,
-                 uplink_interval_s: float = 0.0005, downlink_interval_s: float = 0.0005,
                  lead_s: float = 0.0) -> None:
         self.keeps_order = keeps_order
-        self.uplink_interval_s = float(uplink_interval_s)
-        self.downlink_interval_s = float(downlink_interval_s)
         if lead_s < 0 or not math.isfinite(lead_s):
             raise ConfigError(f"lead {lead_s!r} s must be a non-negative number")
         self.lead_ns = int(round(lead_s * 1e9))
@@ -165,8 +159,8 @@ class Shaper:
         self.configure(delay=delay, loss=loss, order=order, split=split)
 
     # -- configuration -------------------------------------------------------------------------
-    def _process(self, model: DelayModel, order: str, interval_s: float,
-                 seed: np.random.SeedSequence) -> tuple[DelayProcess, float | None]:
+    def _process(self, model: DelayModel, order: str,
+                 seed: np.random.SeedSequence) -> DelayProcess:
         name = order.split(":", 1)[0].strip().lower()
         if name == "auto":
             name = order = "fifo" if self.keeps_order else "independent"
@@ -176,11 +170,7 @@ class Shaper:
                 name = order = "independent"
         if order.strip().lower() in ("ar1", "hold"):
             order = f"{name}:tau={_DEFAULT_TAU_S}"
-        if order.strip().lower() == "fifo":
-            order = f"fifo:interval={interval_s!r}"
-        proc = parse_process(order, model, seed)
-        step = proc.interval_s if proc.mode == "fifo" else None  # type: ignore[attr-defined]
-        return proc, step
+        return parse_process(order, model, seed)
 
     def configure(self, *, delay: str | None = None, loss: str | None = None,
                   order: str | None = None, split: str | float | None = None) -> dict[str, Any]:
@@ -194,16 +184,14 @@ class Shaper:
         seeds = self._seeds.spawn(4)
         dirs: dict[str, _Direction] = {}
         if split == "rtt":
-            proc, step = self._process(model, order, self.downlink_interval_s, seeds[1])
-            dirs[UPLINK] = _Direction(parse_delay("const:0"), None, loss_model.process(seeds[2]),
-                                      None)
-            dirs[DOWNLINK] = _Direction(model, proc, loss_model.process(seeds[3]), step)
+            proc = self._process(model, order, seeds[1])
+            dirs[UPLINK] = _Direction(parse_delay("const:0"), None, loss_model.process(seeds[2]))
+            dirs[DOWNLINK] = _Direction(model, proc, loss_model.process(seeds[3]))
         else:
             up, down = model.split(float(split))
-            for i, (d, m, interval) in enumerate(((UPLINK, up, self.uplink_interval_s),
-                                                  (DOWNLINK, down, self.downlink_interval_s))):
-                proc, step = self._process(m, order, interval, seeds[i])
-                dirs[d] = _Direction(m, proc, loss_model.process(seeds[2 + i]), step)
+            for i, (d, m) in enumerate(((UPLINK, up), (DOWNLINK, down))):
+                dirs[d] = _Direction(m, self._process(m, order, seeds[i]),
+                                     loss_model.process(seeds[2 + i]))
         new = {"delay": model.spec, "loss": loss_model.spec, "order": order, "split": split,
                "uplink_delay": dirs[UPLINK].model.spec,
                "downlink_delay": dirs[DOWNLINK].model.spec,
@@ -248,11 +236,13 @@ class Shaper:
                 drawn = 0.0
                 target = arrival_ns
             else:
-                if d.virtual_step_s is not None:
-                    t = d.virtual_t
-                    d.virtual_t += d.virtual_step_s
-                else:
-                    t = max(anchor / 1e9, d.last_t)
+                if d.epoch_ns is None:
+                    d.epoch_ns = anchor
+                # Seconds since the first anchor: float seconds since 1970 resolve only
+                # 0.24 us, and the process's law depends on the gaps.
+                t = (anchor - d.epoch_ns) / 1e9
+                if d.process.mode != "fifo":  # fifo takes an anchor before the latest itself
+                    t = max(t, d.last_t)
                     d.last_t = t
                 drawn = d.process.next(t)
                 target = anchor + int(round(drawn * 1e9))

@@ -527,7 +527,7 @@ def test_correlated_modes_keep_order_far_more_often() -> None:
     independent = in_order("independent", None)
     ar1 = in_order("ar1", 1.0)
     hold = in_order("hold", 0.1)
-    fifo = make_process(model, "fifo", seed=13, interval_s=DT).sample_path(times)
+    fifo = make_process(model, "fifo", seed=13).sample_path(times)
     assert np.all(np.diff(times + fifo) >= -1e-15)
     assert independent < 0.55  # about half the messages would overtake their predecessor
     assert ar1 > 0.88
@@ -535,63 +535,153 @@ def test_correlated_modes_keep_order_far_more_often() -> None:
     assert (1 - ar1) < (1 - independent) / 4
 
 
+# -- fifo: the model's law at any message times ----------------------------------------------
+
+FIFO_ROWS = 50_000  # independent paths: one message's delays across the rows are i.i.d.
+FIFO_BOUND = KS_CRIT / math.sqrt(FIFO_ROWS)  # 0.0087
+FIFO_SCENARIOS = ["periodic 10 ms", "periodic 0.5 ms", "10 ms +- 1 plant tick",
+                  "exponential gaps", "10 ms then 0.5 ms"]
+
+
+def _from_gaps(gaps: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.zeros((gaps.shape[0], 1)), np.cumsum(gaps, axis=1)], axis=1)
+
+
+def _scenario(name: str, rows: int = FIFO_ROWS) -> tuple[np.ndarray, list[int], float]:
+    """Message times (rows, n), the messages to test, and the interval a nominal-interval
+    construction would wrongly assume (netem told the other controller mode)."""
+    rng = np.random.default_rng(2024)
+    if name == "periodic 10 ms":
+        return _from_gaps(np.full((rows, 40), 0.01)), [1, 40], DT
+    if name == "periodic 0.5 ms":
+        return _from_gaps(np.full((rows, 150), DT)), [1, 150], 0.01
+    if name == "10 ms +- 1 plant tick":  # the answered sample one tick early or late
+        return np.arange(41) * 0.01 + rng.integers(-1, 2, (rows, 41)) * DT, [1, 40], DT
+    if name == "exponential gaps":
+        return _from_gaps(rng.exponential(0.002, (rows, 100))), [1, 50, 100], 0.01
+    assert name == "10 ms then 0.5 ms"
+    gaps = np.concatenate([np.full((rows, 30), 0.01), np.full((rows, 120), DT)], axis=1)
+    return _from_gaps(gaps), [30, 31, 50, 150], 0.01
+
+
+def nominal_interval_fifo(model, times: np.ndarray, interval: float, seed: int) -> np.ndarray:
+    """The construction fifo had before: every window drawn from G(x)/G(x + interval) for a
+    configured interval whatever the real gaps, then FIFO. Exact only when the gaps are the
+    interval; kept to show that the tests catch it."""
+    x = float(model.ppf(0.0)) + np.concatenate([[0.0], np.geomspace(1e-9, 1.0, 4000)])
+    f = np.maximum.accumulate(np.nan_to_num(model.cdf(x) / model.cdf(x + interval)))
+    rng = np.random.default_rng(seed)
+    d = np.interp(rng.random(times.shape), f, x)
+    d[:, 0] = model.sample(rng, times.shape[0])
+    return np.maximum.accumulate(times + d, axis=1) - times
+
+
+@pytest.mark.parametrize("name", FIFO_SCENARIOS)
+def test_fifo_has_the_model_law_at_any_message_times(name: str) -> None:
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    times, check, wrong = _scenario(name)
+    delays = make_process(model, "fifo", seed=17).sample_path(times)
+    assert np.all(np.diff(times + delays, axis=1) >= -1e-12)  # never overtakes
+    for k in check:
+        assert ks(delays[:, k], model.cdf) <= FIFO_BOUND, k
+    # The nominal-interval construction told the other mode's interval is 14-90x off.
+    old = nominal_interval_fifo(model, times, wrong, seed=17)
+    assert ks(old[:, check[-1]], model.cdf) > 5 * FIFO_BOUND
+    if name == "exponential gaps":  # and random gaps are not its regular ones even at their
+        mean = nominal_interval_fifo(model, times, 0.002, seed=17)  # mean (2x off)
+        assert ks(mean[:, check[-1]], model.cdf) > FIFO_BOUND
+
+
 @pytest.mark.parametrize(
-    ("spec", "interval"),
+    "spec",
     [
-        (DEFAULT_DELAY_SPEC, 0.0005),
-        (DEFAULT_DELAY_SPEC, 0.01),
-        ("lognormal:mu=-4,sigma=1,loc=0.005", 0.0005),  # long tail: 1e-12 quantile at 25 s
-        ("uniform:low=0.01,high=0.05,factor=2", 0.002),
-        ("gamma:shape=0.6,scale=0.02", 0.0005),  # no shift, density infinite at 0
+        "uniform:low=0.01,high=0.05,factor=2",
+        "lognormal:mean=0.03,std=0.02,loc=0.01",
+        "lognormal:mu=-4,sigma=1,loc=0.005",  # long tail: 1e-12 quantile at 25 s
+        "normal:mean=0.03,std=0.01",  # truncated at 0 (mass 0.13 % removed)
+        "normal:mean=0.01,std=0.01",  # truncated at 0 (16 % removed), density > 0 at 0
+        "gamma:shape=0.6,scale=0.02",  # no shift, density infinite at 0
     ],
 )
-def test_fifo_mode_keeps_order_and_the_exact_marginal(spec: str, interval: float) -> None:
+def test_fifo_has_the_law_of_every_continuous_model(spec: str) -> None:
     model = parse_delay(spec)
-    rows, n = 20_000, 100
-    times = np.arange(n) * interval
-    proc = make_process(model, "fifo", seed=17, interval_s=interval)
-    paths = proc.sample_path(times, runs=rows)
-    assert np.all(np.diff(times + paths, axis=1) >= -1e-15)
-    # Rows are independent realisations: any one column is an i.i.d. sample of the marginal.
-    threshold = KS_CRIT / math.sqrt(rows)
-    for k in (0, 1, n // 2, n - 1):
-        assert ks(paths[:, k], model.cdf) <= threshold
-    # Without the compensated draws, a FIFO of independent target draws is far off.
-    naive = ordered_release(times, model.sample(np.random.default_rng(17), (rows, n))) - times
-    assert ks(naive[:, -1], model.cdf) > 5 * threshold
+    rng = np.random.default_rng(5)
+    times = _from_gaps(rng.exponential(0.002, (FIFO_ROWS, 60)))
+    delays = make_process(model, "fifo", seed=23).sample_path(times)
+    assert np.all(np.diff(times + delays, axis=1) >= -1e-12)
+    for k in (1, 60):
+        assert ks(delays[:, k], model.cdf) <= FIFO_BOUND
+    # FIFO over independent draws of the target instead is far off.
+    naive = ordered_release(times, model.sample(rng, times.shape)) - times
+    assert ks(naive[:, -1], model.cdf) > 5 * FIFO_BOUND
 
 
-def test_fifo_next_keeps_order_and_the_marginal() -> None:
-    model = parse_delay("lognormal:mean=0.03,std=0.02,loc=0.01")
-    interval = 0.01
-    proc = make_process(model, "fifo", seed=3, interval_s=interval)
-    times = np.arange(20_000) * interval
-    seq = np.array([proc.next(t) for t in times])
-    assert np.all(np.diff(times + seq) >= -1e-15)
-    # At 10 ms spacing the path decorrelates within a few messages (lag-10 autocorrelation
-    # ~ 0.1); a quarter of the draws is a safe lower bound on the effective sample size.
-    x = seq - seq.mean()
-    assert np.dot(x[:-10], x[10:]) / np.dot(x, x) < 0.2
-    assert ks(seq, model.cdf) <= KS_CRIT / math.sqrt(seq.size / 4)
-    # Irregular arrivals still never overtake.
-    gaps = np.random.default_rng(0).exponential(interval, 5000)
-    irregular = np.cumsum(gaps)
-    path = proc.sample_path(irregular)
-    assert np.all(np.diff(irregular + path) >= -1e-15)
+def test_fifo_next_is_sample_path_one_message_at_a_time() -> None:
+    """`next` and `sample_path` take the same steps from the same uniforms, so the law tests
+    above hold for `next` too; rows of `sample_path` are paths on their own."""
+    model = parse_delay(DEFAULT_DELAY_SPEC)
+    times, _, _ = _scenario("10 ms then 0.5 ms", rows=8)
+    times[:, 60:64] = times[:, 60:61]  # the same anchor four times: zero gaps
+    paths = make_process(model, "fifo", seed=4).sample_path(times)
+    shared = np.random.default_rng(4)  # per-row processes drawing from one stream, in turn
+    for row, path in zip(times, paths, strict=True):
+        proc = make_process(model, "fifo", seed=shared)
+        np.testing.assert_allclose([proc.next(t) for t in row], path, rtol=0, atol=1e-12)
+    assert np.all(paths[:, 61:64] == paths[:, 60:61])  # a zero gap: released together
 
 
-def test_fifo_needs_a_continuous_model(tmp_path: Path) -> None:
+def test_fifo_next_keeps_order_for_an_anchor_before_the_latest() -> None:
+    proc = make_process(DEFAULT_DELAY_SPEC, "fifo", seed=8)
+    t = [0.0, 0.010, 0.004, 0.010, 0.0105, 0.020]
+    e = [proc.next(x) for x in t]
+    release = np.add(t, e)
+    assert release[2] == pytest.approx(release[1], abs=1e-15)  # late anchor: with the latest
+    assert release[3] == pytest.approx(release[1], abs=1e-15)  # the same anchor again
+    assert np.all(np.diff(release) >= -1e-15)
+    # The late anchor does not move the clock back: the next step starts from 0.010.
+    again = make_process(DEFAULT_DELAY_SPEC, "fifo", seed=8)
+    same = [again.next(x) for x in [0.0, 0.010, 0.010, 0.010, 0.0105, 0.020]]
+    np.testing.assert_allclose(e[4:], same[4:], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("spec", [DEFAULT_DELAY_SPEC, "uniform:low=0.01,high=0.05,factor=2",
+                                  "lognormal:mu=-4,sigma=1,loc=0.005", "normal:mean=0.01,std=0.01",
+                                  "gamma:shape=0.6,scale=0.02,factor=1.5"])
+def test_fifo_steps_solve_for_the_window_law(spec: str) -> None:
+    """Each step is e = max(e_prev - gap, F_gap^-1(u)) with F_gap(x) = G(x) / G(x + gap),
+    checked with the model's own (generic, scipy.stats where it has one) cdf."""
+    model = parse_delay(spec)
+    proc = make_process(model, "fifo", seed=0)
+    assert isinstance(proc, FifoProcess)
+    rng = np.random.default_rng(1)
+    e_prev = model.sample(rng, 1000)
+    gap = 10 ** rng.uniform(-6, 0, 1000)
+    u = rng.uniform(0, 1, 1000)
+    jumps = 0
+    for e0, g, w in zip(e_prev, gap, u, strict=True):
+        e, ge = proc._step(float(e0), float(model.cdf(e0)), float(g), float(w))
+        assert ge == pytest.approx(float(model.cdf(e)), rel=1e-9, abs=1e-300)
+        assert e >= e0 - g
+        f = float(model.cdf(e)) / float(model.cdf(e + g))
+        if e > e0 - g:  # a mark of the window beat the decayed delay: e is F_gap^-1(u)
+            jumps += 1
+            assert f == pytest.approx(w, rel=1e-9)
+        else:  # none did: u <= F_gap(e0 - g)
+            assert w <= f * (1 + 1e-12)
+    assert 100 < jumps < 900  # both branches are exercised
+
+
+def test_fifo_refuses_traces_and_quantised_models(tmp_path: Path) -> None:
     path = tmp_path / "rtt.csv"
     path.write_text("0.01\n0.02\n")
     for spec in (f"trace:{path}", DEFAULT_DELAY_SPEC + ",quantum=0.01"):
         with pytest.raises(ConfigError, match="fifo mode needs a continuous delay model"):
-            make_process(spec, "fifo", interval_s=0.001)
-    with pytest.raises(ConfigError, match="interval"):
-        make_process(DEFAULT_DELAY_SPEC, "fifo")
+            make_process(spec, "fifo")
     with pytest.raises(ConfigError, match="no correlation time"):
-        make_process(DEFAULT_DELAY_SPEC, "fifo", 0.1, interval_s=0.001)
-    const = make_process("const:0.02", "fifo", seed=0, interval_s=0.001)
+        make_process(DEFAULT_DELAY_SPEC, "fifo", 0.1)
+    const = make_process("const:0.02", "fifo", seed=0)
     np.testing.assert_allclose(const.sample_path(np.arange(10) * 0.001), 0.02)
+    assert const.next(0.0) == const.next(0.001) == 0.02
 
 
 def test_parse_process() -> None:
@@ -601,12 +691,12 @@ def test_parse_process() -> None:
     assert isinstance(ar1, AR1Process) and ar1.correlation_time_s == 0.5
     hold = parse_process("hold:tau=0.1", DEFAULT_DELAY_SPEC)
     assert isinstance(hold, HoldProcess) and hold.correlation_time_s == 0.1
-    fifo = parse_process("fifo:interval=0.0005", model)
-    assert isinstance(fifo, FifoProcess) and fifo.interval_s == 0.0005
+    assert isinstance(parse_process("fifo", model), FifoProcess)
     for bad, match in [
         ("ar1", "missing parameter.*tau"),
         ("ar1:tau=0", "greater than 0"),
         ("fifo:tau=1", "unknown parameter.*tau"),
+        ("fifo:interval=0.0005", "takes no interval"),
         ("smooth:tau=1", "unknown mode 'smooth'"),
     ]:
         with pytest.raises(ConfigError, match=match):
@@ -616,8 +706,7 @@ def test_parse_process() -> None:
 @pytest.mark.parametrize("mode", ["independent", "ar1", "hold", "fifo"])
 def test_sample_path_shapes_including_empty_ones(mode: str) -> None:
     tau = 0.1 if mode in ("ar1", "hold") else None
-    kw = {"interval_s": 0.001} if mode == "fifo" else {}
-    proc = make_process(DEFAULT_DELAY_SPEC, mode, tau, seed=0, **kw)
+    proc = make_process(DEFAULT_DELAY_SPEC, mode, tau, seed=0)
     times = np.arange(7) * 0.001
     assert proc.sample_path(times).shape == (7,)
     assert proc.sample_path(times, runs=3).shape == (3, 7)

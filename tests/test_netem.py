@@ -271,8 +271,8 @@ def test_tcp_constant_delay_is_applied(tcp_shim) -> None:
     assert np.median(delays) < 0.03 + 0.02  # and not much later (a loaded host stalls)
 
 
-@pytest.mark.parametrize("tcp_shim", [Shaper(DEFAULT_DELAY_SPEC, keeps_order=True, seed=11,
-                                              downlink_interval_s=0.002)], indirect=True)
+@pytest.mark.parametrize("tcp_shim", [Shaper(DEFAULT_DELAY_SPEC, keeps_order=True, seed=11)],
+                         indirect=True)
 def test_tcp_round_trip_follows_the_model(tcp_shim) -> None:
     """1,500 round trips (one sample every 2 ms) over real sockets in rtt mode: the RTT the
     plant side measures has the model's distribution."""
