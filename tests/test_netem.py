@@ -4,6 +4,7 @@ bridge over real sockets, loss, partitions, the control interface, the CLI and t
 from __future__ import annotations
 
 import json
+import math
 import signal
 import socket
 import subprocess
@@ -71,6 +72,76 @@ def test_rtt_mode_gives_the_model_round_trip(keeps_order: bool) -> None:
         > 0.06
     if keeps_order:
         assert np.all(np.diff(rtt) >= -0.0005 - 1e-12)  # released in order: never overtakes
+
+
+def _controller_stream(rate: str, n: int) -> list[tuple[int, int]]:
+    """(echo stamp, arrival) of n commands from a controller in this mode: every-sample
+    answers each 0.5 ms sample 0.3 ms after its stamp; periodic answers, every 10 ms, the
+    newest sample it holds (0.5 ms old at most), from a tick that is not on the plant's grid."""
+    if rate == "every-sample":
+        return [(T0 + k * 500_000, T0 + k * 500_000 + 300_000) for k in range(n)]
+    out = []
+    for k in range(n):
+        tick = T0 + 1_234_567 + k * 10_000_000
+        stamp = T0 + (tick - T0) // 500_000 * 500_000
+        out.append((stamp, tick + 200_000))
+    return out
+
+
+@pytest.mark.parametrize("rate", ["every-sample", "periodic"])
+def test_fifo_shaper_gives_the_model_round_trip_at_any_controller_rate(rate: str) -> None:
+    """One netem configuration (nothing about the controller), two controllers 20x apart in
+    rate: every command's round trip has the model's law. Independent shapers (seeds) give
+    i.i.d. round trips at each command index; the 0.999 Kolmogorov bound applies."""
+    shapers, n = 2000, 40
+    stream = _controller_stream(rate, n)
+    frames = [command(k + 1, k + 1, stamp) for k, (stamp, _) in enumerate(stream)]
+    rtt = np.empty((shapers, n))
+    for i in range(shapers):
+        shaper = Shaper(DEFAULT_DELAY_SPEC, keeps_order=True, seed=i)
+        assert shaper.config["downlink_process"] == "fifo"
+        last = 0
+        for k, ((stamp, arrival), frame) in enumerate(zip(stream, frames, strict=True)):
+            d = shaper.decide(DOWNLINK, frame, arrival)
+            assert d.anchor_ns == stamp
+            # The process itself keeps order on the real anchors: the FIFO guard moves no
+            # release by more than the rounding to a nanosecond.
+            assert abs(d.release_ns - (stamp + round(d.drawn_s * 1e9))) <= 1
+            assert d.release_ns >= last
+            last = d.release_ns
+            rtt[i, k] = (d.release_ns - stamp) / 1e9
+    bound = 1.95 / math.sqrt(shapers)
+    for k in (1, n // 2, n - 1):
+        assert stats.kstest(rtt[:, k], MODEL.cdf).statistic <= bound
+    # What netem did before: a virtual clock of one nominal interval per command, here the
+    # other mode's (netem's own session said periodic while the controller answered every
+    # sample, or the reverse). The same check rejects it.
+    wrong = 0.01 if rate == "every-sample" else 0.0005
+    anchors = np.array([s for s, _ in stream], dtype=float) / 1e9 - T0 / 1e9
+    x = MODEL.ppf(0.0) + np.concatenate([[0.0], np.geomspace(1e-9, 1.0, 4000)])
+    f = np.maximum.accumulate(np.nan_to_num(MODEL.cdf(x) / MODEL.cdf(x + wrong)))
+    rng = np.random.default_rng(0)
+    draws = np.interp(rng.random((shapers, n)), f, x)
+    draws[:, 0] = MODEL.sample(rng, shapers)
+    old = np.maximum.accumulate(anchors + draws, axis=1) - anchors  # the FIFO guard
+    assert stats.kstest(old[:, n - 1], MODEL.cdf).statistic > 5 * bound
+
+
+def test_models_fifo_cannot_keep_fall_back_to_independent_draws(tmp_path: Path,
+                                                                caplog) -> None:
+    trace = tmp_path / "rtt.csv"
+    trace.write_text("0.02\n0.03\n0.05\n")
+    for spec in (f"trace:{trace}", DEFAULT_DELAY_SPEC + ",quantum=0.01"):
+        with caplog.at_level("WARNING", logger="netem"):
+            shaper = Shaper(spec, keeps_order=True)
+        assert shaper.config["downlink_process"] == "independent"
+        assert "cannot be kept in order exactly" in caplog.text
+        caplog.clear()
+        with pytest.raises(ConfigError, match="continuous"):  # asked for by name: refused
+            Shaper(spec, order="fifo", keeps_order=True)
+    for spec in ("uniform:low=0.01,high=0.05", "lognormal:mean=0.03,std=0.02,loc=0.01",
+                 "normal:mean=0.03,std=0.01"):
+        assert Shaper(spec, keeps_order=True).config["downlink_process"] == "fifo"
 
 
 def test_independent_draws_on_an_ordered_link_distort_the_round_trip() -> None:
