@@ -4,7 +4,9 @@ Run: ``.venv/bin/python bench/bench_delay.py``. Bounded (about half a minute on 
 
 Part 1 times (1000, 1000) draws of the default gamma: `DelayModel.sample` against the
 baseline ``scipy.stats.gamma(...).rvs`` in the same run, and the correlated processes'
-``sample_path`` for 1000 runs x 1000 messages. Medians of repeated runs.
+``sample_path`` for 1000 runs x 1000 messages. Medians of repeated runs. Then what netem pays
+in fifo mode: building the process, and each ``next()`` (median, p90, p99 of 20,000 calls)
+for messages every 0.5 ms, every 10 ms and at exponential gaps.
 
 Part 2 replays 100 s of messages at 2 kHz (the uplink) and 100 Hz (the downlink) through each
 order mode and reports: the fraction of messages that would not overtake their predecessor,
@@ -21,7 +23,14 @@ from collections.abc import Callable
 import numpy as np
 from scipy import stats
 
-from hil.delay import DEFAULT_DELAY_SPEC, make_process, ordered_release, parse_delay, parse_loss
+from hil.delay import (
+    DEFAULT_DELAY_SPEC,
+    DelayModel,
+    make_process,
+    ordered_release,
+    parse_delay,
+    parse_loss,
+)
 
 SHAPE = (1000, 1000)
 
@@ -69,6 +78,36 @@ def part1() -> None:
         proc.next(k * 0.0005)
     per = (time.perf_counter() - t0) / n
     print(f"  ar1 next() per message                 {per * 1e6:8.1f} us")
+    fifo_costs(model)
+
+
+def fifo_costs(model: DelayModel) -> None:
+    """What netem pays per forwarded frame in fifo mode (`next`, one call per frame), and at
+    start-up or a reconfiguration (building the process)."""
+    t0 = time.perf_counter()
+    for _ in range(100):
+        make_process(model, "fifo", seed=0)
+    print(f"  fifo process construction              {(time.perf_counter() - t0) * 1e4:8.1f} us"
+          "   (no tables: next() needs none)")
+    proc = make_process(model, "fifo", seed=0)
+    t0 = time.perf_counter()
+    proc._table(0.0005)  # type: ignore[attr-defined]
+    print(f"  fifo sample_path table, one gap         {(time.perf_counter() - t0) * 1e3:8.1f} ms")
+    rng = np.random.default_rng(0)
+    for name, gaps in (("every 0.5 ms", np.full(20_000, 0.0005)),
+                       ("every 10 ms", np.full(20_000, 0.01)),
+                       ("exponential gaps, mean 2 ms", rng.exponential(0.002, 20_000))):
+        proc = make_process(model, "fifo", seed=1)
+        times = np.cumsum(gaps).tolist()
+        cost = np.empty(len(times))
+        clock = time.perf_counter_ns
+        for k, t in enumerate(times):
+            t0 = clock()
+            proc.next(t)
+            cost[k] = clock() - t0
+        p50, p90, p99 = np.percentile(cost, [50, 90, 99]) / 1e3
+        print(f"  fifo next() {name:28s} median {p50:5.1f} us, p90 {p90:5.1f} us, "
+              f"p99 {p99:5.1f} us")
 
 
 def part2() -> None:
