@@ -2,23 +2,26 @@
 
 For each transport, in one run of this script:
 
-1. default model (`DEFAULT_DELAY_SPEC`) through the shim, controller in every-sample mode
-   (2,000 round trips/s): the KS distance of the RTTs the plant measured (its /link/rtt
-   topic) from the model's CDF, and the shim's release error (actual - scheduled release,
-   from its /netem/delay topic);
-   these sessions run longer (--model-seconds): an in-order path at 2 kHz decorrelates
-   only over ~40 round trips, so the same KS noise needs more of them (docs/netem.md), and a
-   loaded host slows the controller's answers. The first 10,000 are reported too, and next
-   to each KS the median a perfect sampler shows at that count (independent draws for zenoh,
-   the exact in-order path for tcp);
-2. `const:0` through the shim and 3. a direct plant <-> controller connection: the shim's own
-   added latency (RTT medians and means, ratio and difference).
+1. default model (`DEFAULT_DELAY_SPEC`) through the shim with the controller answering every
+   sample (2,000 round trips/s), then 2. the same netem configuration with the controller in
+   periodic mode (one command per 10 ms): netem is told nothing about the controller, its
+   fifo process (tcp) follows the commands' own echo stamps. For each: the KS distance of the
+   RTTs the plant measured (its /link/rtt topic) from the model's CDF (also over the first
+   10,000), next to the median a perfect sampler shows at that count (tcp: the exact in-order
+   path fed the run's own anchors; zenoh: independent draws); per command, the plant's RTT
+   minus netem's draw; and the shim's release error (actual - scheduled release, from its
+   /netem/delay topic). At least 10,000 round trips each by default (the periodic session
+   takes 100 s for that);
+3. `const:0` through the shim and 4. a direct plant <-> controller connection (every-sample):
+   the shim's own added latency (RTT medians and means, ratio and difference).
 
-    .venv/bin/python bench/bench_netem.py [--model-seconds 25] [--seconds 5] [--transport tcp zenoh]
+    .venv/bin/python bench/bench_netem.py [--transport tcp zenoh] [--quick]
+        [--every-sample-seconds 12] [--periodic-seconds 105] [--seconds 5]
 
-About 10 s per session (30 s for the model sessions), six sessions, plus 2 s measuring
-how late a sleeping real-time thread wakes on this host (the floor of any release error).
-Prints one line per transport and one JSON line.
+About 5 minutes for both transports (--quick: a short smoke run of ~1 minute, far fewer
+round trips), plus 3 s measuring how late a sleeping real-time thread wakes on this host (the
+floor of any release error). Prints the load average beside every session, one line per
+transport and mode, and one JSON line.
 """
 
 from __future__ import annotations
@@ -86,9 +89,17 @@ def realtime_prefix(priority: int = 30) -> list[str]:
 RT = realtime_prefix()
 
 
+def loadavg() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "n/a"
+
+
 def session(tmp: Path, transport: str, delay: str | None, seconds: float,
-            netem_args: tuple[str, ...] = ()) -> dict:
-    """One session; `delay` None means a direct connection (no shim)."""
+            mode: str = "every-sample", netem_args: tuple[str, ...] = ()) -> dict:
+    """One session; `delay` None means a direct connection (no shim). netem's arguments are
+    the same whatever the controller's `mode`."""
     py = [*RT, sys.executable, "-m"]
     p_plant, p_netem = free_tcp_port(), free_tcp_port()
     tag = f"bench/netem{p_plant}"
@@ -115,7 +126,7 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float,
             target = p_netem
         ctrl = subprocess.run(
             py + ["controller_node", "--transport", transport, "--connect",
-                  _ep(transport, target), "--duration", str(seconds), "--mode", "every-sample",
+                  _ep(transport, target), "--duration", str(seconds), "--mode", mode,
                   *ctrl_prefix], capture_output=True, text=True, timeout=seconds + 60)
         if ctrl.returncode != 0:
             raise RuntimeError(f"controller exited {ctrl.returncode}: {ctrl.stderr[-2000:]}")
@@ -125,7 +136,8 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float,
     rtt = read_tables(tmp / "plant.mcap", "/link/rtt")["/link/rtt"]
     t = rtt["stamp_ns"]
     start = t[0] + int(WARMUP_S * 1e9) if len(t) else 0
-    out = {"rtt_s": rtt["rtt_s"][t >= start], "rtt_command_seq": rtt["command_seq"][t >= start]}
+    out = {"rtt_s": rtt["rtt_s"][t >= start], "rtt_command_seq": rtt["command_seq"][t >= start],
+           "loadavg": loadavg()}
     if netem is not None:
         table = read_tables(tmp / "netem.mcap", "/netem/delay")["/netem/delay"]
         fwd = ~table["dropped"] & (table["arrival_ns"] >= start)
@@ -135,6 +147,9 @@ def session(tmp: Path, transport: str, delay: str | None, seconds: float,
         # what netem aimed at (rtt mode: the draw), and how often a command reached netem only
         # after its release time (then the plant measures more than the draw)
         out["drawn_s"] = table["drawn_s"][down]
+        # the anchors in decision order, for the perfect sampler fed the same times
+        order = np.argsort(table["arrival_ns"][down], kind="stable")
+        out["anchor_s"] = (table["anchor_ns"][down][order] - start) / 1e9
         # per command: what the plant measured minus what netem drew (stalls, transit, tick)
         drawn = dict(zip(table["frame_seq"][down].tolist(), out["drawn_s"].tolist(),
                          strict=True))
@@ -169,21 +184,48 @@ def host_wakeup_latency_us(seconds: float = 3.0) -> dict[str, float]:
             "max": float(lat.max())}
 
 
-def ideal_ks(model, n: int, *, ordered: bool, seeds: int = 20) -> float:
+def ideal_ks(model, n: int, anchors_s: np.ndarray, *, ordered: bool,
+             seeds: int = 20) -> float:
     """Median KS distance of `n` perfect draws: independent, or the exact in-order (fifo)
-    path at the 2 kHz publish interval."""
+    path fed the run's own anchor times (what netem would give with perfect timing)."""
     from hil.delay import make_process
 
+    times = np.maximum.accumulate(anchors_s[:n])  # a late anchor leaves with the latest
     out = []
     for seed in range(seeds):
         rng = np.random.default_rng(seed)
         if ordered:
-            path = make_process(model, "fifo", seed=rng, interval_s=0.0005).sample_path(
-                np.arange(n) * 0.0005)
+            path = make_process(model, "fifo", seed=rng).sample_path(times)
         else:
             path = model.sample(rng, n)
         out.append(stats.kstest(path, model.cdf).statistic)
     return float(np.median(out))
+
+
+def model_figures(model, run: dict, *, ordered: bool) -> dict:
+    rtt = run["rtt_s"]
+    ks = stats.kstest(rtt, model.cdf)
+    err = run["release_error_us"]
+    down = err[run["downlink"]]
+    return {
+        "round_trips": int(rtt.size), "loadavg": run["loadavg"], "ks": float(ks.statistic),
+        "ks_pvalue": float(ks.pvalue),
+        "ks_first_10000": float(stats.kstest(rtt[:10_000], model.cdf).statistic),
+        "ks_perfect_sampler_median": ideal_ks(model, rtt.size, run["anchor_s"],
+                                              ordered=ordered),
+        "rtt_mean_ms": float(rtt.mean() * 1e3), "model_mean_ms": model.mean() * 1e3,
+        "rtt_p99_ms": float(np.percentile(rtt, 99) * 1e3),
+        "model_p99_ms": float(model.ppf(0.99)) * 1e3,
+        "release_error_us": {"p50": float(np.percentile(err, 50)),
+                             "p99": float(np.percentile(err, 99)),
+                             "downlink_p99": float(np.percentile(down, 99)),
+                             "max": float(err.max())},
+        "netem_dropped": run["final"]["dropped"],
+        "ks_of_netem_draws": float(stats.kstest(run["drawn_s"], model.cdf).statistic),
+        "commands_late_at_shim": run["late_at_shim"],
+        "measured_minus_drawn_ms": {
+            f"p{q}": float(np.percentile(run["excess_s"], q) * 1e3) for q in (10, 50, 90, 99)},
+    }
 
 
 def main() -> int:
@@ -191,75 +233,65 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=5.0,
                     help="controller run of the zero-delay and direct sessions")
-    ap.add_argument("--model-seconds", type=float, default=25.0,
-                    help="controller run of the model sessions: at least 10,000 round trips "
-                         "when the loaded host lets the controller answer only ~500/s, and an "
-                         "in-order path needs more for the same KS noise (docs/netem.md)")
+    ap.add_argument("--every-sample-seconds", type=float, default=12.0,
+                    help="controller run with the controller answering every sample: 10,000 "
+                         "round trips when the loaded host lets it answer ~1,000/s")
+    ap.add_argument("--periodic-seconds", type=float, default=105.0,
+                    help="controller run in periodic mode (100 round trips/s)")
+    ap.add_argument("--quick", action="store_true",
+                    help="a short smoke run (4 s every-sample, 15 s periodic, 2 s the rest): "
+                         "far fewer round trips, noisier figures")
     ap.add_argument("--transport", nargs="+", default=["tcp", "zenoh"])
     args = ap.parse_args()
+    if args.quick:
+        args.every_sample_seconds, args.periodic_seconds, args.seconds = 4.0, 15.0, 2.0
     model = parse_delay(DEFAULT_DELAY_SPEC)
     floor = host_wakeup_latency_us()
     print(f"host: a SCHED_FIFO thread sleeping to deadlines every 0.25 ms reaches them late by "
           f"p50 {floor['p50']:.0f} us, p99 {floor['p99']:.0f} us, max {floor['max']:.0f} us "
-          f"(the floor of the release error here)", flush=True)
-    results: dict = {"host_wakeup_latency_us": floor}
+          f"(the floor of the release error here); load average {loadavg()}", flush=True)
+    results: dict = {"host_wakeup_latency_us": floor, "quick": args.quick}
     with tempfile.TemporaryDirectory() as d:
         for transport in args.transport:
+            ordered = transport == "tcp"
+            r: dict = {}
+            for mode, secs in (("every-sample", args.every_sample_seconds),
+                               ("periodic", args.periodic_seconds)):
+                tmp = Path(d) / f"{transport}-{mode}"
+                tmp.mkdir()
+                run = session(tmp, transport, DEFAULT_DELAY_SPEC, secs, mode)
+                f = r[mode] = model_figures(model, run, ordered=ordered)
+                short = "" if f["round_trips"] >= 10_000 else " (fewer than 10,000!)"
+                print(f"{transport} {mode}: {f['round_trips']} round trips{short}, load "
+                      f"{f['loadavg']}: KS {f['ks']:.4f} (first 10,000: "
+                      f"{f['ks_first_10000']:.4f}; a perfect "
+                      f"{'in-order ' if ordered else ''}sampler: median "
+                      f"{f['ks_perfect_sampler_median']:.4f}); RTT mean {f['rtt_mean_ms']:.2f} "
+                      f"ms (model {f['model_mean_ms']:.2f}), p99 {f['rtt_p99_ms']:.2f} ms "
+                      f"(model {f['model_p99_ms']:.2f}); netem's own draws KS "
+                      f"{f['ks_of_netem_draws']:.4f}, commands that reached netem after "
+                      f"their release time {f['commands_late_at_shim']:.4f}; measured - drawn "
+                      f"p50 {f['measured_minus_drawn_ms']['p50']:.2f} ms, p99 "
+                      f"{f['measured_minus_drawn_ms']['p99']:.2f} ms; release error p50 "
+                      f"{f['release_error_us']['p50']:.1f} us, p99 "
+                      f"{f['release_error_us']['p99']:.1f} us", flush=True)
             runs = {}
-            for name, delay in (("model", DEFAULT_DELAY_SPEC), ("zero", "const:0"),
-                                ("direct", None)):
+            for name, delay in (("zero", "const:0"), ("direct", None)):
                 tmp = Path(d) / f"{transport}-{name}"
                 tmp.mkdir()
-                secs = args.model_seconds if name == "model" else args.seconds
-                runs[name] = session(tmp, transport, delay, secs)
-            rtt = runs["model"]["rtt_s"]
-            ks = stats.kstest(rtt, model.cdf)
-            ideal = ideal_ks(model, rtt.size, ordered=transport == "tcp")
-            first = stats.kstest(rtt[:10_000], model.cdf).statistic
-            err = runs["model"]["release_error_us"]
-            down = err[runs["model"]["downlink"]]
+                runs[name] = session(tmp, transport, delay, args.seconds)
             zero, direct = runs["zero"]["rtt_s"], runs["direct"]["rtt_s"]
-            r = {
-                "round_trips": int(rtt.size), "ks": float(ks.statistic),
-                "ks_pvalue": float(ks.pvalue), "ks_first_10000": float(first),
-                "ks_perfect_sampler_median": ideal,
-                "rtt_mean_ms": float(rtt.mean() * 1e3), "model_mean_ms": model.mean() * 1e3,
-                "rtt_p99_ms": float(np.percentile(rtt, 99) * 1e3),
-                "model_p99_ms": float(model.ppf(0.99)) * 1e3,
-                "release_error_us": {"p50": float(np.percentile(err, 50)),
-                                     "p99": float(np.percentile(err, 99)),
-                                     "downlink_p99": float(np.percentile(down, 99)),
-                                     "max": float(err.max())},
-                "netem_dropped": runs["model"]["final"]["dropped"],
-                "ks_of_netem_draws": float(stats.kstest(runs["model"]["drawn_s"],
-                                                        model.cdf).statistic),
-                "commands_late_at_shim": runs["model"]["late_at_shim"],
-                "measured_minus_drawn_ms": {
-                    f"p{q}": float(np.percentile(runs["model"]["excess_s"], q) * 1e3)
-                    for q in (10, 50, 90, 99)},
-                "zero_delay_rtt_ms": {"median": float(np.median(zero) * 1e3),
-                                      "mean": float(zero.mean() * 1e3), "n": int(zero.size)},
-                "direct_rtt_ms": {"median": float(np.median(direct) * 1e3),
-                                  "mean": float(direct.mean() * 1e3), "n": int(direct.size)},
-            }
+            r["zero_delay_rtt_ms"] = {"median": float(np.median(zero) * 1e3),
+                                      "mean": float(zero.mean() * 1e3), "n": int(zero.size)}
+            r["direct_rtt_ms"] = {"median": float(np.median(direct) * 1e3),
+                                  "mean": float(direct.mean() * 1e3), "n": int(direct.size)}
             r["added_latency"] = {
                 "median_ratio": r["zero_delay_rtt_ms"]["median"] / r["direct_rtt_ms"]["median"],
                 "mean_ratio": r["zero_delay_rtt_ms"]["mean"] / r["direct_rtt_ms"]["mean"],
                 "mean_difference_us": (r["zero_delay_rtt_ms"]["mean"]
                                        - r["direct_rtt_ms"]["mean"]) * 1e3}
             results[transport] = r
-            print(f"{transport}: {r['round_trips']} round trips, KS {r['ks']:.4f} "
-                  f"(first 10,000: {first:.4f}; a perfect "
-                  f"{'in-order ' if transport == 'tcp' else ''}"
-                  f"sampler: median {ideal:.4f}); RTT mean {r['rtt_mean_ms']:.2f} ms "
-                  f"(model {r['model_mean_ms']:.2f}), p99 {r['rtt_p99_ms']:.2f} ms "
-                  f"(model {r['model_p99_ms']:.2f}); netem's own draws KS "
-                  f"{r['ks_of_netem_draws']:.4f}, commands that reached netem after their "
-                  f"release time {r['commands_late_at_shim']:.4f}; measured - drawn p50 "
-                  f"{r['measured_minus_drawn_ms']['p50']:.2f} ms, p99 "
-                  f"{r['measured_minus_drawn_ms']['p99']:.2f} ms; release error p50 "
-                  f"{r['release_error_us']['p50']:.1f} us, p99 "
-                  f"{r['release_error_us']['p99']:.1f} us; zero-delay RTT median/mean "
+            print(f"{transport}: zero-delay RTT median/mean "
                   f"{r['zero_delay_rtt_ms']['median']:.3f}/{r['zero_delay_rtt_ms']['mean']:.3f}"
                   f" ms vs direct {r['direct_rtt_ms']['median']:.3f}/"
                   f"{r['direct_rtt_ms']['mean']:.3f} ms (mean ratio "
