@@ -8,10 +8,10 @@ For each transport, in one run of this script:
    fifo process (tcp) follows the commands' own echo stamps. For each: the KS distance of the
    RTTs the plant measured (its /link/rtt topic) from the model's CDF (also over the first
    10,000), next to the median a perfect sampler shows at that count (tcp: the exact in-order
-   path fed the run's own anchors; zenoh: independent draws); per command, the plant's RTT
-   minus netem's draw; and the shim's release error (actual - scheduled release, from its
-   /netem/delay topic). At least 10,000 round trips each by default (the periodic session
-   takes 100 s for that);
+   path fed the run's own anchors; zenoh: independent draws), also as the plant would measure
+   it on its 0.5 ms tick; per command, the plant's RTT minus netem's draw; and the shim's
+   release error (actual - scheduled release, from its /netem/delay topic). At least 10,000
+   round trips each by default (the periodic session takes 100 s for that);
 3. `const:0` through the shim and 4. a direct plant <-> controller connection (every-sample):
    the shim's own added latency (RTT medians and means, ratio and difference).
 
@@ -184,35 +184,43 @@ def host_wakeup_latency_us(seconds: float = 3.0) -> dict[str, float]:
             "max": float(lat.max())}
 
 
+TICK_S = 0.0005  # the plant's tick: it measures each RTT at the tick that sees the command
+
+
 def ideal_ks(model, n: int, anchors_s: np.ndarray, *, ordered: bool,
-             seeds: int = 20) -> float:
+             seeds: int = 20) -> tuple[float, float]:
     """Median KS distance of `n` perfect draws: independent, or the exact in-order (fifo)
-    path fed the run's own anchor times (what netem would give with perfect timing)."""
+    path fed the run's own anchor times (what netem would give with perfect timing); and of
+    the same draws as the plant would measure them with perfect timing, released half a tick
+    early (netem's lead) and noticed at the plant's next tick."""
     from hil.delay import make_process
 
     times = np.maximum.accumulate(anchors_s[:n])  # a late anchor leaves with the latest
-    out = []
+    raw, ticked = [], []
     for seed in range(seeds):
         rng = np.random.default_rng(seed)
         if ordered:
             path = make_process(model, "fifo", seed=rng).sample_path(times)
         else:
             path = model.sample(rng, n)
-        out.append(stats.kstest(path, model.cdf).statistic)
-    return float(np.median(out))
+        raw.append(stats.kstest(path, model.cdf).statistic)
+        on_tick = np.ceil((path - TICK_S / 2) / TICK_S) * TICK_S
+        ticked.append(stats.kstest(on_tick, model.cdf).statistic)
+    return float(np.median(raw)), float(np.median(ticked))
 
 
 def model_figures(model, run: dict, *, ordered: bool) -> dict:
     rtt = run["rtt_s"]
     ks = stats.kstest(rtt, model.cdf)
+    perfect, perfect_on_tick = ideal_ks(model, rtt.size, run["anchor_s"], ordered=ordered)
     err = run["release_error_us"]
     down = err[run["downlink"]]
     return {
         "round_trips": int(rtt.size), "loadavg": run["loadavg"], "ks": float(ks.statistic),
         "ks_pvalue": float(ks.pvalue),
         "ks_first_10000": float(stats.kstest(rtt[:10_000], model.cdf).statistic),
-        "ks_perfect_sampler_median": ideal_ks(model, rtt.size, run["anchor_s"],
-                                              ordered=ordered),
+        "ks_perfect_sampler_median": perfect,
+        "ks_perfect_sampler_on_tick_median": perfect_on_tick,
         "rtt_mean_ms": float(rtt.mean() * 1e3), "model_mean_ms": model.mean() * 1e3,
         "rtt_p99_ms": float(np.percentile(rtt, 99) * 1e3),
         "model_p99_ms": float(model.ppf(0.99)) * 1e3,
@@ -266,7 +274,9 @@ def main() -> int:
                       f"{f['loadavg']}: KS {f['ks']:.4f} (first 10,000: "
                       f"{f['ks_first_10000']:.4f}; a perfect "
                       f"{'in-order ' if ordered else ''}sampler: median "
-                      f"{f['ks_perfect_sampler_median']:.4f}); RTT mean {f['rtt_mean_ms']:.2f} "
+                      f"{f['ks_perfect_sampler_median']:.4f}, on the plant's tick "
+                      f"{f['ks_perfect_sampler_on_tick_median']:.4f}); RTT mean "
+                      f"{f['rtt_mean_ms']:.2f} "
                       f"ms (model {f['model_mean_ms']:.2f}), p99 {f['rtt_p99_ms']:.2f} ms "
                       f"(model {f['model_p99_ms']:.2f}); netem's own draws KS "
                       f"{f['ks_of_netem_draws']:.4f}, commands that reached netem after "
