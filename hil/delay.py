@@ -1326,8 +1326,9 @@ class FifoProcess(DelayProcess):
             with np.errstate(divide="ignore"):
                 j = np.floor(np.log(gaps / self._GAP_MIN) / math.log(self._GAP_RATIO))
             n_grid = self._grid_size()
-            below = np.clip(j, -1, n_grid).astype(np.intp)  # -1: under the grid; n_grid: G
-            above = np.minimum(below + 1, n_grid)
+            # grid gap `below` <= gap < grid gap `above`; -1: under the grid, n_grid: beyond
+            below = np.clip(j, -1, n_grid - 1).astype(np.intp)
+            above = below + 1
             needed = np.unique(np.concatenate([below.ravel(), above.ravel()]))
             table = np.stack([self._table(self._grid_gap(int(g))) for g in needed])
             lo_ = table[np.searchsorted(needed, below), cell]
@@ -1372,6 +1373,8 @@ class FifoProcess(DelayProcess):
             inner = self._solve(np.full(k - 1, law.lo), np.asarray(law.ppf(q), dtype=float),
                                 np.full(k - 1, gap), q)
         table = np.concatenate([[law.lo], inner, [math.inf]])
+        if len(self._tables) >= 512:  # regular gaps of ever new values: do not grow forever
+            self._tables.clear()
         self._tables[gap] = table
         return table
 

@@ -630,6 +630,20 @@ def test_fifo_next_is_sample_path_one_message_at_a_time() -> None:
     assert np.all(paths[:, 61:64] == paths[:, 60:61])  # a zero gap: released together
 
 
+@pytest.mark.parametrize("spec", [DEFAULT_DELAY_SPEC, "lognormal:mu=-4,sigma=1,loc=0.005"])
+def test_fifo_sample_path_brackets_hold_for_extreme_gaps(spec: str) -> None:
+    """Gaps from a nanosecond to an hour, beyond both ends of sample_path's grid of tables:
+    its brackets must still hold, so it still takes next()'s steps."""
+    model = parse_delay(spec)
+    gaps = 10 ** np.random.default_rng(6).uniform(-9, 3.6, (20, 300))
+    times = _from_gaps(gaps)
+    paths = make_process(model, "fifo", seed=2).sample_path(times)
+    shared = np.random.default_rng(2)
+    for row, path in zip(times, paths, strict=True):
+        proc = make_process(model, "fifo", seed=shared)
+        np.testing.assert_allclose([proc.next(t) for t in row], path, rtol=1e-9, atol=1e-12)
+
+
 def test_fifo_next_keeps_order_for_an_anchor_before_the_latest() -> None:
     proc = make_process(DEFAULT_DELAY_SPEC, "fifo", seed=8)
     t = [0.0, 0.010, 0.004, 0.010, 0.0105, 0.020]
