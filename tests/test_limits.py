@@ -37,7 +37,7 @@ def test_no_two_arrivals_of_a_simulated_session_are_a_watchdog_apart() -> None:
 
     s = load_session(env={})
     w = limits.watchdog_s(s)
-    proc = make_process(parse_delay(s["netem.delay"]), "fifo", seed=3, interval_s=0.01)
+    proc = make_process(parse_delay(s["netem.delay"]), "fifo", seed=3)
     sent = np.arange(200_000) * 0.01
     rtt = proc.sample_path(sent, runs=5)  # 5 runs of 2000 s
     gaps = np.diff(sent + rtt, axis=1)
