@@ -73,8 +73,7 @@ class ControllerNode:
         self.decoder = wire.Decoder(key)
         # When this controller is the TCP server (a plant that can only be a client), a client
         # holds the slot only once a frame of it decodes with the key (P-23).
-        admission = wire.Decoder(key)
-        link.set_admission(lambda frame: admission.try_decode(frame) is not None)
+        link.set_admission(key)
         self.law = TwoDofPid(config)
         self.stats = ControllerStats()
         self._plant_session: int | None = None

@@ -23,22 +23,11 @@ kept, and its next command opens it again); for `owner_lapse` frees the plant.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
-
-import numpy as np
 
 from hil import wire
 
 RING = 1 << 14  # stamps of the last 16384 STATEs (8 s at 2 kHz): what an echo may refer to
 _KNOWN_IDS = 1024  # controllers whose last applied seq is remembered
-
-
-@dataclass
-class Verdict:
-    """What `CommandGate.check` decided: `reason` is None for an accepted command."""
-
-    reason: str | None
-    claim: bool = False  # accepting it makes its sender the owner
 
 
 class CommandGate:
@@ -54,8 +43,9 @@ class CommandGate:
         self.watchdog_ns = int(watchdog_ns)
         self.owner_lapse_ns = int(owner_lapse_ns)
         self.echo_max_age_ns = int(echo_max_age_ns)
-        self._stamps = np.zeros(RING, dtype=np.int64)
-        self._seqs = np.zeros(RING, dtype=np.int64)  # which seq each slot's stamp belongs to
+        # plain lists: indexing one costs tens of ns, a numpy scalar several hundred
+        self._stamps = [0] * RING
+        self._seqs = [0] * RING  # which seq each slot's stamp belongs to
         self.owner = 0            # controller_id whose commands the valve applies (0: none)
         self.free_since = 0       # seq of the first STATE that showed the plant released
         self.tripped = True       # no controller yet: the valve starts closed
@@ -63,6 +53,7 @@ class CommandGate:
         self._last_seq: OrderedDict[int, int] = OrderedDict()  # controller_id -> last applied
         self._tick_seq: dict[int, int] = {}  # controller_id -> newest accepted this tick
         self._last_accept_ns: int | None = None
+        self.claimed = False  # the last accepted command made its sender the owner
 
     # -- the plant's own samples -------------------------------------------------------------
     def sent(self, seq: int, stamp_ns: int) -> None:
@@ -72,34 +63,38 @@ class CommandGate:
 
     def stamp_of(self, seq: int) -> int:
         """The stamp of the STATE `seq` sent (while it is among the last `RING`)."""
-        return int(self._stamps[seq % RING])
+        return self._stamps[seq % RING]
 
     # -- one command -------------------------------------------------------------------------
-    def check(self, cmd: wire.Command, now_wall_ns: int) -> Verdict:
-        """Apply the rules to a decoded COMMAND that arrived at `now_wall_ns`."""
+    def check(self, cmd: wire.Command, now_wall_ns: int) -> str | None:
+        """Apply the rules to a decoded COMMAND that arrived at `now_wall_ns`: the reason it
+        is refused, or None if it is accepted (`claimed` then says whether accepting it made
+        its sender the owner)."""
+        self.claimed = False
         i = cmd.echo_seq % RING
         if cmd.echo_seq == 0 or self._seqs[i] != cmd.echo_seq or \
                 self._stamps[i] != cmd.echo_stamp_ns:
-            return Verdict("unknown_echo")
+            return "unknown_echo"
         if now_wall_ns - cmd.echo_stamp_ns > self.echo_max_age_ns:
-            return Verdict("stale")
+            return "stale"
         cid = cmd.controller_id
         claim = False
         if self.owner:
             if cid != self.owner:
-                return Verdict("not_owner")
+                return "not_owner"
         else:
             if self.free_since and cmd.echo_seq != self.free_since and \
                     not wire.seq_newer(cmd.echo_seq, self.free_since):
-                return Verdict("early_claim")
+                return "early_claim"
             claim = True
         last = self._tick_seq.get(cid, self._last_seq.get(cid))
         if last is not None and not wire.seq_newer(cmd.seq, last):
-            return Verdict("out_of_order")
+            return "out_of_order"
         self._tick_seq[cid] = cmd.seq
         if claim:  # at once: a second claimer in the same tick finds the plant owned
             self.owner = cid
-        return Verdict(None, claim)
+            self.claimed = True
+        return None
 
     def apply(self, cmd: wire.Command, now_mono_ns: int) -> bool:
         """Apply the tick's newest accepted command; True if it opened a tripped valve."""

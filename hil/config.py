@@ -47,8 +47,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "echo_max_age_s": "auto",  # the oldest sample a command may answer
         "cpu": "auto",          # the tick's CPU: auto (its own CPU), a number, or none
         "rt_priority": 50,      # SCHED_FIFO priority of the tick when permitted (0: do not ask)
-        "link_process": "auto",  # the link in a helper process: auto (for back-ends with
-                                 # threads of their own: zenoh), yes, or no
+        "link_process": "auto",  # the link in a helper process (hil/transport/process.py):
+                                 # auto (every transport but the in-memory twin), yes, no
         "publish_every": 1,     # publish every n-th tick
         "max_overruns": 0,      # stop after this many overruns; 0 = never stop, count and warn
     },

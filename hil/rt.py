@@ -2,9 +2,13 @@
 a ticker on absolute deadlines.
 
 `configure_realtime` tries, in turn: 1 ns timer slack (prctl PR_SET_TIMERSLACK, so sleeps end
-on time instead of being coalesced up to 50 µs late), SCHED_FIFO priority, CPU affinity and
-mlockall (no page faults in the loop). Each step that the host refuses (no CAP_SYS_NICE in a
-container, say) is logged and reported, and the loop runs anyway.
+on time instead of being coalesced up to 50 µs late), SCHED_FIFO priority, CPU affinity,
+mlockall (no page faults in the loop) and a zero wake-up latency target (PM QoS through
+/dev/cpu_dma_latency, held while the process lives, as cyclictest does: an idle CPU then
+polls instead of halting, and waking from a halt is what a virtual machine's CPU pays most
+for; measured here, the empty loop's lateness p99 goes from 50–86 µs to 0.4–12 µs). Each step
+that the host refuses (no CAP_SYS_NICE in a container, no access to the device) is logged and
+reported, and the loop runs anyway.
 
 `Ticker` keeps absolute deadlines (deadline_k = start + k·period, no drift); it sleeps until
 `spin_ns` before a deadline and busy-waits the rest, which trades CPU for wake-up accuracy. On a
@@ -39,12 +43,34 @@ def _libc() -> ctypes.CDLL | None:
         return None
 
 
+_latency_fd: int | None = None  # the PM QoS request lives as long as this stays open
+
+
+def _latency_target() -> str:
+    global _latency_fd
+    if _latency_fd is not None:
+        return "0 us (held)"
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+    except OSError as exc:
+        return f"none (/dev/cpu_dma_latency refused: {exc.strerror})"
+    try:
+        os.write(fd, (0).to_bytes(4, sys.byteorder))
+    except OSError as exc:
+        os.close(fd)
+        return f"none (/dev/cpu_dma_latency refused: {exc.strerror})"
+    _latency_fd = fd
+    return "0 us (/dev/cpu_dma_latency, while this process lives)"
+
+
 def configure_realtime(*, priority: int = 0, cpu: int | None = None, lock_memory: bool = False,
-                       switch_interval_s: float | None = 0.0002) -> dict[str, str]:
+                       switch_interval_s: float | None = 0.0002,
+                       latency_target: bool | None = None) -> dict[str, str]:
     """Apply what the host allows to the calling thread; return {setting: outcome}.
 
     Call it after the threads that must not inherit it (transport, recorder) have started:
-    Linux applies scheduling policy and affinity per thread.
+    Linux applies scheduling policy and affinity per thread. `latency_target` (default: when
+    a priority is asked) holds the zero wake-up latency request.
     """
     outcome: dict[str, str] = {}
     libc = _libc()
@@ -74,6 +100,8 @@ def configure_realtime(*, priority: int = 0, cpu: int | None = None, lock_memory
             outcome["mlockall"] = "locked"
         else:
             outcome["mlockall"] = f"refused (errno {ctypes.get_errno()})"
+    if latency_target if latency_target is not None else priority > 0:
+        outcome["latency_target"] = _latency_target()
     if switch_interval_s is not None:
         # Another Python thread holding the GIL delays our wake-up by up to this interval.
         sys.setswitchinterval(switch_interval_s)

@@ -607,6 +607,18 @@ def decode(data: bytes | bytearray | memoryview, key: bytes | None = None, *,
         verify = key is not None
     if verify and key is None:
         raise ConfigError("verify=True needs a session key")
+    return _decode(data, _mac(key) if verify else None, session)
+
+
+def _mac(key: bytes | None) -> hmac.HMAC | None:
+    """The keyed HMAC-SHA256 state a verifier copies per frame (the key's pads hashed once)."""
+    return hmac.new(key, digestmod="sha256") if key is not None else None
+
+
+def _decode(data: bytes | bytearray | memoryview, mac: hmac.HMAC | None,
+            session: int | None) -> Frame:
+    """`decode` with its arguments checked already (a `Decoder` checks them once); `mac` is
+    the keyed state of `_mac` when the tag is verified, None when it is not."""
     n = len(data)
     if n < MIN_FRAME_SIZE:
         raise FrameSizeError(f"frame is {n} bytes, shorter than the minimum {MIN_FRAME_SIZE}")
@@ -633,11 +645,12 @@ def decode(data: bytes | bytearray | memoryview, key: bytes | None = None, *,
     tag = fields[-2]
     if flags & ~FLAGS_ALL:
         raise FrameFlagsError(f"unknown flag bits {flags:#06x}")
-    if verify:
+    if mac is not None:
         if not flags & FLAG_AUTH:
             raise FrameAuthError("frame is not authenticated (auth flag clear)")
-        want = hmac.digest(key, data[: n - TRAILER_SIZE], "sha256")[:TAG_SIZE]
-        if not hmac.compare_digest(want, tag):
+        m = mac.copy()
+        m.update(data[: n - TRAILER_SIZE])
+        if not hmac.compare_digest(m.digest()[:TAG_SIZE], tag):
             raise FrameAuthError("authentication tag does not match the session key")
     elif (tag != _ZERO_TAG) != bool(flags & FLAG_AUTH):  # one encoding per frame
         raise FrameFlagsError("unauthenticated frame with a non-zero tag" if tag != _ZERO_TAG
@@ -688,9 +701,16 @@ def _state_from(f: tuple) -> State:
 
 def _command_from(f: tuple) -> Command:
     (_, _, _, _, _, seq, sess, stamp, u, echo_seq, cid, echo_stamp, _, _) = f
-    _unit("u", u)
-    _check_echo(echo_seq, echo_stamp)
-    _controller_id(cid)
+    # The checks of `_unit`, `_check_echo` and `_controller_id`, inlined: the plant decodes
+    # a COMMAND inside its tick. echo_seq and cid are uint32 by the layout already.
+    if not -U_MAX <= u <= U_MAX:  # also False for NaN
+        raise FrameValueError(f"u={u!r} outside [-{U_MAX}, {U_MAX}]")
+    if echo_stamp < 0:
+        raise FrameValueError(f"echo_stamp_ns={echo_stamp!r} outside [0, 2**63)")
+    if echo_seq == 0 and echo_stamp != 0:
+        raise FrameValueError(f"echo_stamp_ns={echo_stamp} without an echo_seq")
+    if cid == 0:
+        raise FrameValueError("controller_id=0 is reserved for 'none'")
     return Command(seq, stamp, u, echo_seq, echo_stamp, sess, cid)
 
 
@@ -732,6 +752,7 @@ class Decoder:
         if self.verify and self.key is None:
             raise ConfigError("verify=True needs a session key")
         self.session = session
+        self._mac = _mac(self.key) if self.verify else None
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
         self.last_error: FrameError | None = None
@@ -743,7 +764,7 @@ class Decoder:
     def decode(self, data: bytes | bytearray | memoryview) -> Frame:
         """Decode one frame; a rejection is counted, then re-raised."""
         try:
-            frame = decode(data, self.key, verify=self.verify, session=self.session)
+            frame = _decode(data, self._mac, self.session)
         except FrameError as e:
             self.rejected[e.reason] += 1
             self.last_error = e

@@ -132,13 +132,14 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _open(session: Any, endpoints: dict[str, str | None], others: Any) -> Any:
-    """The plant's link: in a helper process for a back-end with threads of its own (zenoh),
-    so that the tick never waits on them (`hil.transport.process`); in process otherwise."""
+    """The plant's link, in a helper process (`hil.transport.process`): the tick then makes
+    no call into a transport, whose work (a TCP stack over loopback, zenoh's threads) would
+    be the tick's. `plant.link_process = no` opens it in the tick's own process."""
     name = session["link.transport"]
     choice = session["plant.link_process"].strip().lower()
     if choice not in ("auto", "yes", "no"):
         raise ConfigError(f"plant.link_process must be auto, yes or no, got {choice!r}")
-    if choice == "yes" or (choice == "auto" and get_link_class(name).threaded):
+    if choice == "yes" or (choice == "auto" and get_link_class(name).crosses_processes):
         from hil.transport.process import ProcessLink
 
         return ProcessLink(name, "plant", cpus=others, **endpoints, **link_options(session))

@@ -102,8 +102,7 @@ class PlantNode:
         self.decoder = wire.Decoder(key, session=self.session_id)
         # A TCP client holds the plant's one slot only once a frame of it decodes with the
         # session key (P-23): clients without the key never keep a controller out.
-        admission = wire.Decoder(key)
-        link.set_admission(lambda frame: admission.try_decode(frame) is not None)
+        link.set_admission(key)
         self.gate = CommandGate(watchdog_ns=self.watchdog_ns,
                                 owner_lapse_ns=int(round(self.limits["owner_lapse_s"] * 1e9)),
                                 echo_max_age_ns=int(round(self.limits["echo_max_age_s"] * 1e9)))
@@ -300,13 +299,13 @@ class PlantNode:
                     self._reject("unexpected_type")
                 continue
             stats.commands += 1
-            verdict = gate.check(frame, arrived)
-            if verdict.reason is not None:
-                if verdict.reason == "not_owner":
+            refused = gate.check(frame, arrived)
+            if refused is not None:
+                if refused == "not_owner":
                     self._refuse(frame.controller_id)
-                self._reject(verdict.reason)
+                self._reject(refused)
                 continue
-            if verdict.claim:
+            if gate.claimed:
                 stats.owners += 1
                 self._event("owner", f"controller {frame.controller_id:08x} drives the plant")
             stats.accepted += 1

@@ -22,7 +22,6 @@ import importlib
 import threading
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from importlib.metadata import entry_points
 from typing import Any, ClassVar, Literal
@@ -90,9 +89,9 @@ class Link(ABC):
     name: ClassVar[str] = "abstract"
     #: True if every frame `send` accepts reaches a connected peer (no silent drops)
     lossless: bool = True
-    #: True if the back-end runs threads of its own that a caller's `send` or `recv` may wait
-    #: for: a real-time loop then runs it in a helper process (`hil.transport.process`)
-    threaded: ClassVar[bool] = False
+    #: False for a back-end whose peer lives in the caller's process (the loopback twin): it
+    #: cannot run in a helper process (`hil.transport.process`)
+    crosses_processes: ClassVar[bool] = True
 
     def __init__(self, role: str):
         if role not in ROLES:
@@ -133,11 +132,12 @@ class Link(ABC):
 
     # --- shared behaviour -----------------------------------------------------------------
 
-    def set_admission(self, admit: Callable[[bytes], bool] | None) -> None:  # noqa: B027
+    def set_admission(self, key: bytes | None) -> None:  # noqa: B027 - no slot: no admission
         """Require a new peer to prove itself before it holds the link: back-ends with a
         single peer slot (tcp) hold a new connection apart, send it nothing and return none
-        of its frames until one passes `admit` (docs/protocol.md, P-23); the others, where
-        nobody holds a slot, ignore it."""
+        of its frames until one decodes with the session `key` (its tag checked; without a
+        key, until one decodes at all; docs/protocol.md, P-23). The others, where nobody
+        holds a slot, ignore it."""
 
     def drop_peer(self, reason: str) -> None:  # noqa: B027 - a no-op without a connection
         """End the connection to the current peer (tcp: close it, freeing the slot)."""

@@ -30,6 +30,7 @@ class LoopbackLink(Link):
     """
 
     name: ClassVar[str] = "loopback"
+    crosses_processes: ClassVar[bool] = False
 
     def __init__(self, role: str, *, listen: str | None = None, connect: str | None = None,
                  queue_size: int = 65536, **options: Any):

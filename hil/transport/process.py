@@ -1,25 +1,27 @@
-"""A link whose back-end runs in a helper process: for a real-time loop whose transport has
-threads of its own.
+"""A link whose back-end runs in a helper process: the plant's link, so that its tick makes no
+call into a transport at all.
 
-A zenoh `put` from the plant's tick waits on zenoh's runtime threads: measured on this 2-core
-machine with those threads on the other CPU, 20 µs at the median and, when that CPU is busy,
-1.06 ms at p99 (a SCHED_FIFO tick waiting for SCHED_OTHER threads: a priority inversion);
-giving those threads SCHED_FIFO cut the tail but not the hand-off. `ProcessLink` moves the
-whole back-end into a helper process (`python -m hil.transport.process`) and exchanges frames
-with it through two rings in shared memory (`hil.recording.ring`): `send` writes one slot,
-`recv(0)` reads the inbound ring. The tick makes no call into the back-end, shares no lock or
-thread with it, and wakes nothing: waking a thread on the other CPU costs 13 µs at the median
-here (an eventfd write, measured: the inter-processor interrupt of a virtual machine), so the
-helper looks at the outbound ring on its own timer, every `poll_s` (0.1 ms), which adds that
-much at most to a frame's way out.
+Measured on this 2-core machine from the plant's SCHED_FIFO tick on its own CPU:
 
-The helper opens the real link, sends what the caller wrote, receives into the inbound ring,
-and publishes the link's counters, `connected` and `peers` in the file's user words. It ends
-when the caller closes the link or dies.
+- zenoh: a `put` waits on zenoh's runtime threads, 20 µs at the median and, when their CPU is
+  busy, 1.06 ms at p99 (a FIFO thread waiting for SCHED_OTHER threads: a priority inversion);
+  giving those threads SCHED_FIFO cut the tail but not the hand-off;
+- tcp over loopback: `send` runs the receiver's whole TCP input path in the sender's context,
+  33 µs at the median;
+- waking a thread on the other CPU (an eventfd write) costs 13 µs at the median here, the
+  inter-processor interrupt of a virtual machine.
 
-Slot policies (`set_admission`, `drop_peer`, `vouch`) are not forwarded: use it for back-ends
-that have no peer slot (zenoh, or a plug-in like it), not for tcp, whose in-process link makes
-no thread hand-off at all.
+`ProcessLink` moves the back-end into a helper process (`python -m hil.transport.process`) and
+exchanges frames with it through two rings in shared memory (`hil.recording.ring`): `send`
+writes one slot, `recv(0)` reads the inbound ring, and neither wakes anything. The helper, in a
+loop of its own every `poll_s` (0.1 ms), sends what was written, receives into the inbound
+ring, and publishes the link's counters, `connected` and `peers` in the file's user words; a
+frame's way out or in is longer by at most `poll_s`. What a node asks of the link besides
+frames is forwarded: `vouch` as a counter word, `set_admission` (with the key) and `drop_peer`
+as lines on a pipe, so no key is written to any file. The helper services its link only once
+the caller first receives (a "go" on the pipe), so that a rule the caller sets while it starts
+(admission) holds from the first connection on. It ends when the caller closes the link or
+dies.
 """
 
 from __future__ import annotations
@@ -29,7 +31,6 @@ import json
 import logging
 import os
 import sys
-import threading
 import time
 from typing import Any, ClassVar
 
@@ -41,10 +42,11 @@ log = logging.getLogger(__name__)
 
 _OUT, _IN = "out", "in"
 _CAPACITY = 4096  # frames per direction: 2 s of a 2 kHz stream
-# user words of the ring file: what the helper reports
-_U_READY, _U_CONNECTED, _U_PEERS = 0, 1, 2
+# user words of the ring file: what the helper reports, and the caller's vouch count
+_U_READY, _U_CONNECTED, _U_PEERS, _U_VOUCH = 0, 1, 2, 3
 _U_COUNTERS = 8  # then LinkCounters' fields in order
 _FIELDS = tuple(LinkCounters.__dataclass_fields__)
+
 
 
 class ProcessLink(Link):
@@ -53,13 +55,13 @@ class ProcessLink(Link):
     Parameters
     ----------
     inner : str
-        The transport the helper opens (a registry name, e.g. "zenoh").
+        The transport the helper opens (a registry name: "tcp", "zenoh", a plug-in).
     role, listen, connect, options
         As for `open_link(inner, ...)`; options must be JSON values.
     cpus : set of int, optional
         CPUs the helper may use (the ones the real-time loop does not).
     poll_s : float
-        How often the helper looks for frames to send.
+        How often the helper looks for frames both ways.
     start_timeout_s : float
         How long the helper may take to open its link.
     """
@@ -83,14 +85,25 @@ class ProcessLink(Link):
         self._out = FrameWriter(self._file, _OUT)
         self._in = FrameReader(self._file, _IN)
         self._words = self._file.words
-        argv = [sys.executable, "-m", "hil.transport.process", str(self._file.path), spec]
-        # SCHED_OTHER from the first instruction, whatever the calling thread runs under.
-        # In a session of its own: a terminal's Ctrl-C goes to the caller, which then closes
+        self._live = True
+        self._w_peers = self._file.user(_U_PEERS)
+        self._w_vouch = self._file.user(_U_VOUCH)
+        self._vouches = 0
+        self._going = False
+        control_r, self._control = os.pipe()
+        os.set_inheritable(control_r, True)
+        argv = [sys.executable, "-m", "hil.transport.process", str(self._file.path),
+                str(control_r), spec]
+        # SCHED_OTHER from the first instruction, whatever the calling thread runs under, and
+        # in a session of its own: a terminal's Ctrl-C goes to the caller, which then closes
         # the link; the helper ends with it (or when it sees the caller gone).
-        self._pid = os.posix_spawn(sys.executable, argv, dict(os.environ), setsid=True,
-                                   scheduler=(os.SCHED_OTHER, os.sched_param(0)),
-                                   file_actions=[(os.POSIX_SPAWN_OPEN, 0, os.devnull,
-                                                  os.O_RDONLY, 0)])
+        try:
+            self._pid = os.posix_spawn(sys.executable, argv, dict(os.environ), setsid=True,
+                                       scheduler=(os.SCHED_OTHER, os.sched_param(0)),
+                                       file_actions=[(os.POSIX_SPAWN_OPEN, 0, os.devnull,
+                                                      os.O_RDONLY, 0)])
+        finally:
+            os.close(control_r)
         if cpus:
             try:
                 os.sched_setaffinity(self._pid, cpus)
@@ -119,38 +132,54 @@ class ProcessLink(Link):
     # -- the caller's side ---------------------------------------------------------------------
     def send(self, frame: bytes) -> None:
         self._check_outgoing(frame)
-        if self._out.write(frame):
-            self.counters.sent += 1
-        else:
-            self.counters.dropped += 1
+        self._out.write(frame)  # a full ring counts the frame in its `dropped`
 
     def _recv(self, timeout_s: float | None) -> bytes | None:
+        if not self._going:
+            self._going = True
+            self._tell({"go": True})
         frame = self._in.take()
-        if frame is not None or timeout_s == 0:
-            self._sync_counters()
-            return frame
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while (frame := self._in.take()) is None:
-            if self._closed or (deadline is not None and time.monotonic() >= deadline):
-                break
-            time.sleep(0.0005)
-        self._sync_counters()
+        if frame is None and timeout_s != 0:
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while (frame := self._in.take()) is None:
+                if self._closed or (deadline is not None and time.monotonic() >= deadline):
+                    break
+                time.sleep(0.0005)
+        self.peers = int(self._words[self._w_peers])
         return frame
 
-    def _sync_counters(self) -> None:
-        w, rf = self._words, self._file
-        self.peers = int(w[rf.user(_U_PEERS)])
-        c = self.counters
-        base = rf.user(_U_COUNTERS)
-        # what the helper counts (arrivals) comes from it; what the caller counts stays
-        c.received = int(w[base + _FIELDS.index("received")])
-        c.rejected = int(w[base + _FIELDS.index("rejected")])
-        c.reconnects = int(w[base + _FIELDS.index("reconnects")])
-        c.discarded = int(w[base + _FIELDS.index("discarded")])
+    @property
+    def counters(self) -> LinkCounters:
+        """The real link's counters (read from the helper when asked, not on every receive),
+        and the frames the outbound ring had no room for."""
+        c = self._counters
+        if getattr(self, "_live", False):  # after close: the last ones read
+            w, base = self._words, self._file.user(_U_COUNTERS)
+            for i, name in enumerate(_FIELDS):
+                setattr(c, name, int(w[base + i]))
+            c.dropped += self._out.dropped
+        return c
+
+    @counters.setter
+    def counters(self, value: LinkCounters) -> None:
+        self._counters = value
 
     @property
     def connected(self) -> bool:
         return not self._closed and bool(self._words[self._file.user(_U_CONNECTED)])
+
+    def vouch(self) -> None:
+        self._vouches += 1
+        self._words[self._w_vouch] = self._vouches
+
+    def set_admission(self, key: bytes | None) -> None:
+        self._tell({"admission": key.hex() if key is not None else None})
+
+    def drop_peer(self, reason: str) -> None:
+        self._tell({"drop_peer": reason})
+
+    def _tell(self, message: dict[str, Any]) -> None:
+        os.write(self._control, (json.dumps(message) + "\n").encode())
 
     @property
     def helper_pid(self) -> int:
@@ -167,61 +196,78 @@ class ProcessLink(Link):
         self._cleanup()
 
     def _cleanup(self) -> None:
+        self.counters  # noqa: B018 - the last reading, kept for the caller's statistics
+        self._live = False
+        os.close(self._control)
         self._file.unlink()
 
 
 # -- the helper process ------------------------------------------------------------------------
 
-def serve(ring_path: str, spec: dict[str, Any]) -> int:
+def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
     """Run the real link for a `ProcessLink` until the caller closes it or dies."""
     from hil.rt import configure_realtime
     from hil.transport.base import open_link
 
     configure_realtime(switch_interval_s=None)  # 1 ns timer slack: the poll wakes on time
     rf = RingFile.attach(ring_path)
-    caller = rf.writer_pid
-    w = rf.words
+    caller, w = rf.writer_pid, rf.words
     link = open_link(spec["inner"], spec["role"], listen=spec["listen"],
                      connect=spec["connect"], **spec["options"])
     out, inbound = FrameReader(rf, _OUT), FrameWriter(rf, _IN)
-    stop = threading.Event()
-
     poll_s = float(spec["poll_s"])
-
-    def sender() -> None:
-        # On its own timer (module docstring): sends everything written so far.
-        while not stop.is_set():
-            time.sleep(poll_s)
-            while (frame := out.take()) is not None:
-                link.send(bytes(frame))
-            if rf.closed:
-                stop.set()
-
-    thread = threading.Thread(target=sender, name="process-link-send", daemon=True)
-    thread.start()
+    os.set_blocking(control_fd, False)
+    control = b""
     w[rf.user(_U_READY)] = 1
     base = rf.user(_U_COUNTERS)
+    vouched = 0
     orphaned = False
+    going = False
+    next_check = 0.0
     try:
-        while not stop.is_set() and not rf.closed:
-            frame = link.recv(0.05)
-            if frame is not None:
+        while not rf.closed:
+            try:
+                control += os.read(control_fd, 65536)
+            except BlockingIOError:
+                pass
+            while b"\n" in control:
+                line, control = control.split(b"\n", 1)
+                going = _apply(link, json.loads(line)) or going
+            if not going:
+                time.sleep(poll_s)
+                continue
+            while (frame := out.take()) is not None:
+                link.send(bytes(frame))
+            if int(w[rf.user(_U_VOUCH)]) != vouched:
+                vouched = int(w[rf.user(_U_VOUCH)])
+                link.vouch()
+            while (frame := link.recv(0)) is not None:
                 inbound.write(frame)
-                while (frame := link.recv(0)) is not None:
-                    inbound.write(frame)
-            w[rf.user(_U_CONNECTED)] = int(link.connected)
+            now = time.monotonic()
+            if now >= next_check:  # the slow things, 20 times a second
+                next_check = now + 0.05
+                w[rf.user(_U_CONNECTED)] = int(link.connected)
+                if not _alive(caller):
+                    orphaned = True
+                    break
             w[rf.user(_U_PEERS)] = link.peers
             for i, name in enumerate(_FIELDS):
                 w[base + i] = getattr(link.counters, name)
-            if not _alive(caller):
-                orphaned = True
-                break
+            time.sleep(poll_s)
     finally:
-        stop.set()
-        thread.join(timeout=2.0)
         link.close()
         rf.unlink() if orphaned else rf.close()
     return 0
+
+
+def _apply(link: Link, message: dict[str, Any]) -> bool:
+    """Apply one message of the caller's; True for its "go"."""
+    if "admission" in message:
+        key = message["admission"]
+        link.set_admission(bytes.fromhex(key) if key is not None else None)
+    if "drop_peer" in message:
+        link.drop_peer(str(message["drop_peer"]))
+    return bool(message.get("go"))
 
 
 def _alive(pid: int) -> bool:
@@ -237,11 +283,12 @@ def _alive(pid: int) -> bool:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m hil.transport.process")
     p.add_argument("ring")
+    p.add_argument("control_fd", type=int)
     p.add_argument("spec")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     try:
-        return serve(args.ring, json.loads(args.spec))
+        return serve(args.ring, args.control_fd, json.loads(args.spec))
     except Exception as exc:  # reported on stderr: the caller's start-up fails with it
         print(f"hil process link: {exc}", file=sys.stderr)
         return 2

@@ -208,8 +208,9 @@ class TcpLink(Link):
     def vouch(self) -> None:
         self._vouched = time.monotonic()
 
-    def set_admission(self, admit: Any) -> None:
-        self._admit = admit
+    def set_admission(self, key: bytes | None) -> None:
+        decoder = wire.Decoder(key)
+        self._admit = lambda frame: decoder.try_decode(frame) is not None
 
     def drop_peer(self, reason: str) -> None:
         if self._sock is not None:

@@ -144,7 +144,6 @@ class ZenohLink(Link):
     """
 
     name: ClassVar[str] = "zenoh"
-    threaded: ClassVar[bool] = True  # a put waits on zenoh's runtime threads
 
     def __init__(self, role: str, *, listen: str | list[str] | None = None,
                  connect: str | list[str] | None = None, mode: str = "peer",
