@@ -8,6 +8,13 @@
 # after `docker-compose down`: SIGTERM makes every node close its recording).
 # The controller runs HIL_DURATION s; the plant and netem, started before it, linger 30 and
 # 15 s longer (--linger), so the session ends by itself with the plant the last to stop.
+#
+# Real time (README, "Docker compose"): the plant's tick gets a CPU of its own (the plant's
+# cpuset holds two CPUs and the plant takes the higher for its tick, its recorder and link
+# processes the other; netem and the controller share that other one: HIL_PLANT_CPUSET and
+# HIL_NODES_CPUSET move them), SCHED_FIFO (CAP_SYS_NICE and a real-time budget the engine
+# must have: dockerd --cpu-rt-runtime=950000) and the zero wake-up latency request
+# (/dev/cpu_dma_latency). Without them the plant runs under SCHED_OTHER and says so in the log.
 x-node: &node
   build: .
   image: hydraulic-hil:latest
@@ -50,7 +57,10 @@ services:
     depends_on:
       keygen:
         condition: service_completed_successfully
-    cap_add: [SYS_NICE]          # SCHED_FIFO for the 2 kHz loop (logged fallback without)
+    cap_add: [SYS_NICE]          # SCHED_FIFO for the 2 kHz loop (logged fallback without),
+    cpu_rt_runtime: 400000       # drawn on the engine's real-time budget (cgroup v1 RT groups)
+    cpuset: "${HIL_PLANT_CPUSET:-0-1}"
+    devices: [/dev/cpu_dma_latency]
     healthcheck:
       test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
       interval: 1s
@@ -60,7 +70,7 @@ services:
 
   netem:
     <<: *node
-    command: [netem, --listen, "tcp/0.0.0.0:7401", --connect, "tcp/plant:7400",
+    command: [netem, --listen, "tcp/0.0.0.0:7401", --connect, "tcp/plant:7400", --rt-priority, "0",
               --plant-prefix, hil/plant, --controller-prefix, hil/controller,
               --record, "/recordings/${HIL_SESSION:-compose}/netem.mcap",
               --health-file, /tmp/health, --linger, "15"]
@@ -69,6 +79,10 @@ services:
     volumes:
       - ${HIL_RECORDINGS:-./recordings}:/recordings
       - keys:/keys:ro
+    # No SCHED_FIFO for netem here: a container's real-time budget is a hard cap per second,
+    # and netem's threads (zenoh's among them) under FIFO spent it, so it stalled for the rest
+    # of each second (the plant's samples reached it 255 ms late at the median).
+    cpuset: "${HIL_NODES_CPUSET:-0}"
     depends_on:
       plant:
         condition: service_healthy
@@ -89,6 +103,7 @@ services:
     volumes:
       - ${HIL_RECORDINGS:-./recordings}:/recordings
       - keys:/keys:ro
+    cpuset: "${HIL_NODES_CPUSET:-0}"
     depends_on:
       netem:
         condition: service_healthy

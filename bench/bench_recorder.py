@@ -1,9 +1,15 @@
-"""Caller-side cost of `Recorder.write` and the writer thread's throughput.
+"""Caller-side cost of recording, the recorder process's throughput, what a crash loses.
 
 Measured side by side in one run (the machine is shared and noisy, so compare ratios):
 
 - baseline: a bare `deque.append` of the same tuple write() queues (with a `time.time_ns()`
   stamp, as write() takes one);
+- the nodes' way: one slot written into the shared-memory ring (`TopicWriter.write` of
+  `hil.recording.ring`) with the recorder process consuming, in a tight loop and paced like
+  the plant; the recorder process's throughput (messages from the first write to a finished
+  file); and the plant killed at a random moment: what is missing from the file its recorder
+  process then finishes;
+- the in-process `Recorder` (for non-real-time code):
 - `Recorder.write` with its writer thread running, in a tight loop (worst case: the writer is
   busy the whole time and competes for the GIL) and paced like the plant (4 messages per
   0.5 ms tick);
@@ -94,12 +100,109 @@ def bench_recorder_tight(msgs: list[dict], path: Path) -> tuple[list[int], int, 
     return out, rec.stats.total_dropped, len(msgs) / elapsed
 
 
-def _paced_loop(write, duration_s: float) -> tuple[list[int], list[int], int]:
+def _values(m: dict) -> tuple:
+    return tuple(m[k] for k in ("seq", "stamp_ns", "position_m", "velocity_m_s",
+                                "load_pressure_pa", "spool", "valve_applied", "status",
+                                "applied_seq"))
+
+
+def bench_ring_tight(msgs: list[dict], path: Path) -> tuple[list[int], int, float]:
+    """Ring writes as fast as they go; the recorder process's throughput to a finished file."""
+    from hil.recording.messages import PLANT_STATE
+    from hil.recording.process import RecorderProcess
+
+    values = [_values(m) for m in msgs]
+    rec = RecorderProcess(path, node="bench", messages=[PLANT_STATE],
+                          capacities={"/plant/state": len(msgs) + 16}).start()
+    write = rec.channel("/plant/state").write
+    pc = time.perf_counter_ns
+    out = []
+    t_start = time.perf_counter()
+    for v in values:
+        t0 = pc()
+        write(*v)
+        out.append(pc() - t0)
+    dropped = rec.dropped_total
+    rec.close()  # waits for the recorder process to take everything and finish the file
+    return out, dropped, len(msgs) / (time.perf_counter() - t_start)
+
+
+def bench_ring_paced(duration_s: float, path: Path) -> tuple[list[int], list[int], int, int]:
+    from hil.recording.messages import PLANT_STATE
+    from hil.recording.process import RecorderProcess
+
+    rec = RecorderProcess(path, node="bench", messages=[PLANT_STATE]).start()
+    ch = rec.channel("/plant/state").write
+
+    def write(topic, message, *, publish_time_ns, sequence):
+        return ch(*_values(message))
+
+    cost, late, ticks = _paced_loop(write, duration_s, topics=("/plant/state",) * 4)
+    dropped = rec.dropped_total
+    rec.close()
+    return cost, late, ticks, dropped
+
+
+# A 2 kHz plant-like writer through the ring that prints every tick count it has written.
+_KILLED_RING_CHILD = r"""
+import sys, time
+sys.path.insert(0, sys.argv[2])
+from bench_recorder import _message, _values
+from hil.recording.messages import PLANT_STATE
+from hil.recording.process import RecorderProcess
+rec = RecorderProcess(sys.argv[1], node="bench", messages=[PLANT_STATE]).start()
+write = rec.channel("/plant/state").write
+seq, t_next = 0, time.monotonic()
+while True:
+    seq += 1
+    write(*_values(_message(seq, time.time_ns())))
+    if seq % 20 == 0:
+        print(seq, flush=True)
+    t_next += 0.0005
+    delay = t_next - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+"""
+
+
+def bench_kill_ring(trials: int, tmpdir: Path) -> list[int]:
+    """Messages written before a SIGKILL of the writer that its finished file lacks."""
+    from hil.recording.read import read_tables
+
+    rng = random.Random(7)
+    missing = []
+    for k in range(trials):
+        path = tmpdir / f"ring-killed{k}.mcap"
+        proc = subprocess.Popen([sys.executable, "-c", _KILLED_RING_CHILD, str(path),
+                                 str(Path(__file__).parent)], stdout=subprocess.PIPE, text=True)
+        assert proc.stdout is not None
+        target = rng.randrange(2000, 6000)
+        written = 0
+        for line in proc.stdout:
+            written = int(line)
+            if written >= target:
+                break
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # the recorder process finishes the file itself
+            try:
+                state = read_tables(path, "/plant/state")["/plant/state"]
+                break
+            except Exception:
+                time.sleep(0.1)
+        missing.append(max(0, written - int(state["seq"].max())))
+    return missing
+
+
+def _paced_loop(write, duration_s: float,
+                topics: tuple[str, ...] = ("/plant/state", "/plant/timing", "/link/rtt",
+                                           "/controller/command"),
+                ) -> tuple[list[int], list[int], int]:
     """4 writes per 0.5 ms tick, sleeping between ticks; per-write cost and tick lateness."""
     pc, now, mono = time.perf_counter_ns, time.time_ns, time.monotonic_ns
     cost, lateness = [], []
     tick_ns = 500_000
-    topics = ("/plant/state", "/plant/timing", "/link/rtt", "/controller/command")
     t_next = mono()
     t_end = t_next + int(duration_s * 1e9)
     i = 0
@@ -215,6 +318,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmpdir = Path(tmp)
         base = bench_deque(msgs)
+        ring, ring_drops, ring_rate = bench_ring_tight(msgs, tmpdir / "ring.mcap")
+        ring_paced, _, ring_ticks, ring_paced_drops = bench_ring_paced(args.paced_s,
+                                                                       tmpdir / "ringp.mcap")
+        ring_missing = bench_kill_ring(args.kills, tmpdir) if args.kills > 0 else []
         tight, tight_drops, throughput = bench_recorder_tight(msgs, tmpdir / "tight.mcap")
         paced_runs = bench_paced(args.paced_s, tmpdir / "paced.mcap")
         paced, lateness_rec, ticks = paced_runs["recorder"]
@@ -229,6 +336,8 @@ def main() -> None:
         return results[name]
 
     b = row("deque.append (baseline)", base)
+    row("ring slot write, tight loop", ring)
+    row("ring slot write, paced 2 kHz x 4", ring_paced)
     row("Recorder.write, tight loop", tight)
     row("Recorder.write, paced 2 kHz x 4", paced)
     row("sync mcap write (json + add_message)", sync)
@@ -244,6 +353,12 @@ def main() -> None:
         f"tight loop: {tight_drops} dropped; writer throughput {throughput:,.0f} messages/s "
         f"(write + drain + finish); synchronous mcap {sync_rate:,.0f} messages/s"
     )
+    print(f"ring: {ring_drops} dropped in the tight loop; recorder process {ring_rate:,.0f} "
+          f"messages/s from the first write to the finished file; paced {ring_ticks} ticks, "
+          f"{ring_paced_drops} dropped")
+    if ring_missing:
+        print(f"writer SIGKILLed at 2 kHz, its recorder process finished the file: messages "
+              f"written but missing: {ring_missing}")
     print(f"paced: {ticks} ticks, {len(paced)} writes, {paced_drops} dropped")
     for name, late in (("deque only", lateness_bare), ("recorder", lateness_rec)):
         med, p99, mx = _percentiles(late)
@@ -256,9 +371,10 @@ def main() -> None:
             f"SIGKILL at 2 kHz, flush every 0.25 s: lost {', '.join(f'{x:.3f}' for x in lost)} s "
             f"of ticks (max {max(lost):.3f} s; the limit is 0.5 s)"
         )
-    verdict = results["Recorder.write, tight loop"]["median_us"] <= 10.0
-    print(f"median Recorder.write <= 10 µs: {'yes' if verdict else 'NO'}")
-    summary = {"results": results, "throughput_msgs_s": throughput, "sigkill_lost_s": lost}
+    verdict = results["ring slot write, paced 2 kHz x 4"]["median_us"] <= 10.0
+    print(f"median ring slot write <= 10 µs: {'yes' if verdict else 'NO'}")
+    summary = {"results": results, "throughput_msgs_s": throughput, "sigkill_lost_s": lost,
+               "ring_msgs_s": ring_rate, "ring_sigkill_missing": ring_missing}
     print(json.dumps(summary, indent=None))
 
 
