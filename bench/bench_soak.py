@@ -1,7 +1,9 @@
-"""Soak: a long `hil lab` session with the memory of every node sampled (issue 8).
+"""Soak: a long `hil lab` session with the memory of every process sampled (issues 8 and 9).
 
 Runs `hil lab --duration S` (default 600 s), samples the resident memory of the plant, netem
-and controller processes every 10 s from /proc, and at the end reads the plant's recording:
+and controller processes and of their helpers (each node's recorder process, the plant's link
+process) every 10 s from /proc, and at the end reads the plant's recording: overruns and
+lateness over the whole run and per minute,
 memory growth from the first minute to the end (target <= 5 %), ticks per second in the
 first and the last minute (no drift), and whether /plant/state is complete (gap-free seq,
 one sample per tick). Run: `python bench/bench_soak.py [--duration 600] [--transport zenoh]`.
@@ -35,15 +37,26 @@ def rss_kib(pid: int) -> int | None:
     return None
 
 
-def children(parent: int) -> dict[str, int]:
+def _children(parent: int) -> list[tuple[int, str]]:
     out = subprocess.run(["ps", "-o", "pid=,args=", "--ppid", str(parent)], capture_output=True,
                          text=True).stdout
+    return [(int(pid), args) for pid, _, args in
+            (line.strip().partition(" ") for line in out.splitlines())]
+
+
+def children(parent: int) -> dict[str, int]:
+    """The lab's nodes and their helper processes, by name (plant, plant-recorder,
+    plant-link, netem, netem-recorder, controller, controller-recorder)."""
     found = {}
-    for line in out.splitlines():
-        pid, _, args = line.strip().partition(" ")
+    for pid, args in _children(parent):
         for module, name in NODES.items():
             if f"-m {module}" in args:
-                found[name] = int(pid)
+                found[name] = pid
+                for sub, sub_args in _children(pid):
+                    if "hil.recording.service" in sub_args:
+                        found[f"{name}-recorder"] = sub
+                    elif "hil.transport.process" in sub_args:
+                        found[f"{name}-link"] = sub
     return found
 
 
@@ -58,14 +71,14 @@ def main() -> int:
                                 args.transport, "--duration", str(args.duration), "--no-live",
                                 "--out", str(out)], stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
-        samples: dict[str, list[tuple[float, int]]] = {n: [] for n in NODES.values()}
+        samples: dict[str, list[tuple[float, int]]] = {}
         t0 = time.monotonic()
         while lab.poll() is None:
             now = time.monotonic() - t0
             for name, pid in children(lab.pid).items():
                 kib = rss_kib(pid)
                 if kib is not None:
-                    samples[name].append((now, kib))
+                    samples.setdefault(name, []).append((now, kib))
             time.sleep(10.0)
         tables = read_tables(out / "plant.mcap", ["/plant/state", "/plant/timing"])
         state, timing = tables["/plant/state"], tables["/plant/timing"]
@@ -77,7 +90,7 @@ def main() -> int:
             t = np.array([s[0] for s in series])
             m = np.array([s[1] for s in series], dtype=float)
             warm = m[t >= 60][0] if (t >= 60).any() else m[0]
-            print(f"{name:>10}: RSS {warm / 1024:.1f} MiB after the first minute -> "
+            print(f"{name:>19}: RSS {warm / 1024:.1f} MiB after the first minute -> "
                   f"{m[-1] / 1024:.1f} MiB at the end: growth {m[-1] / warm - 1:+.1%} "
                   f"(target <= +5 %)")
         stamps = state["stamp_ns"].astype(np.int64)
@@ -94,6 +107,13 @@ def main() -> int:
             stats = read_tables(out / f"{name}.mcap", "/recorder/stats")["/recorder/stats"]
             print(f"{name:>10}.mcap: finished, {sum(info.message_counts.values())} messages, "
                   f"recorder dropped {int(stats['dropped'][-1])}")
+        late = timing["lateness_ns"].astype(float) / 1e3
+        over = timing["overrun"].astype(bool)
+        minute = ((timing["stamp_ns"] - timing["stamp_ns"][0]) // 60_000_000_000).astype(int)
+        per_min = [over[minute == m].mean() for m in range(minute.max() + 1)]
+        print(f"timing: overruns {int(over.sum())}/{len(over)} = {over.mean():.4%}; lateness p99 "
+              f"{np.percentile(late, 99):.1f} p99.9 {np.percentile(late, 99.9):.1f} µs; "
+              f"overruns per minute {', '.join(f'{x:.3%}' for x in per_min)}")
         # Drift: each executed tick's deadline (its stamp minus its lateness) against its slot
         # number on the 0.5 ms grid; a loop that drifted would leave the grid.
         deadline = timing["stamp_ns"].astype(np.int64) - timing["lateness_ns"].astype(np.int64)

@@ -737,7 +737,34 @@ def resimulate(s: RecordedSession, params: Any = None,
         du = result.command_u[0] - _by_seq(np.asarray(cmd["u"], dtype=float), cseq, n_ctrl)
         du = du[np.isfinite(du)]
         out["command_error_max"] = float(np.abs(du).max()) if du.size else None
+    if kind == "nonlinear" and "valve_applied" in state.columns:
+        out["plant_replay"] = _plant_replay(state, params, settings)
     return out
+
+
+def _plant_replay(state: TopicTable, params: Any, settings: Any) -> dict[str, Any]:
+    """The model alone: driven tick by tick with the valve commands the plant recorded, from
+    the plant's first tick (at rest), against the positions it recorded. What remains is the
+    model's own error against the plant (none for the simulated cylinder, which is the same
+    model; a real target's model mismatch otherwise), apart from every timing of the loop."""
+    from hil.hydraulics.model import Cylinder
+    from hil.hydraulics.params import HydraulicParams
+
+    seq = np.asarray(state["seq"], dtype=np.int64)
+    u = np.asarray(state["valve_applied"], dtype=float)
+    x = np.asarray(state["position_m"], dtype=float)
+    if seq[0] != 1 or np.any(np.diff(seq) != 1):
+        return {"skipped": "the recording does not hold every tick from the first"}
+    cyl = Cylinder(params or HydraulicParams.default(), tick_s=settings.tick_s,
+                   substeps=settings.substeps, integrator=settings.integrator,
+                   initial_position=float(x[0]), seed=settings.seed)
+    model = np.empty(len(x))
+    for k in range(len(x)):
+        model[k] = cyl.measure()
+        cyl.step(u[k])
+    err = model - x
+    return {"ticks": len(x), "position_error_max_m": float(np.abs(err).max()),
+            "position_error_rms_m": float(np.sqrt(np.mean(err ** 2)))}
 
 
 # ---- the whole analysis ----------------------------------------------------------------------
