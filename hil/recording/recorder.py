@@ -181,6 +181,34 @@ def software_metadata(node: str) -> dict[str, str]:
     }
 
 
+class _PackedIndex:
+    """One chunk index kept as the bytes of its record (what the summary gets)."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def write(self, stream: Any) -> None:
+        stream.write(self.data)
+
+
+class _PackedIndexes(list):  # type: ignore[type-arg]
+    """The writer's list of chunk indexes, each packed into its record's bytes as it comes.
+
+    The official writer keeps a `ChunkIndex` object per chunk until `finish` writes the
+    summary: about 1 KB each, and a recording flushed every 0.25 s makes 4 chunks a second (a
+    recorder process grew 2.8 MiB, 6.7 %, in a 10-minute soak). Packed, one takes about 200
+    bytes, and the summary written is the same bytes."""
+
+    def append(self, index: Any) -> None:
+        from mcap.data_stream import RecordBuilder
+
+        builder = RecordBuilder()
+        index.write(builder)
+        super().append(_PackedIndex(builder.end()))
+
+
 class McapSink:
     """The file side of a recording, used from one thread.
 
@@ -235,6 +263,10 @@ class McapSink:
             raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
         self._writer = Writer(self._file, chunk_size=self._chunk_size,
                               compression=COMPRESSIONS[self.compression])
+        # The writer's private list of chunk indexes (mcap-python 1.x); if a future version
+        # renames it, indexes stay full objects, which only costs memory.
+        if isinstance(getattr(self._writer, "_Writer__chunk_indices", None), list):
+            self._writer._Writer__chunk_indices = _PackedIndexes()  # type: ignore[attr-defined]
         self._writer.start(profile="", library=f"hydraulic-hil {__version__}")
         for name, schema in self.schemas.items():
             self._register_channel(name, schema)
