@@ -287,6 +287,21 @@ class TwoDofPid:
         return LawOutput(u=u, v=v, p_term=p, i_term=i, d_term=d, reference_filtered=r_f,
                          measurement_filtered=y_f, saturated=v != v_sat)
 
+    def coefficients(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The law as flat arrays for `hil.sim_kernel`: (gains and limits, the set-point
+        filter, the measurement filter), the same discrete matrices `update` uses."""
+        cfg = self.config
+        law = np.array([cfg.kp, cfg.ki, cfg.kd, cfg.b, cfg.period_s, cfg.output_limit,
+                        1.0 if cfg.antiwindup else 0.0, cfg.tracking_time, cfg.overlap,
+                        cfg.deadzone_band])
+        f = self._fsp
+        fsp = np.array([1.0, f.ad[0, 0], f.bd[0], f.cd[0, 0], f.dd[0], f._ss[0]]) if f \
+            else np.zeros(6)
+        n = self._fn
+        fn = np.concatenate([n.ad.ravel(), n.cd.ravel(), n.bd, n.dd, n._ss])
+        # order: ad (4), cd (4), bd (2), dd (2), ss (2)
+        return law, fsp, fn
+
     # -- analysis -----------------------------------------------------------------------------
     def frequency_response(self, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Discrete responses at z = e^{iωT}: feedback C_d F_n,d (y → −v) and feedforward

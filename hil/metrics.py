@@ -13,7 +13,11 @@ A last segment cut short by the end of the record is left out (`find_steps`).
 
 Over all steps: the worst overshoot, the mean rise time, the worst settling times and the
 largest |steady-state error|. IAE = ∫|r − y| dt over the whole record; u_peak and u_rms of the
-valve command. A run counts as unstable when a step never settles into the 5 % band.
+valve command. A run counts as unstable when a step never settles into the 5 % band, and as
+undamped when in some step the error does not die out: its largest |e − 1| over the last
+quarter of the segment is outside the 5 % band and at least 0.8 of that over the second
+quarter (an oscillation that grows, or one the valve's limits hold at a steady amplitude,
+rather than a loop that is only slow to settle).
 
 Arrays may carry a leading run axis: y of shape (runs, n) gives one value per run.
 `per_step` lists each step's own values (start time, levels and the five step metrics).
@@ -28,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+UNDAMPED_RATIO = 0.8  # the envelope over a step's last quarter / over its second quarter
 METRIC_NAMES = ("overshoot", "rise_time_s", "settling_time_2_s", "settling_time_5_s",
                 "steady_state_error_m", "iae", "u_peak", "u_rms")
 
@@ -79,6 +84,7 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
     nan = np.full(runs, np.nan)
     overshoot, rise, settle2, settle5, sse = [], [], [], [], []
     settled = np.ones(runs, dtype=bool)
+    growing = np.zeros(runs, dtype=bool)
     steps = find_steps(r, step_threshold)
     for seg in steps:
         amp = seg.after - seg.before
@@ -99,6 +105,11 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
                 settled &= ok
         tail = max(1, (seg.stop - seg.start) // 10)
         sse.append((y[:, seg.stop - tail:seg.stop] - seg.after).mean(axis=1))
+        n = e.shape[1]
+        if n >= 4:
+            early = np.abs(e[:, n // 4:n // 2] - 1.0).max(axis=1)
+            late = np.abs(e[:, 3 * n // 4:] - 1.0).max(axis=1)
+            growing |= (late > 0.05) & (late >= UNDAMPED_RATIO * early)
     dt = np.diff(t, append=t[-1] if len(t) < 2 else 2 * t[-1] - t[-2])
     iae = (np.abs(r[None, :] - y) * dt[None, :]).sum(axis=1)
 
@@ -129,6 +140,7 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
         out["u_peak"] = np.abs(u).max(axis=1)
         out["u_rms"] = np.sqrt((u**2).mean(axis=1))
     out["unstable"] = ~settled
+    out["undamped"] = growing
     out["steps"] = len(steps)
     per_step = [{"start_s": float(t[seg.start]), "before_m": seg.before, "after_m": seg.after,
                  "overshoot": overshoot[k], "rise_time_s": rise[k],

@@ -135,23 +135,26 @@ def latest_available(bins: np.ndarray, n_bins: int) -> np.ndarray:
     return np.maximum.accumulate(newest.reshape(runs, n_bins), axis=1)
 
 
-def simulate(controller: ControllerConfig, settings: SimSettings | None = None, *,
-             params: HydraulicParams | None = None,
-             linear_tf: tuple[list[float], list[float]] | None = None,
-             channel: tuple[np.ndarray, np.ndarray] | None = None,
-             profile: Profile | None = None) -> SimResult:
-    """Run the closed loop.
+@dataclass
+class _Setup:
+    """What every simulation of a settings needs: the grids, the reference, the channel."""
 
-    Parameters
-    ----------
-    linear_tf : (num, den) of z → x, required for the linear plant.
-    channel : (uplink, downlink) delays in s, shapes (runs, ticks) and (runs, periods), to
-        replay a given delay sequence (e.g. a recording's) instead of drawing one.
-    profile : a reference profile object to use instead of `settings.profile` (e.g. one
-        rebuilt from a recording).
-    """
-    s = settings or SimSettings()
-    params = params or HydraulicParams.default()
+    dt: float
+    ts: float
+    ratio: int
+    n_ticks: int
+    n_ctrl: int
+    t: np.ndarray
+    t_ctrl: np.ndarray
+    reference: np.ndarray
+    ref_ctrl: np.ndarray
+    x0: float
+    d_up: np.ndarray
+    d_dn: np.ndarray
+
+
+def _setup(controller: ControllerConfig, s: SimSettings, channel: Any,
+           profile: Profile | None) -> _Setup:
     dt, ts = s.tick_s, controller.period_s
     ratio = round(ts / dt)
     if ratio < 1 or abs(ratio * dt - ts) > 1e-9:
@@ -165,9 +168,6 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
     t_ctrl = np.arange(n_ctrl) * ts
     reference = np.asarray(profile(t), dtype=float)
     ref_ctrl = np.asarray(profile(t_ctrl), dtype=float)
-    x0 = float(reference[0])
-
-    # -- the channel, for all runs up front ---------------------------------------------------
     if channel is None:
         rng = np.random.default_rng(s.seed)
         up_model, down_model = parse_delay(s.delay).scaled(s.delay_scale).split(
@@ -189,6 +189,33 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
         if not (np.all(np.isfinite(d_up)) and np.all(np.isfinite(d_dn))
                 and d_up.min(initial=0) >= 0 and d_dn.min(initial=0) >= 0):
             raise ConfigError("channel delays must be finite and >= 0")
+    return _Setup(dt, ts, ratio, n_ticks, n_ctrl, t, t_ctrl, reference, ref_ctrl,
+                  float(reference[0]), d_up, d_dn)
+
+
+def simulate(controller: ControllerConfig, settings: SimSettings | None = None, *,
+             params: HydraulicParams | None = None,
+             linear_tf: tuple[list[float], list[float]] | None = None,
+             channel: tuple[np.ndarray, np.ndarray] | None = None,
+             profile: Profile | None = None) -> SimResult:
+    """Run the closed loop, keeping every trajectory (the vectorised numpy path: the
+    reference for `simulate_metrics`'s compiled one).
+
+    Parameters
+    ----------
+    linear_tf : (num, den) of z → x, required for the linear plant.
+    channel : (uplink, downlink) delays in s, shapes (runs, ticks) and (runs, periods), to
+        replay a given delay sequence (e.g. a recording's) instead of drawing one.
+    profile : a reference profile object to use instead of `settings.profile` (e.g. one
+        rebuilt from a recording).
+    """
+    s = settings or SimSettings()
+    params = params or HydraulicParams.default()
+    g = _setup(controller, s, channel, profile)
+    dt, ts, ratio, n_ticks, n_ctrl = g.dt, g.ts, g.ratio, g.n_ticks, g.n_ctrl
+    t, t_ctrl, reference, ref_ctrl, x0 = g.t, g.t_ctrl, g.reference, g.ref_ctrl, g.x0
+    d_up, d_dn = g.d_up, g.d_dn
+    runs = s.runs
     # Sample j reaches the controller in time for period c = ceil((j dt + d)/T).
     eps = 1e-9
     seen_at = np.ceil((t[None, :] + d_up) / ts - eps).astype(np.int64)
@@ -238,3 +265,197 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
         plant.step(float(u[0]) if scalar else u)
     return SimResult(s, controller, t, reference, position, applied_u, t_ctrl, ref_ctrl, cmd_u,
                      cmd_v, terms, echo, arrival, rtt, d_up, d_dn)
+
+
+def simulate_metrics(controller: ControllerConfig, settings: SimSettings | None = None, *,
+                     params: HydraulicParams | None = None,
+                     linear_tf: tuple[list[float], list[float]] | None = None,
+                     channel: tuple[np.ndarray, np.ndarray] | None = None,
+                     profile: Profile | None = None, engine: str = "compiled"
+                     ) -> dict[str, np.ndarray]:
+    """Per-run metrics of the closed loop (`hil.sim_kernel.METRICS`, one array each), without
+    keeping trajectories: what a Monte Carlo or a campaign needs.
+
+    `engine="compiled"` runs `hil.sim_kernel` (numba, all cores); `"numpy"` runs `simulate`
+    and its `tracking_metrics` (the reference; tests hold the two equal)."""
+    from hil import sim_kernel
+
+    s = settings or SimSettings()
+    params = params or HydraulicParams.default()
+    if engine not in ("compiled", "numpy"):
+        raise ConfigError(f"engine must be 'compiled' or 'numpy', got {engine!r}")
+    if engine == "numpy" or not sim_kernel.available() or (
+            s.plant == "nonlinear" and (s.integrator != "semi-implicit"
+                                        or params.sensor_noise_std > 0)):
+        return _numpy_metrics(simulate(controller, s, params=params, linear_tf=linear_tf,
+                                       channel=channel, profile=profile))
+    g = _setup(controller, s, channel, profile)
+    linear = s.plant == "linear"
+    if linear:
+        if linear_tf is None:
+            raise ConfigError("the linear plant needs its transfer function (linear_tf)")
+        lin = LinearCylinder(*linear_tf, tick_s=g.dt, initial_position=g.x0)
+        lin_a, lin_b, lin_c = lin.ad, lin.bd, lin.cd
+        controller = controller.with_(overlap=0.0)  # the linear plant has no dead-zone
+        pp, resolution = np.zeros(14), 0.0
+    else:
+        cyl = Cylinder(params, tick_s=g.dt, substeps=s.substeps, compiled=False)
+        pp, resolution = cyl.kernel_params(), params.sensor_resolution
+        lin_a, lin_b, lin_c = np.zeros((1, 1)), np.zeros(1), np.zeros(1)
+    law, fsp, fn = TwoDofPid(controller).coefficients()
+    from hil.metrics import find_steps
+
+    seg = np.array([[x.start, x.stop, x.before, x.after] for x in find_steps(g.reference)],
+                   dtype=float).reshape(-1, 4)
+    runs = g.d_up.shape[0]
+    metrics = np.empty((runs, len(sim_kernel.METRICS)))
+    dummy = np.zeros((1, 1))
+    sim_kernel._all(np.ascontiguousarray(g.d_up), np.ascontiguousarray(g.d_dn), g.dt, g.ts,
+                    g.ratio, g.ref_ctrl, g.reference, g.x0, linear, pp, s.substeps,
+                    resolution, lin_a, lin_b, lin_c, law, fsp, fn, seg, metrics, False,
+                    dummy, dummy, dummy)
+    out = {name: metrics[:, k] for k, name in enumerate(sim_kernel.METRICS)}
+    out["unstable"] = out["unstable"] != 0.0
+    out["undamped"] = out["undamped"] != 0.0
+    return out
+
+
+def _numpy_metrics(result: SimResult) -> dict[str, np.ndarray]:
+    m = tracking_metrics(result.t, result.reference, result.position, result.command_u)
+    rtt = result.rtt_s
+    out = {k: np.asarray(m[k], dtype=float) for k in METRIC_NAMES}
+    out["unstable"] = np.asarray(m["unstable"], dtype=bool)
+    out["undamped"] = np.asarray(m["undamped"], dtype=bool)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out["rtt_mean_s"] = np.nanmean(rtt, axis=1)
+            out["rtt_p99_s"] = np.nanpercentile(rtt, 99, axis=1)
+    return out
+
+
+def channel_tables(settings: SimSettings, period_s: float) -> tuple[tuple, tuple, bool, bool,
+                                                                    bool]:
+    """The inverse-CDF tables (uplink, downlink) a seeded run draws its channel from, for
+    `simulate_seeded`: the settings' round-trip model split over the two directions, each
+    direction order-keeping (`order="fifo"`) or not."""
+    from hil import sim_kernel
+    from hil.delay import TraceDelay
+
+    up_model, down_model = parse_delay(settings.delay).scaled(settings.delay_scale).split(
+        settings.uplink_fraction)
+    fifo = settings.order == "fifo"
+    discrete = any(isinstance(m, TraceDelay) or m.quantum > 0 for m in (up_model, down_model))
+    if fifo and discrete:
+        raise ConfigError(f"order fifo needs a continuous delay model, not {settings.delay!r} "
+                          f"(a trace or a quantised one): use order independent")
+    up = sim_kernel.delay_tables(up_model, settings.tick_s, fifo)
+    down = sim_kernel.delay_tables(down_model, period_s, fifo)
+    return up, down, fifo, fifo, discrete
+
+
+def draw_channel(tables: tuple, seeds: np.ndarray, n_ticks: int, n_ctrl: int, dt: float,
+                 ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """The channel `simulate_seeded` draws, in numpy: run r's delays from
+    `np.random.RandomState(seeds[r])`, the uplink's n_ticks uniforms first, then the
+    downlink's (numba's generator is the same Mersenne Twister). The reference of the
+    compiled draws; tests hold them equal."""
+    up, down, up_fifo, down_fifo, step = tables
+    runs = len(seeds)
+    d_up, d_dn = np.empty((runs, n_ticks)), np.empty((runs, n_ctrl))
+
+    def draw(u: np.ndarray, x: np.ndarray, tail_u: np.ndarray, tail_x: np.ndarray,
+             discrete: bool) -> np.ndarray:
+        # hil.sim_kernel._draw, vectorised
+        n = len(x) - 1
+        f = u * n
+        k = f.astype(np.int64)
+        body = k < n - 1
+        kk = np.minimum(k, n - 2)
+        if discrete:
+            inner = np.where(f > kk, x[kk + 1], x[kk])
+            i = np.minimum(np.searchsorted(tail_u, u), len(tail_x) - 1)
+            outer = tail_x[i]
+        else:
+            inner = x[kk] + (f - kk) * (x[kk + 1] - x[kk])
+            outer = np.interp(u, tail_u, tail_x)
+        return np.where(body, inner, outer)
+
+    def path(u: np.ndarray, table: tuple, fifo: bool, gap: float) -> np.ndarray:
+        g_x, g_u, g_tail, f_x, f_u, f_tail = table
+        first = draw(u, g_x, g_u, g_tail, step)
+        if not fifo:
+            return first
+        m = draw(u, f_x, f_u, f_tail, False)
+        m[0] = first[0]
+        # e_k = max(e_{k-1} - gap, M_k), step by step as the kernel does (a cumulative max of
+        # M_j + j gap would round differently)
+        e = np.empty(len(u))
+        prev = 0.0
+        for i in range(len(u)):
+            prev = m[i] if i == 0 else max(prev - gap, m[i])
+            e[i] = prev
+        return e
+
+    for r, seed in enumerate(seeds):
+        rs = np.random.RandomState(int(seed))
+        d_up[r] = path(rs.random_sample(n_ticks), up, up_fifo, dt)
+        d_dn[r] = path(rs.random_sample(n_ctrl), down, down_fifo, ts)
+    return d_up, d_dn
+
+
+def simulate_seeded(controller: ControllerConfig, settings: SimSettings, seeds: np.ndarray, *,
+                    params: HydraulicParams | None = None,
+                    linear_tf: tuple[list[float], list[float]] | None = None,
+                    profile: Profile | None = None, tables: tuple | None = None
+                    ) -> dict[str, np.ndarray]:
+    """Per-run metrics of len(seeds) runs, each drawing its own channel from its seed inside
+    the compiled kernel: no channel array is kept, and a run's result depends on its seed
+    alone, not on how runs are split over threads, processes or machines (campaigns)."""
+    from hil import sim_kernel
+    from hil.metrics import find_steps
+
+    params = params or HydraulicParams.default()
+    dt, ts = settings.tick_s, controller.period_s
+    ratio = round(ts / dt)
+    if ratio < 1 or abs(ratio * dt - ts) > 1e-9:
+        raise ConfigError(f"controller period {ts!r} s must be a multiple of the plant tick "
+                          f"{dt!r} s")
+    n_ticks = int(round(settings.duration_s / dt))
+    n_ctrl = (n_ticks + ratio - 1) // ratio
+    prof = profile if profile is not None else parse_profile(settings.profile)
+    t, t_ctrl = np.arange(n_ticks) * dt, np.arange(n_ctrl) * ts
+    reference = np.asarray(prof(t), dtype=float)
+    ref_ctrl = np.asarray(prof(t_ctrl), dtype=float)
+    x0 = float(reference[0])
+    tables = tables if tables is not None else channel_tables(settings, ts)
+    up, down, up_fifo, down_fifo, step = tables
+    linear = settings.plant == "linear"
+    if linear:
+        if linear_tf is None:
+            raise ConfigError("the linear plant needs its transfer function (linear_tf)")
+        lin = LinearCylinder(*linear_tf, tick_s=dt, initial_position=x0)
+        lin_a, lin_b, lin_c = lin.ad, lin.bd, lin.cd
+        controller = controller.with_(overlap=0.0)
+        pp, resolution = np.zeros(14), 0.0
+    else:
+        if settings.integrator != "semi-implicit" or params.sensor_noise_std > 0:
+            raise ConfigError("seeded runs need the semi-implicit integrator and no sensor "
+                              "noise")
+        cyl = Cylinder(params, tick_s=dt, substeps=settings.substeps, compiled=False)
+        pp, resolution = cyl.kernel_params(), params.sensor_resolution
+        lin_a, lin_b, lin_c = np.zeros((1, 1)), np.zeros(1), np.zeros(1)
+    law, fsp, fn = TwoDofPid(controller).coefficients()
+    seg = np.array([[x.start, x.stop, x.before, x.after] for x in find_steps(reference)],
+                   dtype=float).reshape(-1, 4)
+    seeds = np.asarray(seeds, dtype=np.int64)
+    metrics = np.empty((len(seeds), len(sim_kernel.METRICS)))
+    sim_kernel._all_sampled(seeds, n_ticks, n_ctrl, up, down, up_fifo, down_fifo, step, dt, ts,
+                            ratio, ref_ctrl, reference, x0, linear, pp, settings.substeps,
+                            resolution, lin_a, lin_b, lin_c, law, fsp, fn, seg, metrics)
+    out = {name: metrics[:, k] for k, name in enumerate(sim_kernel.METRICS)}
+    out["unstable"] = out["unstable"] != 0.0
+    out["undamped"] = out["undamped"] != 0.0
+    return out

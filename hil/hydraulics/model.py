@@ -167,9 +167,12 @@ class Cylinder:
                 kernel.warm()  # compile or load now: never inside a tick
                 self._kernel = kernel.step
                 self._kernel_state = np.zeros(4)
-                self._kernel_params = self._params_vector(kernel)
+                self._kernel_params = self.kernel_params()
 
-    def _params_vector(self, kernel: Any) -> np.ndarray:
+    def kernel_params(self) -> np.ndarray:
+        """The parameter vector of `hil.hydraulics.kernel.step` for this cylinder's tick."""
+        from hil.hydraulics import kernel
+
         p, h = self.params, self.tick_s / self.substeps
         v = np.zeros(kernel.N_PARAMS)
         v[kernel.P_H] = h

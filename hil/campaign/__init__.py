@@ -1,0 +1,1 @@
+"""Robustness campaigns: the nonlinear loop over a design's uncertainty set (`hil campaign`)."""
