@@ -3,7 +3,9 @@
 Åström & Hägglund, *Advanced PID Control* (2006), and Panagopoulos, Åström & Hägglund, *Design of
 PID controllers based on constrained optimisation* (IEE Proc. 2002); paper eq. 15.
 
-For fixed (kp, kd), with C(iω) = kp + i(kd ω − ki/ω), A = 1 + (kp + i kd ω) P and B = −iP/ω,
+For fixed (kp, kd), with C(iω) = K(iω) + ki/(iω), K = kp + kd iω/(1 + iω T_f) the
+ki-independent part (T_f = 0: the paper's ideal derivative, K = kp + i kd ω; T_f = kd/(N kp) is
+fixed once kp and kd are: `hil.design.controller`), A = 1 + K P and B = −iP/ω,
 
     |1 + C P|² − r² = |B|² ki² + 2 Re(A B̄) ki + |A|² − r²  >=  0,      r = 1/Ms,
 
@@ -14,7 +16,12 @@ crosses the r-circle, so it never passes through −1 and closed-loop stability 
 every ki of the gap: one Nyquist count (exact delay) at its midpoint classifies it. (The circle
 alone is not enough: a loop can go round the whole circle, unstable; and the classical reading
 "ki from 0 up to the first root" misses gaps above an infeasible stretch, where the optimum of
-e.g. 1/(s+1)³ lies.) ki_max(kp, kd) is the top of the highest stable bounded gap.
+e.g. 1/(s+1)³ lies.) ki_max(kp, kd) is the top of the highest stable bounded gap. With a delay
+the loop spirals and every turn that passes the circle can leave a bounded gap at a huge ki (an
+unstable one): the 8 highest gaps are classified (3 used to be, and e.g. for 1/(s+1)³ with a
+0.05 s delay three such gaps crowded out the stable one on every grid candidate).
+The local search refines both ends of its gap between grid points: a sharply peaked upper root
+the grid under-samples would otherwise show a gap that is not there.
 
 ki_max(kp, kd) is maximised over (kp, kd): a coarse log grid over all candidates at once, then
 Nelder–Mead from the best grid points, each evaluation on a fine grid with parabolic
@@ -31,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
+from hil.design.controller import IDEAL, PidForm
 from hil.design.freq import (
     frequency_grid,
     local_minima,
@@ -58,7 +66,7 @@ class PidDesign:
     Attributes
     ----------
     kp, ki, kd : float
-        Gains of C(s) = kp + ki/s + kd s.
+        Gains of C(s) = kp + ki/s + kd s/(1 + s T_f).
     ms : float
         The Ms asked for.
     ms_achieved : float
@@ -71,6 +79,10 @@ class PidDesign:
         |1 + C P| at those frequencies.
     evaluations : int
         Evaluations of ki_max in the local search.
+    tf : float
+        T_f of the derivative filter (s); 0 for the ideal derivative.
+    form : PidForm
+        The controller structure designed for (how T_f was set).
     """
 
     kp: float
@@ -81,25 +93,32 @@ class PidDesign:
     tangency_rad_s: tuple[float, ...]
     tangency_distance: tuple[float, ...]
     evaluations: int
+    tf: float = 0.0
+    form: PidForm = IDEAL
+
+    def response(self, omega: np.ndarray) -> np.ndarray:
+        """C(iω) of the designed controller."""
+        return self.form.response(self.kp, self.ki, self.kd, omega)
 
 
-def controller_response(kp: float, ki: float, kd: float, omega: np.ndarray) -> np.ndarray:
-    """C(iω) = kp + ki/(iω) + i kd ω."""
-    w = np.asarray(omega, dtype=float)
-    return kp + 1j * (kd * w - ki / w)
+def controller_response(kp: float, ki: float, kd: float, omega: np.ndarray,
+                        form: PidForm = IDEAL) -> np.ndarray:
+    """C(iω) = kp + ki/(iω) + kd iω/(1 + iω T_f) (T_f from `form`; ideal by default)."""
+    return form.response(kp, ki, kd, np.asarray(omega, dtype=float))
 
 
-def _roots(p: np.ndarray, omega: np.ndarray, kp: np.ndarray, kd: np.ndarray,
-           r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _roots(p: np.ndarray, omega: np.ndarray, kp: np.ndarray, kd: np.ndarray, r: float,
+           form: PidForm = IDEAL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Forbidden ki intervals (lo, hi) per candidate (rows) and frequency (columns).
 
     No interval: lo = +inf, hi = −inf. lo is clipped at 0 (ki < 0 is not searched). Also
-    returns |A|² − r², the constraint at ki = 0 (the PD part alone).
+    returns |A|² − r², the constraint at ki = 0 (the PD part alone). A = 1 + K P with K the
+    ki-independent part of C (`PidForm.fixed_part`), B = −iP/ω.
     """
     # Huge trial gains overflow to inf/nan here; those candidates simply come out infeasible.
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         w = omega[None, :]
-        a = 1.0 + (kp[:, None] + 1j * kd[:, None] * w) * p[None, :]
+        a = 1.0 + form.fixed_part(kp[:, None], kd[:, None], w) * p[None, :]
         b = -1j * p[None, :] / w
         bb = np.abs(b) ** 2
         ab = (a * np.conj(b)).real
@@ -131,28 +150,32 @@ def _gaps(lo: np.ndarray, hi: np.ndarray, n_gaps: int) -> tuple[np.ndarray, np.n
 
 
 def ki_max(plant: DelayedPlant, p: np.ndarray, omega: np.ndarray, kp: np.ndarray,
-           kd: np.ndarray, r: float, refine: bool = False, n_gaps: int = 3,
-           nyquist: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+           kd: np.ndarray, r: float, refine: bool = False, n_gaps: int = 8,
+           nyquist: tuple[np.ndarray, np.ndarray] | None = None,
+           form: PidForm = IDEAL) -> np.ndarray:
     """ki_max(kp, kd) for arrays of candidates on a frequency grid (vectorised).
 
     The top of the highest bounded gap of admissible ki whose loop is stable; −1 where there is
     none. With `refine`, the top is improved by parabolic interpolation (in log ω) through the
     binding grid minimum and its neighbours. `nyquist` = (P(iω), ω) on a coarser grid for the
-    stability counts (default: the same grid).
+    stability counts (default: the same grid). `form` is the controller's derivative (ideal or
+    filtered): it enters only through C's ki-independent part.
     """
     kp = np.atleast_1d(np.asarray(kp, dtype=float))
     kd = np.atleast_1d(np.asarray(kd, dtype=float))
-    lo, hi, aa = _roots(p, omega, kp, kd, r)
+    lo, hi, aa = _roots(p, omega, kp, kd, r, form)
     bottom, top = _gaps(lo, hi, n_gaps)
     m, g = top.shape
-    mid = np.nan_to_num(0.5 * (bottom + top), nan=0.0)
-    # One Nyquist count per gap, all at once.
+    # One Nyquist count per gap (at its midpoint), all at once.
     pn, wn = (p, omega) if nyquist is None else nyquist
-    kpm, kdm = np.repeat(kp, g), np.repeat(kd, g)
-    c = kpm[:, None] + 1j * (kdm[:, None] * wn[None, :] - mid.reshape(-1)[:, None]
-                             / wn[None, :])
-    z = winding_counts(1.0 + c * pn[None, :], plant.n_integrators + 1, plant.n_unstable)
-    stable = (z == 0).reshape(m, g) & np.isfinite(top)
+    rows, cols = np.nonzero(np.isfinite(top))
+    z = np.ones((m, g), dtype=int)
+    if rows.size:
+        mid = 0.5 * (bottom[rows, cols] + top[rows, cols])
+        c = form.response(kp[rows][:, None], mid[:, None], kd[rows][:, None], wn[None, :])
+        z[rows, cols] = winding_counts(1.0 + c * pn[None, :], plant.n_integrators + 1,
+                                       plant.n_unstable)
+    stable = (z == 0) & np.isfinite(top)
     if refine:
         # A gap from ki = 0 needs the PD part alone outside the circle at every frequency, also
         # between grid points (a ki-independent touch, e.g. at a resonance).
@@ -167,10 +190,28 @@ def ki_max(plant: DelayedPlant, p: np.ndarray, omega: np.ndarray, kp: np.ndarray
     if refine:
         x = np.log(omega)
         for row in range(m):
-            if ki[row] > 0:
-                masked = np.where(lo[row] >= bottom[row, idx[row]], lo[row], np.inf)
-                ki[row] = _parabolic_min(x, masked, ki[row])
+            ki[row] = _refined_top(x, lo[row], hi[row], bottom[row], best[row])
     return ki
+
+
+def _refined_top(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, bottom: np.ndarray,
+                 tops: np.ndarray) -> float:
+    """The highest stable gap's top, both ends refined between grid points; −1 if none.
+
+    The top is the smallest lower root above the bottom, the bottom the largest upper root
+    below the top: a grid can miss a sharp extremum of either (e.g. where a delay's spiral
+    passes the circle again at high frequency), and so see a gap that is not there.
+    """
+    for j in np.argsort(-tops):
+        if not tops[j] > 0:
+            break
+        top = _parabolic_min(x, np.where(lo >= bottom[j], lo, np.inf), float(tops[j]))
+        if bottom[j] > 0:
+            under = np.where(np.isfinite(hi) & (lo < bottom[j]), -hi, np.inf)
+            if -_parabolic_min(x, under, -float(bottom[j]), rel=0.99) >= top:
+                continue
+        return top
+    return -1.0
 
 
 def _parabolic_min(x: np.ndarray, y: np.ndarray, ymin: float,
@@ -198,16 +239,17 @@ def _parabolic_min(x: np.ndarray, y: np.ndarray, ymin: float,
     return best
 
 
-def lower_root(plant: DelayedPlant, kp: float, kd: float, r: float, w: float) -> float:
+def lower_root(plant: DelayedPlant, kp: float, kd: float, r: float, w: float,
+               form: PidForm = IDEAL) -> float:
     """The lower end of the ki interval frequency w forbids (+inf if it forbids none)."""
     lo, _, _ = _roots(plant.freqresp(np.array([w])), np.array([w]), np.array([kp]),
-                      np.array([kd]), r)
+                      np.array([kd]), r, form)
     return float(lo[0, 0])
 
 
 def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
-               kd_max: float | None = None) -> PidDesign:
-    """Maximise ki subject to max |S(iω)| <= ms for C(s) = kp + ki/s + kd s.
+               kd_max: float | None = None, form: PidForm = IDEAL) -> PidDesign:
+    """Maximise ki subject to max |S(iω)| <= ms for C(s) = kp + ki/s + kd s/(1 + s T_f).
 
     Parameters
     ----------
@@ -218,11 +260,13 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
         Design a PI controller (kd = 0).
     kd_max : float, optional
         Upper bound on kd (>= 0; 0 is the same as `pi_only`).
+    form : PidForm
+        The derivative: ideal (default, T_f = 0, the paper's), T_f = kd/(N kp) or a fixed T_f.
 
     Raises
     ------
     DesignError
-        ms <= 1, a plant the method cannot handle (relative degree 1 with derivative action), a
+        ms <= 1, a plant the method cannot handle (relative degree 1 with an ideal derivative), a
         negative kd_max, or an unbounded problem.
     InfeasibleDesignError
         No gains meet the constraint, or the best ones do not stabilise the loop.
@@ -234,10 +278,13 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
             raise DesignError(f"kd_max must be a number >= 0, got {kd_max!r}")
         if kd_max == 0:
             pi_only = True
-    if not pi_only and plant.relative_degree < 2:
+    if pi_only:
+        form = IDEAL  # no derivative: nothing to filter
+    if not pi_only and plant.relative_degree < 2 and not form.filtered:
         raise DesignError(
-            "a PID loop on a plant of relative degree 1 is not strictly proper (kd s · P does "
-            "not roll off): use a PI controller (--pi) or add the actuator lag to the plant")
+            "a PID loop with an ideal derivative on a plant of relative degree 1 is not strictly "
+            "proper (kd s · P does not roll off): filter the derivative (--derivative-n N or "
+            "--derivative-tf S), use a PI controller (--pi) or add the actuator lag to the plant")
     r = 1.0 / ms
 
     w_ref = plant.phase_crossover()
@@ -260,7 +307,7 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
             kd_grid = np.unique(np.append(kd_grid[kd_grid <= kd_max], kd_max))
     kp_mesh, kd_mesh = (m.ravel() for m in np.meshgrid(kp_grid, kd_grid, indexing="ij"))
     ki_mesh = np.concatenate([
-        ki_max(plant, p_coarse, coarse, kp_mesh[i:i + 128], kd_mesh[i:i + 128], r)
+        ki_max(plant, p_coarse, coarse, kp_mesh[i:i + 128], kd_mesh[i:i + 128], r, form=form)
         for i in range(0, kp_mesh.size, 128)])
     usable = np.isfinite(ki_mesh) & (ki_mesh > 0)
     if not usable.any():
@@ -279,7 +326,7 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
         if not (0 < kp <= kp_grid[-1] and 0 <= kd <= min(kd_hi, kd_grid[-1])):
             return 1.0
         ki = float(ki_max(plant, p_fine, fine, np.array([kp]), np.array([kd]), r,
-                          refine=True, nyquist=(p_coarse, coarse))[0])
+                          refine=True, nyquist=(p_coarse, coarse), form=form)[0])
         return -ki / kp_scale if math.isfinite(ki) and ki > 0 else 1.0
 
     order = np.argsort(np.where(usable, -ki_mesh, np.inf))
@@ -307,7 +354,7 @@ def design_pid(plant: DelayedPlant, ms: float = 1.1, *, pi_only: bool = False,
             f"ki grows without bound for this plant (kp = {kp:.4g}, kd = {kd:.4g} at the edge "
             "of the search): the constraint does not limit the gains; bound kd or model more "
             "of the loop (delay, actuator lag)")
-    return _finish(plant, kp, kd, ms, evaluations)
+    return _finish(plant, kp, kd, ms, evaluations, form)
 
 
 def _nelder_mead(objective, x0: np.ndarray) -> tuple[np.ndarray, float]:
@@ -331,34 +378,37 @@ def _nelder_mead(objective, x0: np.ndarray) -> tuple[np.ndarray, float]:
     return x, f
 
 
-def _finish(plant: DelayedPlant, kp: float, kd: float, ms: float,
-            evaluations: int) -> PidDesign:
+def _finish(plant: DelayedPlant, kp: float, kd: float, ms: float, evaluations: int,
+            form: PidForm = IDEAL) -> PidDesign:
     r = 1.0 / ms
-    w = frequency_grid(plant, CHECK_PER_DECADE)
+    tf = float(form.time_constant(kp, kd))
+    # The check grid also spans the filter's corner 1/T_f (the ideal form: as it always was).
+    w = frequency_grid(plant, CHECK_PER_DECADE, extra=1.0 / tf if tf > 0 else None)
     p = plant.freqresp(w)
     # The search ran on a coarser grid: a ki-independent touching point (the PD part alone on
     # the circle, e.g. at a resonance) may dip below r between its points by ~1e-5 relative.
     r_check = r * (1.0 - GRID_TOLERANCE)
-    ki0 = float(ki_max(plant, p, w, np.array([kp]), np.array([kd]), r_check)[0])
+    ki0 = float(ki_max(plant, p, w, np.array([kp]), np.array([kd]), r_check, form=form)[0])
     if not ki0 > 0:
         raise InfeasibleDesignError(f"no admissible, stabilising ki > 0 at kp = {kp:.6g}, "
                                     f"kd = {kd:.6g} for Ms = {ms}")
     # The binding frequencies, each refined by a scalar minimisation of the lower root: the
     # gains are not limited by the grid.
-    lo, hi, _ = _roots(p, w, np.array([kp]), np.array([kd]), r_check)
+    lo, hi, _ = _roots(p, w, np.array([kp]), np.array([kd]), r_check, form)
     bottom, top = _gaps(lo, hi, 3)
     gap = int(np.nanargmin(np.abs(top[0] - ki0)))
     masked = np.where(lo[0] >= bottom[0, gap], lo[0], np.inf)
     ki = ki0
     for i in local_minima(masked):
         if masked[i] <= 1.01 * ki0:
-            ki = min(ki, refine_minimum(lambda v: lower_root(plant, kp, kd, r, v), w, int(i))[1])
+            ki = min(ki, refine_minimum(lambda v: lower_root(plant, kp, kd, r, v, form), w,
+                                        int(i))[1])
 
     def dist(v: float) -> float:
-        return abs(1.0 + complex(controller_response(kp, ki, kd, np.array([v]))[0]
+        return abs(1.0 + complex(form.response(kp, ki, kd, np.array([v]))[0]
                                  * plant.freqresp(np.array([v]))[0]))
 
-    d = np.abs(1.0 + controller_response(kp, ki, kd, w) * p)
+    d = np.abs(1.0 + form.response(kp, ki, kd, w) * p)
     touch_w, touch_d = [], []
     for i in local_minima(d):
         if d[i] <= r * 1.01:
@@ -372,7 +422,7 @@ def _finish(plant: DelayedPlant, kp: float, kd: float, ms: float,
             f"the gains kp = {kp:.6g}, ki = {ki:.6g}, kd = {kd:.6g} violate the constraint "
             f"(min |1 + CP| = {dmin:.6g} < r = {r:.6g})")
     z = unstable_closed_loop_poles(
-        lambda v: controller_response(kp, ki, kd, v) * plant.freqresp(v),
+        lambda v: form.response(kp, ki, kd, v) * plant.freqresp(v),
         plant.n_integrators + 1, plant.n_unstable, w)
     if z:
         raise InfeasibleDesignError(
@@ -381,4 +431,4 @@ def _finish(plant: DelayedPlant, kp: float, kd: float, ms: float,
             f"meets Ms = {ms}")
     return PidDesign(kp=kp, ki=ki, kd=kd, ms=ms, ms_achieved=1.0 / dmin,
                      tangency_rad_s=tuple(touch_w), tangency_distance=tuple(touch_d),
-                     evaluations=evaluations)
+                     evaluations=evaluations, tf=tf, form=form)
