@@ -2,7 +2,8 @@
 
     r_f = F_sp(r)                      set-point filter 1/(1 + s τ_sp)            (eq. 24)
     y_f, ẏ_f = F_n(y)                  measurement filter 1/(1 + s/(2 N ω0))²      (eq. 23)
-    v = b kp r_f − kp y_f + I − kd ẏ_f   (G_ff = b kp + ki/s on r_f, PID on y_f)    (eq. 22)
+    d_f = ẏ_f / (1 + s T_f)            the designed derivative filter (T_f = 0: d_f = ẏ_f)
+    v = b kp r_f − kp y_f + I − kd d_f   (G_ff = b kp + ki/s on r_f, PID on y_f)    (eq. 22)
     İ = ki (r_f − y_f) + (sat(v) − v)/T_t     back-calculation anti-windup
     u = D(sat(v))                      inverse overlap dead-zone, |u| <= 1
 
@@ -13,12 +14,14 @@ that the spool command `u` opens the valve by `v`.
 Discretisation: Tustin (bilinear) throughout, so the discrete controller is the continuous one
 at the warped frequency (2/T)·tan(ωT/2), with no half-sample phase lag. Both filters are
 state-space systems discretised by scipy's `cont2discrete(method="bilinear")`; the derivative
-is not a numerical difference but an output of the discretised F_n state (ẏ_f), so D needs no
-extra filter; the integrator is trapezoidal: I_k = S_k + (T/2)·ki·e_k with the running sum
-S_{k+1} = S_k + T·(ki·e_k + (sat(v_k) − v_k)/T_t). Bound, checked by `tests/test_law.py`: both
-paths (C·F_n on y, G_ff·F_sp on r) are within 5 % of the continuous ones below a fifth of the
-Nyquist frequency and within 25 % up to half of it (the warping tan(ωT/2)/(ωT/2) is 1.034 at
-ω_N/5 and 1.27 at ω_N/2; roll-off terms inherit it).
+is not a numerical difference but an output of the discretised F_n state (ẏ_f). With a
+designed derivative filter (`derivative_tf` = T_f > 0: `hil design` on a plant of relative
+degree 1, or when asked) one more first-order state gives d_f, so the feedback path is exactly
+the designed C(s) = kp + ki/s + kd s/(1 + s T_f) times F_n. The integrator is trapezoidal:
+I_k = S_k + (T/2)·ki·e_k with the running sum S_{k+1} = S_k + T·(ki·e_k + (sat(v_k) − v_k)/T_t).
+Bound, checked by `tests/test_law.py`: both paths (C·F_n on y, G_ff·F_sp on r) are within 5 %
+of the continuous ones below a fifth of the Nyquist frequency and within 25 % up to half of it
+(the warping tan(ωT/2)/(ωT/2) is 1.034 at ω_N/5 and 1.27 at ω_N/2; roll-off terms inherit it).
 
 The state is explicit (`LawState`) and every input may be a float or an array of shape (N,)
 for N runs at once (the vectorised Monte Carlo of `hil sim`). This module never imports the
@@ -53,6 +56,7 @@ class ControllerConfig:
     b: float = 1.0                   # set-point weight on the proportional term
     tau_sp: float = 0.0              # s, set-point filter time constant (0: no filter)
     n: float = 5.0                   # N of F_n
+    derivative_tf: float = 0.0       # s, T_f of kd s/(1 + s T_f) (0: ideal, only F_n filters)
     overlap: float = 0.36            # δ of the inverse dead-zone (0: no compensation)
     period_s: float = 0.01           # controller period (the paper's 10 ms)
     setpoint_filter: bool = True     # False: skip F_sp even when tau_sp > 0 (`--no-fsp`)
@@ -61,7 +65,8 @@ class ControllerConfig:
     deadzone_band: float = 0.005     # |v| below this: D(v) is linear through 0 (no chatter)
 
     def __post_init__(self) -> None:
-        for name in ("kp", "ki", "kd", "b", "tau_sp", "overlap", "deadzone_band"):
+        for name in ("kp", "ki", "kd", "b", "tau_sp", "overlap", "deadzone_band",
+                     "derivative_tf"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"controller {name} must be a finite number >= 0, got "
@@ -100,7 +105,8 @@ class ControllerConfig:
                        **overrides: Any) -> ControllerConfig:
         """Read the `hil design --out` layout: [pid] [setpoint] [filter] [deadzone] [law]."""
         table = {"kp": ("pid", "kp"), "ki": ("pid", "ki"), "kd": ("pid", "kd"),
-                 "b": ("setpoint", "b"), "tau_sp": ("setpoint", "tau_sp"),
+                 "derivative_tf": ("pid", "derivative_tf"), "b": ("setpoint", "b"),
+                 "tau_sp": ("setpoint", "tau_sp"),
                  "n": ("filter", "n"), "omega0": ("filter", "omega0"),
                  "overlap": ("deadzone", "overlap")}
         values: dict[str, Any] = {}
@@ -221,9 +227,19 @@ class TwoDofPid:
         else:
             self._fsp = None
         tf = 1.0 / (2.0 * cfg.n * cfg.omega0)
-        # F_n as two first-order lags; second output is the derivative of y_f, exact.
-        self._fn = _Lti(np.array([[-1 / tf, 0.0], [1 / tf, -1 / tf]]), np.array([[1 / tf], [0.0]]),
-                        np.array([[0.0, 1.0], [1 / tf, -1 / tf]]), np.zeros((2, 1)), dt)
+        if cfg.derivative_tf > 0:
+            # F_n's two lags and the derivative filter: ẏ_f = (x1 − x2)/tf drives a third lag
+            # of time constant T_f, whose state is the second output d_f.
+            td = cfg.derivative_tf
+            self._fn = _Lti(np.array([[-1 / tf, 0.0, 0.0], [1 / tf, -1 / tf, 0.0],
+                                      [1 / (tf * td), -1 / (tf * td), -1 / td]]),
+                            np.array([[1 / tf], [0.0], [0.0]]),
+                            np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), np.zeros((2, 1)), dt)
+        else:
+            # F_n as two first-order lags; second output is the derivative of y_f, exact.
+            self._fn = _Lti(np.array([[-1 / tf, 0.0], [1 / tf, -1 / tf]]),
+                            np.array([[1 / tf], [0.0]]),
+                            np.array([[0.0, 1.0], [1 / tf, -1 / tf]]), np.zeros((2, 1)), dt)
         self._pending: ControllerConfig | None = None
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -265,13 +281,13 @@ class TwoDofPid:
             (r_f,), st.setpoint = self._fsp.step(st.setpoint, reference)
         else:
             r_f = np.asarray(reference, dtype=float)
-        (y_f, dy_f), st.feedback = self._fn.step(st.feedback, measurement)
+        (y_f, d_f), st.feedback = self._fn.step(st.feedback, measurement)
         e = r_f - y_f
         p = cfg.kp * (cfg.b * r_f - y_f)
-        d = -cfg.kd * dy_f
+        d = -cfg.kd * d_f  # d_f: ẏ_f, through the derivative filter if any
         if self._pending is not None:  # bumpless gain change: same v as the old gains give
             old = self._pending
-            st.integral = st.integral + (old.kp * (old.b * r_f - y_f) - old.kd * dy_f
+            st.integral = st.integral + (old.kp * (old.b * r_f - y_f) - old.kd * d_f
                                          + 0.5 * old.period_s * old.ki * e) - (
                 p + 0.5 * cfg.period_s * cfg.ki * e + d)
             self._pending = None
@@ -289,7 +305,8 @@ class TwoDofPid:
 
     # -- analysis -----------------------------------------------------------------------------
     def frequency_response(self, omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Discrete responses at z = e^{iωT}: feedback C_d F_n,d (y → −v) and feedforward
+        """Discrete responses at z = e^{iωT}: feedback C_d F_n,d (y → −v, the derivative through
+        its filter when `derivative_tf` > 0) and feedforward
         (r → v), linear part only (no saturation, no dead-zone), for comparison with the
         continuous design."""
         cfg = self.config
@@ -310,10 +327,11 @@ class TwoDofPid:
 
 def continuous_frequency_response(config: ControllerConfig,
                                   omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The continuous design's C(iω) F_n(iω) and G_ff(iω) F_sp(iω)."""
+    """The continuous design's C(iω) F_n(iω) and G_ff(iω) F_sp(iω),
+    C = kp + ki/s + kd s/(1 + s T_f)."""
     s = 1j * np.asarray(omega)
     fn = 1.0 / (1.0 + s / (2 * config.n * config.omega0)) ** 2
-    feedback = (config.kp + config.ki / s + config.kd * s) * fn
+    feedback = (config.kp + config.ki / s + config.kd * s / (1.0 + s * config.derivative_tf)) * fn
     fsp = 1.0 / (1.0 + s * config.tau_sp) if (config.setpoint_filter and config.tau_sp > 0) \
         else 1.0
     return feedback, (config.b * config.kp + config.ki / s) * fsp

@@ -567,7 +567,8 @@ def refit_design(fit: Any, design: dict[str, Any] | None, params: Any = None) ->
     plant = DelayedPlant(result.plant.num, result.plant.den, result.tau_nom)
 
     tw = result.twodof
-    redesigned = {"kp": result.pid.kp, "ki": result.pid.ki, "kd": result.pid.kd, "b": tw.b,
+    redesigned = {"kp": result.pid.kp, "ki": result.pid.ki, "kd": result.pid.kd,
+                  "derivative_tf": result.pid.tf, "b": tw.b,
                   "tau_sp": tw.tau_sp, "omega0": tw.omega0, "ms": result.pid.ms_achieved,
                   "margins": _margins_dict(result.margins),
                   "robust_to_tau_max": result.robust.exact_holds,
@@ -576,7 +577,8 @@ def refit_design(fit: Any, design: dict[str, Any] | None, params: Any = None) ->
     if design is not None and all(k in design for k in ("kp", "ki", "kd")):
         # The session's gains on the design's own loop (no Fn), as the redesign's are.
         kp, ki, kd = (float(design[k]) for k in ("kp", "ki", "kd"))
-        loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd)
+        loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd,
+                    derivative_tf=float(design.get("derivative_tf", 0.0)))
         ms = float(np.max(np.abs(1.0 / (1.0 + loop.response(loop.grid())))))
         holds, worst, _ = exact_robust_stability(loop, result.tau_max, gain_range)
         session = {"kp": kp, "ki": ki, "kd": kd,

@@ -180,7 +180,7 @@ def _design_margins(controller: ControllerConfig, params: HydraulicParams) -> di
     lin = linearize(params)
     loop = Loop(DelayedPlant(tuple(lin.num), tuple(lin.den), 0.0), controller.kp,
                 controller.ki, controller.kd, filter_omega0=controller.omega0,
-                filter_n=int(controller.n))
+                filter_n=int(controller.n), derivative_tf=controller.derivative_tf)
     m = compute_margins(loop, gain_range=(lin.k_ratio_min, lin.k_ratio_max))
     return {"delay_margin_s": m.delay_margin_s,
             "delay_margin_worst_gain_s": m.delay_margin_worst_gain_s, "worst_gain": m.worst_gain}

@@ -200,3 +200,41 @@ def test_filtered_pid_beats_the_best_pi_on_fopdt():
         pid = design_pid(fopdt(delay), 1.4, form=PidForm(n=DEFAULT_N))
         pi = design_pid(fopdt(delay), 1.4, pi_only=True)
         assert pid.ki > 1.5 * pi.ki
+
+
+# -- the same C(s) in the analyses ---------------------------------------------------------------
+def test_the_loop_rolls_off_only_with_the_filter():
+    # An ideal derivative on relative degree 1: L → kd K/T at high frequency (the refusal).
+    from hil.design.loop import Loop
+
+    plant = fopdt(0.5, t=2.0)   # the 1/(2s + 1) e^{-0.5 s}, Ms 1.4, N = 10
+    kp, ki, kd, tf = 1.8169, 2.0526, 0.46295, 0.025480
+    # (L tends to kd K/T = 0.23: a count that does not come out an integer.)
+    with pytest.raises(DesignError, match="roll off|integer"):
+        Loop(plant=plant, kp=kp, ki=ki, kd=kd).unstable_poles()
+    loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd, derivative_tf=tf)
+    w = loop.grid()
+    np.testing.assert_allclose(
+        loop.response(w), _c(np.array([kp]), np.array([ki]), np.array([kd]), np.array([tf]),
+                             w)[0] * _p(1.0, 2.0, 0.5, w), rtol=1e-12)
+    assert loop.unstable_poles() == 0
+    assert abs(loop.response(w[-1:])[0]) < 1e-3
+
+
+def test_step_simulation_with_the_derivative_filter_matches_a_pade_reference():
+    from hil.design.twodof import simulate_step
+
+    plant = fopdt(0.5, t=2.0)
+    # A T_f 8 times the designed one, so that the filter visibly shapes the response.
+    kp, ki, kd, tf, b, w0 = 1.8169, 2.0526, 0.46295, 0.2, 0.0, 10.86
+    step = simulate_step(plant, kp, ki, kd, b, 0.0, w0, t_end=15.0, dt=1e-3, derivative_tf=tf)
+    s = control.tf("s")
+    p = control.ss(plant.tf) * control.ss(control.tf(*control.pade(0.5, 8)))
+    c = control.ss((kp + ki / s + kd * s / (1 + tf * s)) / (1 + s / (10 * w0)) ** 2)
+    wsys = control.feedback(p, c) * control.ss(control.tf([ki], [1.0, 0.0]))
+    ref = control.forced_response(wsys, step.t, np.ones_like(step.t))
+    np.testing.assert_allclose(step.y, ref.outputs, atol=3e-3)
+    # ... and the ideal derivative would give another response (the filter is not a no-op).
+    ideal = simulate_step(plant, kp, ki, kd, b, 0.0, w0,
+                          t_end=15.0, dt=1e-3)
+    assert np.max(np.abs(ideal.y - step.y)) > 1e-2, np.max(np.abs(ideal.y - step.y))

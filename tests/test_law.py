@@ -141,3 +141,50 @@ def test_config_file_round_trip_and_errors(tmp_path: Path) -> None:
         TwoDofPid(CFG).set_gains(omega0=3.0)
     with pytest.raises(ConfigError, match="cannot read"):
         ControllerConfig.load(tmp_path / "nope.toml")
+
+
+# -- the designed derivative filter -----------------------------------------------------------
+FILTERED = CFG.with_(derivative_tf=0.02)
+
+
+def test_filtered_derivative_is_the_designed_controller() -> None:
+    from hil.design.controller import pid_response
+    from hil.design.loop import noise_filter
+
+    w = np.geomspace(0.1, 0.9 * np.pi / FILTERED.period_s, 200)
+    # Continuous: exactly the design's C(s) = kp + ki/s + kd s/(1 + s T_f), times F_n.
+    fb_c, _ = continuous_frequency_response(FILTERED, w)
+    design = pid_response(FILTERED.kp, FILTERED.ki, FILTERED.kd, 0.02, w) \
+        * noise_filter(w, FILTERED.omega0, int(FILTERED.n))
+    np.testing.assert_allclose(fb_c, design, rtol=1e-12)
+    # Discrete: that one at Tustin's warped frequency; and not the unfiltered law.
+    warped = 2 / FILTERED.period_s * np.tan(w * FILTERED.period_s / 2)
+    fb_d, ff_d = TwoDofPid(FILTERED).frequency_response(w)
+    fb_cw, ff_cw = continuous_frequency_response(FILTERED, warped)
+    np.testing.assert_allclose(fb_d, fb_cw, rtol=1e-9)
+    np.testing.assert_allclose(ff_d, ff_cw, rtol=1e-9)
+    fb_ideal, _ = TwoDofPid(CFG).frequency_response(w)
+    assert np.max(np.abs(fb_d / fb_ideal - 1)) > 0.1
+
+
+def test_filtered_law_starts_bumpless_and_its_derivative_term_lags() -> None:
+    law, ideal = TwoDofPid(FILTERED), TwoDofPid(CFG)
+    for lw in (law, ideal):
+        lw.reset(0.05, 0.05)
+        assert abs(lw.update(0.05, 0.05).v) < 1e-12
+    # A measurement step: the filtered derivative kick is smaller, and it decays.
+    d_f = [law.update(0.05, 0.06).d_term for _ in range(60)]
+    d_i = ideal.update(0.05, 0.06).d_term
+    assert abs(d_f[0]) < abs(d_i) and abs(d_f[-1]) < 1e-3 * abs(d_f[0])
+
+
+def test_derivative_tf_in_the_controller_file(tmp_path: Path) -> None:
+    f = tmp_path / "ctl.toml"
+    f.write_text("[pid]\nkp = 1.8\nki = 2.0\nkd = 0.46\nderivative_tf = 0.0255\n"
+                 "[filter]\nn = 5\nomega0 = 10.9\n")
+    assert ControllerConfig.load(f).derivative_tf == 0.0255
+    assert ControllerConfig.load(None).derivative_tf == 0.0   # the paper's: ideal
+    f.write_text("[pid]\nkp = 1.8\nki = 2.0\nkd = 0.46\nderivative_tf = -0.01\n"
+                 "[filter]\nomega0 = 10.9\n")
+    with pytest.raises(ConfigError, match="derivative_tf"):
+        ControllerConfig.load(f)

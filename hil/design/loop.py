@@ -1,4 +1,7 @@
-"""The feedback loop L(s) = g · C(s) · Fn(s) · P(s) of a PID design, evaluated exactly."""
+"""The feedback loop L(s) = g · C(s) · Fn(s) · P(s) of a PID design, evaluated exactly.
+
+C(s) = kp + ki/s + kd s/(1 + s T_f) (`hil.design.controller`; T_f = 0: the ideal derivative).
+"""
 
 from __future__ import annotations
 
@@ -6,6 +9,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from hil.design.controller import pid_response
 from hil.design.freq import frequency_grid, unstable_closed_loop_poles
 from hil.design.plant import DelayedPlant
 
@@ -20,7 +24,8 @@ def noise_filter(omega: np.ndarray, omega0: float, n: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Loop:
-    """L(s) = gain · (kp + ki/s + kd s) · Fn(s) · P(s), Fn only if `filter_omega0` is set.
+    """L(s) = gain · (kp + ki/s + kd s/(1 + s T_f)) · Fn(s) · P(s), Fn only if `filter_omega0`
+    is set.
 
     Attributes
     ----------
@@ -32,6 +37,8 @@ class Loop:
         N of Fn.
     gain : float
         A gain factor (the uncertain plant gain k / k_nom).
+    derivative_tf : float
+        T_f of the derivative filter (s); 0 is the ideal derivative.
     """
 
     plant: DelayedPlant
@@ -41,14 +48,16 @@ class Loop:
     filter_omega0: float | None = None
     filter_n: int = 5
     gain: float = 1.0
+    derivative_tf: float = 0.0
 
     @property
     def n_integrators(self) -> int:
         return self.plant.n_integrators + (1 if self.ki > 0 else 0)
 
     def controller(self, omega: np.ndarray) -> np.ndarray:
-        w = np.asarray(omega, dtype=float)
-        return self.kp + 1j * (self.kd * w - self.ki / w)
+        """C(iω)."""
+        return pid_response(self.kp, self.ki, self.kd, self.derivative_tf,
+                            np.asarray(omega, dtype=float))
 
     def rational(self, omega: np.ndarray) -> np.ndarray:
         """L(iω) without the delay."""
@@ -69,6 +78,8 @@ class Loop:
             extra.append(self.ki / self.kp)
         if self.kd > 0 and self.kp > 0:
             extra.append(self.kp / self.kd)
+        if self.kd > 0 and self.derivative_tf > 0:
+            extra.append(1.0 / self.derivative_tf)
         w = frequency_grid(self.plant, per_decade)
         if extra:
             lo, hi = min(w[0], min(extra) / 1e3), max(w[-1], max(extra) * 1e3)

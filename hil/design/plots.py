@@ -25,7 +25,8 @@ def write_plots(result: DesignResult, directory: str | Path) -> list[Path]:
     except OSError as exc:
         raise ConfigError(f"cannot create plot directory {out}: {exc}") from None
     plant = DelayedPlant(result.plant.num, result.plant.den, result.plant.delay)
-    loop = Loop(plant=plant, kp=result.pid.kp, ki=result.pid.ki, kd=result.pid.kd)
+    loop = Loop(plant=plant, kp=result.pid.kp, ki=result.pid.ki, kd=result.pid.kd,
+                derivative_tf=result.pid.tf)
     paths = [_nyquist(result, loop, out / "nyquist.png"), _robust(result, loop,
                                                                   out / "robust.png"),
              _rtt(result, out / "rtt.png"), _step(result, out / "step.png")]

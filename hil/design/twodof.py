@@ -1,9 +1,11 @@
 """The 2DOF parts: measurement filter Fn, set-point weight b, set-point filter F_sp.
 
-    u = G_ff(s) F_sp(s) r − C(s) Fn(s) y,   G_ff = b kp + ki/s,   C = kp + ki/s + kd s
+    u = G_ff(s) F_sp(s) r − C(s) Fn(s) y,   G_ff = b kp + ki/s,   C = kp + ki/s + kd s/(1 + s T_f)
 
 (proportional and derivative act on the filtered measurement; b weights the reference in the
-proportional term only). The reference-to-output transfer function is (paper eq. 25)
+proportional term only; T_f = 0 is the paper's ideal derivative, T_f > 0 the designed
+derivative filter: the same C(s) as the ki maximisation and the robustness checks). The
+reference-to-output transfer function is (paper eq. 25)
 
     W(s) = G_ff(s) F_sp(s) P(s) / (1 + C(s) Fn(s) P(s)).
 
@@ -104,18 +106,19 @@ class TwoDof:
 
 
 def default_omega0(plant: DelayedPlant, kp: float, ki: float, kd: float, n: int = FILTER_N,
-                   ms_increase: float = MS_INCREASE) -> float:
+                   ms_increase: float = MS_INCREASE, derivative_tf: float = 0.0) -> float:
     """The smallest ω0 (most filtering) that keeps Ms with Fn within `ms_increase` of Ms.
 
     Bisection in log ω0 (Ms with Fn falls as ω0 rises); a loop Fn would destabilise counts as
-    failing.
+    failing. `derivative_tf` is C's derivative filter (0: ideal).
     """
-    base = Loop(plant=plant, kp=kp, ki=ki, kd=kd)
+    base = Loop(plant=plant, kp=kp, ki=ki, kd=kd, derivative_tf=derivative_tf)
     w = base.grid(1000)
     target = (1.0 + ms_increase) / float(np.min(np.abs(1.0 + base.response(w))))
 
     def ok(omega0: float) -> bool:
-        loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd, filter_omega0=omega0, filter_n=n)
+        loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd, filter_omega0=omega0, filter_n=n,
+                    derivative_tf=derivative_tf)
         ms_f = 1.0 / float(np.min(np.abs(1.0 + loop.response(w))))
         return ms_f <= target and loop.unstable_poles() == 0
 
@@ -150,8 +153,9 @@ def _peak(loop: Loop, b: float, tau_sp: float, w: np.ndarray) -> tuple[float, fl
 
 def simulate_step(plant: DelayedPlant, kp: float, ki: float, kd: float, b: float, tau_sp: float,
                   omega0: float, n: int = FILTER_N, t_end: float | None = None,
-                  dt: float = 2e-4) -> StepResponse:
-    """Linear closed-loop response to a unit set-point step (see the module notes)."""
+                  dt: float = 2e-4, derivative_tf: float = 0.0) -> StepResponse:
+    """Linear closed-loop response to a unit set-point step (see the module notes);
+    `derivative_tf` is C's derivative filter T_f (0: ideal)."""
     if plant.delay > 0:
         d = max(1, round(plant.delay / dt))
         dt = plant.delay / d
@@ -163,7 +167,11 @@ def simulate_step(plant: DelayedPlant, kp: float, ki: float, kd: float, b: float
     gp = control.c2d(control.ss(plant.tf), dt, method="zoh")
     s = control.tf("s")
     fn = 1 / (1 + s / (2 * n * omega0)) ** 2
-    c_y = (kd * s**2 + kp * s + ki) / s * fn
+    if derivative_tf > 0:
+        c_y = ((kp * s + ki) * (derivative_tf * s + 1) + kd * s**2) \
+            / (s * (derivative_tf * s + 1)) * fn
+    else:
+        c_y = (kd * s**2 + kp * s + ki) / s * fn
     fsp = 1 / (1 + tau_sp * s) if tau_sp > 0 else control.tf(1, 1)
     c_r = (b * kp * s + ki) / s * fsp
     # Two SISO parts side by side (u = c_r r − c_y y), discretised separately: python-control
@@ -205,16 +213,18 @@ def _block_diag(blocks: list[np.ndarray]) -> np.ndarray:
 
 def design_two_dof(plant: DelayedPlant, kp: float, ki: float, kd: float, *,
                    omega0: float | None = None, n: int = FILTER_N, b: float | None = None,
-                   max_overshoot: float = MAX_OVERSHOOT) -> tuple[TwoDof, StepResponse,
-                                                                  StepResponse]:
-    """Choose Fn, b and F_sp; returns the parts and the steps with and without F_sp."""
+                   max_overshoot: float = MAX_OVERSHOOT,
+                   derivative_tf: float = 0.0) -> tuple[TwoDof, StepResponse, StepResponse]:
+    """Choose Fn, b and F_sp for C(s) with derivative filter `derivative_tf` (0: ideal);
+    returns the parts and the steps with and without F_sp."""
     if omega0 is None:
-        omega0 = default_omega0(plant, kp, ki, kd, n)
+        omega0 = default_omega0(plant, kp, ki, kd, n, derivative_tf=derivative_tf)
     if not (math.isfinite(omega0) and omega0 > 0):
         raise DesignError(f"omega0 must be > 0 rad/s, got {omega0!r}")
     if b is not None and not (math.isfinite(b) and 0 <= b <= 1):
         raise DesignError(f"b must be in [0, 1], got {b!r}")
-    loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd, filter_omega0=omega0, filter_n=n)
+    loop = Loop(plant=plant, kp=kp, ki=ki, kd=kd, filter_omega0=omega0, filter_n=n,
+                derivative_tf=derivative_tf)
     w = loop.grid(1000)
     if loop.unstable_poles():
         raise DesignError(f"the loop with Fn (ω0 = {omega0:.4g} rad/s) is unstable: raise ω0")
@@ -237,13 +247,15 @@ def design_two_dof(plant: DelayedPlant, kp: float, ki: float, kd: float, *,
         tau_sp = 2 * math.pi / w_sp * math.sqrt(mw0 * mw0 - 1.0)
     for _ in range(60):
         mw = _peak(loop, b, tau_sp, w)[0]
-        step = simulate_step(plant, kp, ki, kd, b, tau_sp, omega0, n)
+        step = simulate_step(plant, kp, ki, kd, b, tau_sp, omega0, n,
+                             derivative_tf=derivative_tf)
         if mw <= 1.0 + 1e-9 and step.overshoot <= max_overshoot:
             break
         tau_sp = tau_sp * 1.25 if tau_sp > 0 else 0.05 * kp / max(ki, 1e-12)
     else:
         raise DesignError("no set-point filter up to a very slow one removes the overshoot")
-    unfiltered = step if tau_sp == 0 else simulate_step(plant, kp, ki, kd, b, 0.0, omega0, n)
+    unfiltered = step if tau_sp == 0 else simulate_step(plant, kp, ki, kd, b, 0.0, omega0, n,
+                                                        derivative_tf=derivative_tf)
     parts = TwoDof(omega0=float(omega0), n=int(n), ms_with_filter=ms_f, b=float(b),
                    mw_without_filter=mw0, tau_sp=float(tau_sp), omega_sp=omega_sp, mw=mw,
                    overshoot=step.overshoot, overshoot_without_filter=unfiltered.overshoot,
