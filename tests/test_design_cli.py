@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import tomllib
 from importlib import resources
 
@@ -137,3 +138,104 @@ def test_params_file_pi_and_overlap_reach_the_controller_file(tmp_path):
     cfg = tomllib.loads(out.read_text())
     assert cfg["pid"]["kd"] == 0.0 and cfg["pid"]["ki"] > 0
     assert cfg["deadzone"]["overlap"] == 0.3
+
+
+# -- the derivative filter --------------------------------------------------------------------
+def test_papers_case_is_unchanged_by_the_filter_option(default_run):
+    # Relative degree 3: the ideal derivative, as the paper; nothing filtered, nothing compared,
+    # and the controller file has no derivative_tf (the law's default, 0).
+    data, d = default_run
+    assert data["pid"]["kp"] == pytest.approx(12.7524, rel=1e-5)
+    assert data["pid"]["ki"] == pytest.approx(31.1795, rel=1e-5)
+    assert data["pid"]["kd"] == pytest.approx(0.147198, rel=1e-5)
+    assert data["pid"]["tf"] == 0.0
+    assert data["derivative"]["filtered"] is False and "pi" not in data["derivative"]
+    assert "derivative_tf" not in tomllib.loads((d / "ctl.toml").read_text())["pid"]
+
+
+@pytest.mark.slow
+def test_first_order_plus_dead_time_gets_a_filtered_pid(tmp_path):
+    from hil.law import ControllerConfig
+
+    ctl = tmp_path / "ctl.toml"
+    code, out, err = _run(["design", "--num", "1", "--den", "2", "1", "--delay", "0.5",
+                           "--ms", "1.4", "--json", "--out", str(ctl)])
+    assert code == 0, err
+    data = json.loads(out)
+    pid, dv = data["pid"], data["derivative"]
+    assert dv["filtered"] and dv["rule"] == "td_over_n" and dv["n"] == 10.0
+    assert dv["reason"] == "relative degree 1"
+    assert pid["kd"] > 0 and pid["tf"] == pytest.approx(pid["kd"] / (10 * pid["kp"]))
+    assert pid["ms"] == pytest.approx(1.4, rel=1e-4)
+    # The cost of the filter: no ideal-derivative PID exists here; the best PI has less ki.
+    assert "relative degree 1" in dv["ideal"]["error"]
+    assert dv["pi"]["kd"] == 0 and dv["pi"]["ki_ratio"] == pytest.approx(
+        pid["ki"] / dv["pi"]["ki"]) and dv["pi"]["ki_ratio"] > 1.5
+    # The law runs what was designed: T_f in the file, and the discrete loop's Ms near the
+    # continuous one with Fn.
+    cfg = ControllerConfig.load(ctl)
+    assert cfg.derivative_tf == pytest.approx(pid["tf"]) and cfg.kd == pytest.approx(pid["kd"])
+    assert data["discrete"]["ms"] == pytest.approx(data["filter"]["ms_with_filter"], rel=0.05)
+    assert math.isfinite(data["margins"]["delay_margin_s"])
+    # The summary table reports the filter and its cost.
+    from hil.design.cli import _summary
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        _summary(data, None, [])
+    assert "derivative filter T_f" in buf.getvalue() and "PI optimum" in buf.getvalue()
+
+
+@pytest.mark.slow
+def test_filter_asked_for_on_a_plant_that_does_not_need_it(tmp_path):
+    # Relative degree 2: the filter only if asked (file or flag), then compared with the ideal.
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[plant]\nnum = [1.0]\nden = [1.0, 2.0, 1.0]\ndelay = 0.2\n\n"
+                   "[design]\nms = 1.4\nderivative_tf = 0.05\n")
+    code, out, err = _run(["design", "--config", str(cfg), "--json"])
+    assert code == 0, err
+    data = json.loads(out)
+    dv = data["derivative"]
+    assert dv["rule"] == "fixed" and dv["tf"] == 0.05 and dv["reason"] == "asked for"
+    assert 0 < dv["ideal"]["ki_ratio"] < 1        # the filter costs integral action here
+    assert data["pid"]["ki"] == pytest.approx(dv["ideal"]["ki_ratio"] * dv["ideal"]["ki"])
+    assert dv["pi"]["ki_ratio"] > 1
+
+
+def test_a_filter_flag_replaces_the_files(tmp_path, monkeypatch):
+    import hil.design.run
+    from hil.errors import DesignError
+
+    seen = {}
+
+    def capture(**kwargs):
+        seen.update(kwargs)
+        raise DesignError("captured")
+
+    monkeypatch.setattr(hil.design.run, "run_design", capture)
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[design]\nderivative_tf = 0.05\n")
+    assert _run(["design", "--config", str(cfg)])[0] == 2
+    assert seen["derivative_tf"] == 0.05 and "derivative_n" not in seen
+    seen.clear()
+    assert _run(["design", "--config", str(cfg), "--derivative-n", "8"])[0] == 2
+    assert seen["derivative_n"] == 8.0 and "derivative_tf" not in seen
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--derivative-n", "0"], "derivative_n must be a finite number > 0"),
+    (["--derivative-n", "-10"], "derivative_n must be"),
+    (["--derivative-tf", "0"], "derivative_tf must be a finite number > 0"),
+    (["--derivative-n", "10", "--derivative-tf", "0.01"], "not both"),
+])
+def test_an_unfilterable_request_is_a_clean_error(argv, needle):
+    code, _, err = _run(["design", "--num", "1", "--den", "2", "1", "--delay", "0.5", *argv])
+    assert code == 2
+    assert needle in err and "Traceback" not in err
+
+
+def test_filter_keys_of_the_session_file_are_checked(tmp_path):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[design]\nderivative_n = "ten"\n')
+    code, _, err = _run(["design", "--config", str(cfg)])
+    assert code == 2 and "design.derivative_n" in err

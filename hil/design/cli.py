@@ -32,6 +32,11 @@ def register(subparsers: Any) -> None:
     d.add_argument("--ms", type=float, help="maximum sensitivity (default 1.1)")
     d.add_argument("--pi", action="store_true", default=None, help="PI instead of PID")
     d.add_argument("--kd-max", type=float, metavar="KD", help="upper bound on kd")
+    d.add_argument("--derivative-n", type=float, metavar="N",
+                   help="filter the derivative, kd s/(1 + s T_f) with T_f = kd/(N kp) (default "
+                        "N = 10, applied by itself on a plant of relative degree 1)")
+    d.add_argument("--derivative-tf", type=float, metavar="S",
+                   help="filter the derivative with this fixed T_f in s instead")
     d.add_argument("--rtt-samples", metavar="FILE",
                    help="CSV of RTT samples in s (one column, header optional)")
     d.add_argument("--rtt-quantum", type=float, metavar="S",
@@ -75,10 +80,15 @@ def run(args: argparse.Namespace) -> int:
         kwargs["num"], kwargs["den"] = args.num, args.den
     if args.rtt_samples:
         kwargs["rtt_samples"] = load_rtt_csv(args.rtt_samples)
+    # A derivative filter on the command line replaces the file's, whichever form it has.
+    if args.derivative_n is not None or args.derivative_tf is not None:
+        kwargs.pop("derivative_n", None)
+        kwargs.pop("derivative_tf", None)
     for flag, key in (("delay", "delay"), ("ms", "ms"), ("pi", "pi_only"), ("kd_max", "kd_max"),
                       ("rtt_quantum", "rtt_quantum"), ("tau_max_quantile", "tau_max_quantile"),
                       ("uncertainty_delay", "uncertainty_delay"), ("omega0", "omega0"),
-                      ("b", "b"), ("overlap", "overlap"), ("period", "period_s")):
+                      ("b", "b"), ("overlap", "overlap"), ("period", "period_s"),
+                      ("derivative_n", "derivative_n"), ("derivative_tf", "derivative_tf")):
         value = getattr(args, flag)
         if value is not None:
             kwargs[key] = value
@@ -115,6 +125,24 @@ def _fmt(v: Any, unit: str = "") -> str:
     return f"{v} {unit}".rstrip()
 
 
+def _derivative_rows(dv: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """The derivative filter and, if there is one, its cost against the alternatives."""
+    if not dv["filtered"]:
+        return [("", "derivative", f"ideal (T_f = 0; {dv['reason']})")]
+    rule = f"T_d/{dv['n']:g}" if dv["rule"] == "td_over_n" else "fixed"
+    rows = [("", "derivative filter T_f", f"{_fmt(dv['tf'], 's')} ({rule}; {dv['reason']})")]
+    for key, label in (("ideal", "ideal-derivative PID"), ("pi", "PI optimum")):
+        other = dv.get(key)
+        if other is None:
+            continue
+        if "error" in other:
+            rows.append(("", label, f"— ({other['error']})"))
+        else:
+            rows.append(("", label, f"kp {_fmt(other['kp'])}, ki {_fmt(other['ki'])}, kd "
+                                    f"{_fmt(other['kd'])}: ki here ×{other['ki_ratio']:.4f}"))
+    return rows
+
+
 def _summary(d: dict[str, Any], out: str | None, plots: list) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -136,6 +164,7 @@ def _summary(d: dict[str, Any], out: str | None, plots: list) -> None:
         ("PID", "kp, ki, kd", f"{_fmt(pid['kp'])}, {_fmt(pid['ki'])}, {_fmt(pid['kd'])}"),
         ("", "Ms achieved (target)", f"{_fmt(pid['ms'])} ({_fmt(pid['ms_target'])})"),
         ("", "touches the circle at", _fmt(pid["tangency_rad_s"], "rad/s")),
+        *_derivative_rows(d["derivative"]),
         ("margins", "gain", f"{_fmt(mg['gain'])} ({_fmt(mg['gain_db'], 'dB')}) at "
                             f"{_fmt(mg['phase_crossover_rad_s'], 'rad/s')}"),
         ("", "phase", f"{_fmt(mg['phase_deg'], '°')} at {_fmt(mg['crossover_rad_s'], 'rad/s')}"),

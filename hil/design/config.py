@@ -16,7 +16,9 @@
     uncertainty_delay = "excess"    # or "total"
     gain_range = [0.2, 1.5]
     omega0 = 43.3
-    filter_n = 5
+    filter_n = 5                    # N of the measurement filter Fn
+    derivative_n = 10               # filter the derivative, T_f = kd/(N kp); or
+    derivative_tf = 0.02            # with a fixed T_f (s); neither: ideal unless rel. degree 1
     b = 0.0
     overlap = 0.36
 
@@ -39,6 +41,7 @@ _DESIGN_KEYS: dict[str, tuple[type, ...]] = {
     "rtt_quantum": (int, float), "tau_max_quantile": (int, float),
     "uncertainty_delay": (str,), "gain_range": (list,), "omega0": (int, float),
     "filter_n": (int,), "b": (int, float), "overlap": (int, float),
+    "derivative_n": (int, float), "derivative_tf": (int, float),
 }
 
 

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from hil import __version__
+from hil.design.controller import IDEAL, PidForm
 from hil.design.discrete import DiscreteLoop
 from hil.design.margins import Margins
 from hil.design.pid import PidDesign
@@ -69,6 +70,57 @@ class RobustSummary:
 
 
 @dataclass(frozen=True)
+class DerivativeSummary:
+    """The derivative of C(s) = kp + ki/s + kd s/(1 + s T_f) and, if it is filtered, what the
+    filter costs.
+
+    Attributes
+    ----------
+    form : PidForm
+        How T_f was set (ideal, T_d/N or fixed).
+    tf : float
+        The designed T_f (s); 0 for the ideal derivative.
+    reason : str
+        Why this form: "asked for", "relative degree 1", the ideal one, or PI.
+    ideal : PidDesign, optional
+        The optimum with the ideal derivative (same plant, Ms, kd bound), if it exists.
+    ideal_error : str, optional
+        Why there is none (relative degree 1, infeasible, unbounded).
+    pi : PidDesign, optional
+        The PI optimum.
+    pi_error : str, optional
+        Why there is none.
+    """
+
+    form: PidForm
+    tf: float
+    reason: str
+    ideal: PidDesign | None = None
+    ideal_error: str | None = None
+    pi: PidDesign | None = None
+    pi_error: str | None = None
+
+    def to_dict(self, pid: PidDesign) -> dict[str, Any]:
+        """JSON-ready: the filter, and each comparison with ki_ratio = ki / its ki."""
+        def other(d: PidDesign | None, error: str | None) -> dict[str, Any] | None:
+            if d is None:
+                return None if error is None else {"error": error}
+            return {"kp": d.kp, "ki": d.ki, "kd": d.kd, "ms": d.ms_achieved,
+                    "ki_ratio": pid.ki / d.ki}
+
+        out: dict[str, Any] = {
+            "filtered": self.form.filtered, "tf": self.tf, "n": self.form.n,
+            "rule": "td_over_n" if self.form.n is not None else (
+                "fixed" if self.form.tf is not None else "ideal"),
+            "reason": self.reason,
+        }
+        if self.form.filtered:
+            out["ideal"] = other(self.ideal, self.ideal_error)
+            out["pi"] = other(self.pi, self.pi_error)
+        return out
+
+
+@dataclass(frozen=True)
 class PlotData:
     """Curves the figures need (not part of the JSON)."""
 
@@ -95,6 +147,8 @@ class DesignResult:
     runtime_s : float
     discrete : DiscreteLoop
         Ms of the loop with the discrete controller at its period and ZOH.
+    derivative : DerivativeSummary
+        The derivative filter and what it costs.
     """
 
     plant: PlantSummary
@@ -109,6 +163,8 @@ class DesignResult:
     overlap: float
     runtime_s: float
     discrete: DiscreteLoop | None = None
+    derivative: DerivativeSummary = field(
+        default_factory=lambda: DerivativeSummary(form=IDEAL, tf=0.0, reason="ideal"))
     plots: PlotData | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -144,8 +200,9 @@ class DesignResult:
             "pid": {
                 "kp": p.kp, "ki": p.ki, "kd": p.kd, "ms": p.ms_achieved, "ms_target": p.ms,
                 "tangency_rad_s": list(p.tangency_rad_s),
-                "tangency_distance": list(p.tangency_distance),
+                "tangency_distance": list(p.tangency_distance), "tf": p.tf,
             },
+            "derivative": self.derivative.to_dict(p),
             "margins": {
                 "gain": self.margins.gain, "gain_db": self.margins.gain_db,
                 "gain_lower": self.margins.gain_lower,
@@ -199,6 +256,12 @@ class DesignResult:
             f"kp = {_num(self.pid.kp)}",
             f"ki = {_num(self.pid.ki)}",
             f"kd = {_num(self.pid.kd)}",
+        ]
+        if self.pid.tf > 0:
+            # The law filters its derivative with exactly the designed T_f.
+            lines.append(f"derivative_tf = {_num(self.pid.tf)}        # s; kd s/(1 + s "
+                         "derivative_tf)")
+        lines += [
             "",
             "[setpoint]",
             f"b = {_num(self.twodof.b)}",
@@ -216,6 +279,8 @@ class DesignResult:
             f"tau_nom = {_num(self.tau_nom)}",
             f"tau_max = {_num(self.tau_max)}",
         ]
+        if self.pid.form.n is not None:
+            lines.append(f"derivative_n = {_num(self.pid.form.n)}        # T_f = kd/(N kp)")
         for name, value in (("b0", b0), ("a1", a1), ("a0", a0)):
             if value is not None:
                 lines.append(f"{name} = {_num(value)}")

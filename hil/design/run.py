@@ -8,12 +8,19 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from hil.design.controller import DEFAULT_N, IDEAL, PidForm
 from hil.design.discrete import discrete_loop_ms
 from hil.design.loop import Loop
 from hil.design.margins import compute_margins
-from hil.design.pid import design_pid
+from hil.design.pid import PidDesign, design_pid
 from hil.design.plant import DelayedPlant
-from hil.design.result import DesignResult, PlantSummary, PlotData, RobustSummary
+from hil.design.result import (
+    DerivativeSummary,
+    DesignResult,
+    PlantSummary,
+    PlotData,
+    RobustSummary,
+)
 from hil.design.robust import (
     UNCERTAINTY_DELAYS,
     robust_check,
@@ -42,7 +49,9 @@ def run_design(*, params: HydraulicParams | None = None,
                uncertainty_delay: str = "excess",
                gain_range: tuple[float, float] | None = None, omega0: float | None = None,
                filter_n: int = FILTER_N, b: float | None = None,
-               overlap: float | None = None, period_s: float = 0.01) -> DesignResult:
+               overlap: float | None = None, period_s: float = 0.01,
+               derivative_n: float | None = None,
+               derivative_tf: float | None = None) -> DesignResult:
     """Design the robust 2DOF PID for a plant.
 
     Parameters
@@ -85,6 +94,12 @@ def run_design(*, params: HydraulicParams | None = None,
         set's for a transfer-function plant).
     period_s : float
         The controller period the discrete loop's Ms is reported for (`hil.design.discrete`).
+    derivative_n, derivative_tf : float, optional
+        Filter the derivative, kd s/(1 + s T_f), with T_f = kd/(N kp) or this T_f (s), whatever
+        the plant. Neither given: the ideal derivative (the paper's), except on a plant of
+        relative degree 1, where it is filtered with N = `hil.design.controller.DEFAULT_N`.
+        The design is then compared with the unfiltered PID (relative degree >= 2) and with the
+        best PI (`DesignResult.derivative`).
 
     Raises
     ------
@@ -138,27 +153,71 @@ def run_design(*, params: HydraulicParams | None = None,
     if not (math.isfinite(overlap) and 0 <= overlap < 1):
         raise DesignError(f"overlap must be in [0, 1), got {overlap!r}")
 
-    pid = design_pid(plant, ms, pi_only=pi_only, kd_max=kd_max)
-    loop = Loop(plant=plant, kp=pid.kp, ki=pid.ki, kd=pid.kd)
+    form, reason = _derivative_form(plant, pi_only, kd_max, derivative_n, derivative_tf)
+    pid = design_pid(plant, ms, pi_only=pi_only, kd_max=kd_max, form=form)
+    derivative = _derivative_summary(plant, ms, kd_max, pid, reason)
+    loop = Loop(plant=plant, kp=pid.kp, ki=pid.ki, kd=pid.kd, derivative_tf=pid.tf)
     margins = compute_margins(loop, (lo_g, hi_g))
     robust = _robust(loop, tau_nom, rtt.loc, tau_max, (lo_g, hi_g), uncertainty_delay,
                      margins.delay_margin_worst_gain_s, margins.worst_gain)
     twodof, step, step_raw = design_two_dof(plant, pid.kp, pid.ki, pid.kd, omega0=omega0,
-                                            n=filter_n, b=b)
+                                            n=filter_n, b=b, derivative_tf=pid.tf)
     summary = PlantSummary(num=plant.num, den=plant.den, delay=plant.delay, source=source,
                            gain_range=(lo_g, hi_g), gain_range_source=range_source,
                            linearisation=lin)
     law = ControllerConfig(kp=pid.kp, ki=pid.ki, kd=pid.kd, omega0=twodof.omega0,
                            n=twodof.n, b=twodof.b, tau_sp=twodof.tau_sp, overlap=float(overlap),
-                           period_s=period_s)
+                           period_s=period_s, derivative_tf=pid.tf)
     discrete = discrete_loop_ms(plant, law)
     return DesignResult(
         plant=summary, rtt=rtt, tau_nom=tau_nom, tau_max=tau_max, discrete=discrete,
-        tau_max_quantile=tau_max_quantile, pid=pid, margins=margins, robust=robust,
+        tau_max_quantile=tau_max_quantile, pid=pid, derivative=derivative, margins=margins,
+        robust=robust,
         twodof=twodof, overlap=float(overlap), runtime_s=time.perf_counter() - start,
         plots=PlotData(rtt_samples=None if rtt_samples is None else np.asarray(rtt_samples),
                        step=step, step_without_filter=step_raw),
     )
+
+
+def _derivative_form(plant: DelayedPlant, pi_only: bool, kd_max: float | None,
+                     n: float | None, tf: float | None) -> tuple[PidForm, str]:
+    """The derivative to design with, and why: asked for, needed (relative degree 1), or
+    the ideal one (the paper's)."""
+    # Validated even for a PI design: a bad value is an error, not silently unused.
+    asked = PidForm(n=n, tf=tf)
+    if pi_only or kd_max == 0:
+        return IDEAL, "no derivative (PI)"
+    if asked.filtered:
+        return asked, "asked for"
+    if plant.relative_degree < 2:
+        # An ideal derivative on relative degree 1 leaves kd·K/T in the loop at high
+        # frequency: the loop does not roll off. The textbook filter makes it proper.
+        return PidForm(n=DEFAULT_N), "relative degree 1"
+    return IDEAL, "ideal derivative (relative degree >= 2)"
+
+
+def _derivative_summary(plant: DelayedPlant, ms: float, kd_max: float | None, pid: PidDesign,
+                        reason: str) -> DerivativeSummary:
+    """What the filter costs: the same design with the ideal derivative (where that exists)
+    and as a PI, beside the filtered one. Only computed when the derivative is filtered."""
+    if not pid.form.filtered:
+        return DerivativeSummary(form=pid.form, tf=pid.tf, reason=reason)
+    ideal: PidDesign | None = None
+    pi: PidDesign | None = None
+    ideal_error = pi_error = None
+    if plant.relative_degree >= 2:
+        try:
+            ideal = design_pid(plant, ms, kd_max=kd_max)
+        except DesignError as exc:  # infeasible or unbounded: reported, not fatal
+            ideal_error = str(exc)
+    else:
+        ideal_error = "none: relative degree 1, an ideal derivative would not roll off"
+    try:
+        pi = design_pid(plant, ms, pi_only=True)
+    except DesignError as exc:  # infeasible or unbounded: reported, not fatal
+        pi_error = str(exc)
+    return DerivativeSummary(form=pid.form, tf=pid.tf, reason=reason, ideal=ideal,
+                             ideal_error=ideal_error, pi=pi, pi_error=pi_error)
 
 
 def _robust(loop: Loop, tau_nom: float, tau_min: float, tau_max: float,
