@@ -2,7 +2,7 @@
 
 T_f = 0 is the ideal derivative of the paper (C = kp + ki/s + kd s). With a derivative filter
 T_f is either tied to the gains, T_f = T_d/N = kd/(N kp) (the textbook form; Åström &
-Hägglund, *Advanced PID Control*, 2006, sec. 3.3: N = 8…20), or a fixed time constant.
+Hägglund, *Advanced PID Control*, 2006, give N = 8…20), or a fixed time constant.
 
 For fixed (kp, kd) both are affine in ki, C(iω) = K(iω) + ki/(iω) with the ki-independent part
 
