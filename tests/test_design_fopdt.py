@@ -88,6 +88,7 @@ def test_the_filtered_controller_is_affine_in_ki_and_its_roots_are_on_the_circle
     assert IDEAL.time_constant(kp, kd) == 0.0
 
 
+@pytest.mark.slow
 def test_relative_degree_one_needs_the_filter():
     with pytest.raises(DesignError, match="relative degree 1"):
         design_pid(fopdt(0.5), 1.4)
