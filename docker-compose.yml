@@ -21,7 +21,7 @@ x-node: &node
   environment:
     HIL_TRANSPORT: ${HIL_TRANSPORT:-zenoh}
     HIL_DURATION: ${HIL_DURATION:-30}
-    HIL_DELAY: ${HIL_DELAY:-gamma:shape=2,scale=0.01,loc=0.01}
+    HIL_DELAY: ${HIL_DELAY:-}  # empty: the session default, the paper's RTT
     HIL_SEED: ${HIL_SEED:-0}
   volumes:
     - ${HIL_RECORDINGS:-./recordings}:/recordings
@@ -48,7 +48,7 @@ services:
     environment: &keyed
       HIL_TRANSPORT: ${HIL_TRANSPORT:-zenoh}
       HIL_DURATION: ${HIL_DURATION:-30}
-      HIL_DELAY: ${HIL_DELAY:-gamma:shape=2,scale=0.01,loc=0.01}
+      HIL_DELAY: ${HIL_DELAY:-}  # empty: the session default, the paper's RTT
       HIL_SEED: ${HIL_SEED:-0}
       HIL_KEY_FILE: /keys/session.key
     volumes:

@@ -17,6 +17,7 @@ from hil.config import (
     node_key,
     node_overrides,
     run_duration,
+    setpoint_weight,
     status_sink,
 )
 from hil.law import ControllerConfig
@@ -58,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
     period = session["controller.period_s"] if session["controller.mode"] == "periodic" else \
         session["plant.tick_s"] * session["plant.publish_every"]
     config = ControllerConfig.load(session.path("controller.design"), period_s=period,
+                                   b=setpoint_weight(session),
                                    setpoint_filter=session["controller.setpoint_filter"],
                                    antiwindup=session["controller.antiwindup"])
     clock = SystemClock()

@@ -34,11 +34,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+NODE_COMMANDS = frozenset({"plant", "controller", "netem"})
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # A node's log is its record of what happened (peers, owners, authentication): INFO.
+    base = logging.INFO if args.command in NODE_COMMANDS else logging.WARNING
     logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
+        level=max(base - 10 * args.verbose, logging.DEBUG),
         format="%(asctime)s %(name)s %(levelname)s: %(message)s",
     )
     try:

@@ -26,6 +26,20 @@ from collections import OrderedDict
 
 from hil import wire
 
+#: Refusals a healthy session makes by design, with what they mean: the live view and `hil replay`
+#: count them apart from the rejections that say something is wrong.
+BY_DESIGN = {
+    "out_of_order": "superseded (a newer command was already applied: the link reorders, "
+                    "P-21)",
+}
+
+
+def split_rejections(by_reason: dict[str, int]) -> tuple[dict[str, int], dict[str, int]]:
+    """(the by-design refusals, every other rejection) of a count per reason."""
+    return ({k: n for k, n in by_reason.items() if k in BY_DESIGN},
+            {k: n for k, n in by_reason.items() if k not in BY_DESIGN})
+
+
 RING = 1 << 14  # stamps of the last 16384 STATEs (8 s at 2 kHz): what an echo may refer to
 _KNOWN_IDS = 1024  # controllers whose last applied seq is remembered
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import ipaddress
 import logging
+import math
 import os
 import tomllib
 from collections.abc import Mapping
@@ -27,6 +28,8 @@ log = logging.getLogger(__name__)
 DEFAULTS: dict[str, dict[str, Any]] = {
     "session": {
         "name": "lab",
+        "scenario": "",         # a paper experiment by name (hil/scenarios.py): paper-ethernet,
+                                # paper-wifi, paper-wifi-fsp; "" = none
         "duration_s": 30.0,     # 0: run until stopped
         "seed": 0,
         "out": "recordings",
@@ -58,6 +61,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "mode": "periodic",     # "periodic": newest sample at its period; "every-sample"
         "profile": DEFAULT_PROFILE_SPEC,
         "setpoint_filter": True,
+        "b": "design",          # set-point weight: "design" (the design file's) or a number
         "antiwindup": True,
         "stale_s": "auto",      # no new sample for this long: hold the integrator ("auto":
                                 # the watchdog time, hil/limits.py)
@@ -73,6 +77,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "controller_connect": "",
         "prefix": "hil/session",
         "zenoh_mode": "peer",   # peer (no router needed) | client (to a router at connect)
+        # "drop" (default: a stale sample is worth less than a late one) or "block": zenoh-pico
+        # peers need block, a dropped sample wedges zenoh 1.x's single-lane queue to them for
+        # good (docs/zenoh-targets.md). Block is safe in a node: its link runs in a helper.
+        "zenoh_congestion": "drop",
+        "zenoh_config": "",     # a zenoh JSON5 config file for the node's session ("" = none)
     },
     "netem": {
         "delay": DEFAULT_DELAY_SPEC,  # round-trip delay model (docs/delay-models.md)
@@ -97,6 +106,7 @@ ENV_ALIASES: dict[str, str] = {
     "HIL_KEY_FILE": "session.key_file",
     "HIL_INSECURE": "session.insecure",
     "HIL_OUT": "session.out",
+    "HIL_SCENARIO": "session.scenario",
 }
 
 
@@ -130,6 +140,23 @@ def _coerce(key: str, value: Any, like: Any) -> Any:
     return value
 
 
+#: The command-line flag of the keys that have one (the same flag on every command).
+FLAGS = {"session.duration_s": "--duration", "session.seed": "--seed",
+         "netem.delay": "--delay", "netem.loss": "--loss", "netem.order": "--order",
+         "netem.split": "--split", "controller.profile": "--profile",
+         "controller.design": "--design", "controller.period_s": "--period",
+         "plant.cpu": "--cpu", "link.transport": "--transport", "link.prefix": "--prefix",
+         "session.scenario": "--scenario", "controller.b": "--b"}
+
+
+def describe_source(dotted: str, source: str) -> str:
+    """How an error names a key: by its flag when the value came from one, else by the key
+    and where it was set ("netem.delay ($HIL_DELAY)")."""
+    if source == "flag":
+        return FLAGS.get(dotted, dotted)
+    return dotted if source == "default" else f"{dotted} ({source})"
+
+
 class SessionConfig:
     """A resolved session configuration: `cfg["plant.tick_s"]` or `cfg.section("plant")`."""
 
@@ -146,6 +173,10 @@ class SessionConfig:
 
     def section(self, name: str) -> dict[str, Any]:
         return dict(self._data[name])
+
+    def where(self, dotted: str) -> str:
+        """The key as an error message names it (`describe_source`)."""
+        return describe_source(dotted, self.sources.get(dotted, "default"))
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Every value, the session key redacted: this goes into recordings and session.json."""
@@ -173,6 +204,9 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
         try:
             data[section][key] = _coerce(dotted, value, DEFAULTS[section][key])
         except ConfigError as exc:
+            if source == "flag" and dotted in FLAGS:
+                raise ConfigError(f"{FLAGS[dotted]}: {str(exc).removeprefix(dotted + ' ')}"
+                                  ) from None
             raise ConfigError(f"{source}: {exc}") from None
         sources[dotted] = source
 
@@ -190,6 +224,8 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
                 put(f"{section}.{key}", value, str(path))
     environ = os.environ if env is None else env
     for name, value in environ.items():
+        if value == "":
+            continue  # set but empty is not set (compose passes ${HIL_DELAY:-} through)
         if name in ENV_ALIASES:
             put(ENV_ALIASES[name], value, f"${name}")
         elif name.startswith("HIL_"):
@@ -201,14 +237,29 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
     for dotted, value in (overrides or {}).items():
         if value is not None:
             put(dotted, value, "flag")
+    if data["session"]["scenario"]:
+        from hil.scenarios import scenario
+
+        try:
+            preset = scenario(data["session"]["scenario"])
+        except ConfigError as exc:
+            raise ConfigError(f"{describe_source('session.scenario', sources['session.scenario'])}"
+                              f": {exc}") from None
+        for dotted, value in preset.settings.items():
+            if sources[dotted] == "default":  # anything set explicitly wins over the scenario
+                put(dotted, value, f"scenario {preset.name}")
     if data["session"]["duration_s"] < 0:
-        raise ConfigError(f"session.duration_s must be >= 0, got {data['session']['duration_s']}")
+        raise ConfigError(f"{describe_source('session.duration_s', sources['session.duration_s'])}"
+                          f" must be >= 0 s, got {data['session']['duration_s']:g}")
     if data["link"]["transport"] not in {"tcp", "zenoh", "loopback"}:
         raise ConfigError(f"link.transport must be tcp or zenoh, got "
                           f"{data['link']['transport']!r}")
     if data["link"]["zenoh_mode"] not in {"peer", "client"}:
         raise ConfigError(f"link.zenoh_mode must be 'peer' or 'client', got "
                           f"{data['link']['zenoh_mode']!r}")
+    if data["link"]["zenoh_congestion"] not in {"drop", "block"}:
+        raise ConfigError(f"link.zenoh_congestion must be 'drop' or 'block', got "
+                          f"{data['link']['zenoh_congestion']!r}")
     if data["controller"]["mode"] not in {"periodic", "every-sample"}:
         raise ConfigError(f"controller.mode must be 'periodic' or 'every-sample', got "
                           f"{data['controller']['mode']!r}")
@@ -231,6 +282,8 @@ def add_node_arguments(parser: Any) -> None:
     parser.add_argument("--zenoh-mode", choices=["peer", "client"],
                         help="zenoh session mode (client: to a router at --connect)")
     parser.add_argument("--seed", type=int)
+    parser.add_argument("--scenario", help="one of the paper's experiments: paper-ethernet, "
+                                           "paper-wifi, paper-wifi-fsp (docs/scenarios.md)")
     parser.add_argument("--status", action="store_true",
                         help="print a JSON status line to stdout every 0.25 s (`hil lab`)")
     parser.add_argument("--health-file", help="touch this file with every status (for "
@@ -247,7 +300,23 @@ def node_overrides(args: Any, role: str) -> dict[str, Any]:
     return {"link.transport": args.transport, f"link.{role}_listen": args.listen,
             f"link.{role}_connect": args.connect, "session.duration_s": args.duration,
             "link.prefix": args.prefix, "session.seed": args.seed,
+            "session.scenario": getattr(args, "scenario", None),
             "link.zenoh_mode": getattr(args, "zenoh_mode", None)}
+
+
+def setpoint_weight(session: SessionConfig) -> float | None:
+    """`controller.b` as a number, None for the design file's own ("design")."""
+    text = str(session["controller.b"]).strip()
+    if text == "design":
+        return None
+    try:
+        b = float(text)
+    except ValueError:
+        b = math.nan
+    if not 0.0 <= b <= 1.0:
+        raise ConfigError(f"{session.where('controller.b')} must be 'design' or a number in "
+                          f"[0, 1], got {text!r}")
+    return b
 
 
 def link_endpoints(session: SessionConfig, role: str) -> dict[str, str | None]:
@@ -260,7 +329,9 @@ def link_options(session: SessionConfig) -> dict[str, Any]:
     """Back-end options of `hil.transport.open_link` that come from the session."""
     if session["link.transport"] != "zenoh":
         return {}
-    return {"prefix": session["link.prefix"], "mode": session["link.zenoh_mode"]}
+    return {"prefix": session["link.prefix"], "mode": session["link.zenoh_mode"],
+            "congestion_control": session["link.zenoh_congestion"],
+            "config": session["link.zenoh_config"] or None}
 
 
 def session_key(session: SessionConfig) -> bytes | None:
@@ -299,7 +370,7 @@ def node_key(session: SessionConfig, node: str, endpoint: str | None) -> bytes |
         log.warning("%s: no session key, frames are not authenticated (docs/protocol.md, "
                     "Authentication)", node)
     else:
-        log.warning("%s: frames signed and verified with the session key", node)
+        log.info("%s: frames signed and verified with the session key", node)
     return key
 
 

@@ -15,8 +15,8 @@ value or file as the first, bare argument. All values are in seconds.
     Shifted gamma: ``L + Gamma(K, THETA)``; mean ``L + K*THETA``, minimum ``L`` (``loc``
     defaults to 0).
 ``gamma:mean=M,min=L[,shape=K]``
-    The same model given by its mean and minimum; ``shape`` defaults to 2. The canonical spec
-    is the ``shape/scale/loc`` form.
+    The same model given by its mean and minimum; ``shape`` defaults to the paper's 1.73
+    (below). The canonical spec is the ``shape/scale/loc`` form.
 ``uniform:low=A,high=B``
     Uniform on ``[A, B)``.
 ``normal:mean=M,std=S``
@@ -46,8 +46,11 @@ Modifiers, allowed after any model:
     columns come from the controller's 0.01 s period); ``round=nearest`` rounds to the nearest
     multiple instead (halves go up). Rounding up adds about ``Q/2`` to the mean.
 
-`DEFAULT_DELAY_SPEC` is the paper's RTT: shifted gamma with mean 0.03 s, minimum 0.01 s and
-shape 2 (scale 0.01 s). Shape 2 puts the paper's ``tau_max = 0.11 s`` at the 99.95th percentile.
+`DEFAULT_DELAY_SPEC` is the paper's RTT, the one default of every command (the lab injects it,
+`hil sim` simulates it, `hil design` designs for it): a shifted gamma with the paper's mean
+``tau_nom = 0.03 s`` and minimum ``tau_min = 0.01 s`` (Section II.B), and shape 1.73 (scale
+0.01156 s), the shape that puts the paper's ``tau_max = 0.11 s`` at the 99.9 % quantile the
+design takes as tau_max (the paper gives no shape; its Fig. 4 shows the tail ending near 0.11 s).
 
 Loss specs
 ----------
@@ -81,6 +84,7 @@ Ordered delay processes
 
 from __future__ import annotations
 
+import logging
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -126,7 +130,16 @@ __all__ = [
     "netem_table",
 ]
 
-DEFAULT_DELAY_SPEC = "gamma:mean=0.03,min=0.01,shape=2"
+#: The paper's RTT numbers (Section II.B) and the shape they give at the 99.9 % quantile
+#: (`hil.design.rtt.shape_for`; tests/test_design_rtt.py checks the two agree).
+PAPER_TAU_NOM_S = 0.03
+PAPER_TAU_MIN_S = 0.01
+PAPER_TAU_MAX_S = 0.11
+PAPER_TAU_MAX_QUANTILE = 0.999
+PAPER_GAMMA_SHAPE = 1.73
+DEFAULT_DELAY_SPEC = (f"gamma:mean={PAPER_TAU_NOM_S},min={PAPER_TAU_MIN_S},"
+                      f"shape={PAPER_GAMMA_SHAPE}")
+log = logging.getLogger(__name__)
 DEFAULT_LOSS_SPEC = "none"
 
 #: iproute2/kernel: table entries are the normalised inverse CDF times this (NETEM_DIST_SCALE).
@@ -779,7 +792,7 @@ def parse_delay(spec: str) -> DelayModel:
                     "with mean/min"
                 )
             _require(spec, kw, ("mean", "min"))
-            shape = num("shape", strict=True) if "shape" in kw else 2.0
+            shape = num("shape", strict=True) if "shape" in kw else PAPER_GAMMA_SHAPE
             mean, low = num("mean"), num("min")
             if mean <= low:
                 raise ConfigError(
@@ -1462,6 +1475,42 @@ def make_process(
             f"correlation time must be a positive number of seconds, got {correlation_time_s!r}"
         )
     return (AR1Process if mode == "ar1" else HoldProcess)(model, tau, seed)
+
+
+#: Correlation time of a bare "ar1" or "hold" order (s).
+DEFAULT_ORDER_TAU_S = 0.1
+
+
+def resolve_order(order: str, model: DelayModel, *, keeps_order: bool) -> str:
+    """The process spec netem runs for an ``order`` setting: ``auto`` is ``fifo`` on a link
+    that keeps order (TCP) and ``independent`` on one that does not (zenoh); fifo needs a
+    continuous model, so a quantised or trace model gets independent draws (logged); a bare
+    ``ar1``/``hold`` gets the default correlation time."""
+    name = order.split(":", 1)[0].strip().lower()
+    if name == "auto":
+        name = order = "fifo" if keeps_order else "independent"
+        if name == "fifo" and (model.quantum > 0 or isinstance(model, TraceDelay)):
+            log.warning("netem: %s cannot be kept in order exactly (fifo needs a continuous "
+                        "model); using independent draws in order", model.spec)
+            name = order = "independent"
+    if order.strip().lower() in ("ar1", "hold"):
+        order = f"{name}:tau={DEFAULT_ORDER_TAU_S}"
+    return order
+
+
+def parse_split(value: str | float) -> str | float:
+    """netem's split: ``"rtt"`` (the whole round trip on the downlink) or an uplink fraction
+    in [0, 1]."""
+    if isinstance(value, str) and value.strip().lower() == "rtt":
+        return "rtt"
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"split {value!r} is neither 'rtt' nor an uplink fraction in "
+                          f"[0, 1]") from None
+    if not 0.0 <= f <= 1.0:
+        raise ConfigError(f"split {value!r}: the uplink fraction must be in [0, 1]")
+    return f
 
 
 def parse_process(spec: str, model: DelayModel | str, seed: Any = None) -> DelayProcess:

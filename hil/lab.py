@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from hil import limits
-from hil.config import load_session, session_key
+from hil.command_gate import split_rejections
+from hil.config import load_session, session_key, setpoint_weight
 from hil.errors import ConfigError
 from hil.rt import Placement, plan_placement
 from hil.transport import free_tcp_port
@@ -83,6 +84,42 @@ class Child:
         return self.proc.returncode
 
 
+def check_session(session: Any) -> Placement:
+    """Parse everything the three nodes will parse, before any of them starts or a folder is
+    made: a bad value is one error naming its flag (or its key and where it was set). Returns
+    the placement."""
+    from hil.delay import parse_delay, parse_loss, parse_process, parse_split, resolve_order
+    from hil.hydraulics.params import HydraulicParams
+    from hil.law import ControllerConfig
+    from hil.profiles import parse_profile
+
+    def order() -> None:
+        model = parse_delay(session["netem.delay"])
+        parse_process(resolve_order(session["netem.order"], model,
+                                    keeps_order=session["link.transport"] == "tcp"), model)
+
+    checks: list[tuple[str, Any]] = [
+        ("netem.delay", lambda: parse_delay(session["netem.delay"])),
+        ("netem.loss", lambda: parse_loss(session["netem.loss"])),
+        ("netem.split", lambda: parse_split(session["netem.split"])),
+        ("netem.order", order),
+        ("controller.profile", lambda: parse_profile(session["controller.profile"])),
+        ("controller.design", lambda: ControllerConfig.load(session.path("controller.design"))),
+        ("plant.params", lambda: HydraulicParams.load(session.path("plant.params"))),
+        ("plant.watchdog_s", lambda: limits.describe(session)),
+        ("controller.b", lambda: setpoint_weight(session)),
+    ]
+    for key, check in checks:
+        try:
+            check()
+        except ConfigError as exc:
+            raise ConfigError(f"{session.where(key)}: {exc}") from None
+    try:
+        return plan_placement(session["plant.cpu"])
+    except ConfigError as exc:
+        raise ConfigError(f"{session.where('plant.cpu')}: {exc}") from None
+
+
 def build_children(session: Any, out: Path, args: argparse.Namespace,
                    placement: Placement) -> list[Child]:
     py = [sys.executable, "-m"]
@@ -95,6 +132,8 @@ def build_children(session: Any, out: Path, args: argparse.Namespace,
     common = ["--transport", transport, "--duration", "0", "--seed", str(session["session.seed"])]
     if args.config:
         common += ["--config", args.config]
+    if session["session.scenario"]:
+        common += ["--scenario", session["session.scenario"]]
     prefix = session["link.prefix"]
     cpu = placement.tick_cpu if placement.tick_cpu is not None else "none"
     # Every node gets the session's delay model: the plant's watchdog and the controller's
@@ -155,7 +194,9 @@ def _view(children: list[Child], elapsed: float, duration: float,
     t.add_row("overruns", f"{plant.get('overruns', '-')}" + (
         f" ({plant.get('overruns', 0) / ticks:.3%} of {ticks} ticks)" if ticks else ""))
     t.add_row("watchdog", "TRIPPED" if plant.get("watchdog") else "ok")
-    t.add_row("frames rejected", str(plant.get("rejected", "-")))
+    by_design, bad = split_rejections(plant.get("rejected") or {})
+    t.add_row("commands superseded", f"{sum(by_design.values())} (reordered, by design)")
+    t.add_row("frames rejected", ", ".join(f"{k} {n}" for k, n in sorted(bad.items())) or "0")
     t.add_row("netem forwarded / dropped",
               f"{netem.get('forwarded', '-')} / {netem.get('dropped', '-')}")
     t.add_row("recorder drops", str(sum(c.status.get("recorder_dropped", 0) for c in children)))
@@ -169,10 +210,11 @@ def run_lab(args: argparse.Namespace) -> int:
     session = load_session(args.config, overrides={
         "link.transport": args.transport, "session.duration_s": args.duration,
         "controller.profile": args.profile, "netem.delay": args.delay,
-        "session.seed": args.seed, "controller.design": args.design, "plant.cpu": args.cpu})
+        "session.seed": args.seed, "controller.design": args.design, "plant.cpu": args.cpu,
+        "session.scenario": args.scenario})
     duration = session["session.duration_s"]
+    placement = check_session(session)
     out = Path(args.out or Path(session["session.out"]) / time.strftime("lab-%Y%m%d-%H%M%S"))
-    placement = plan_placement(session["plant.cpu"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "session.json").write_text(json.dumps(
         session.to_dict() | {"placement": placement.as_dict(),
@@ -276,6 +318,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--profile", help="reference profile spec")
     p.add_argument("--delay", help="round-trip delay model spec for netem")
     p.add_argument("--seed", type=int)
+    p.add_argument("--scenario", help="one of the paper's experiments: paper-ethernet, "
+                                      "paper-wifi, paper-wifi-fsp (docs/scenarios.md)")
     p.add_argument("--design", help="controller configuration from `hil design --out`")
     p.add_argument("--out", help="directory for recordings, summary.json and plots")
     p.add_argument("--cpu", help="the plant tick's CPU: auto (default: a CPU of its own, "

@@ -13,7 +13,7 @@ number overrides it.
   in a row add m·T: ``W = Q(1 − p) − Q(0) + (m + 1)·T + tick``, with Q the round trip's
   quantile function and m the longest loss run with probability at least p, floored at 0.1 s
   and rounded up to the millisecond. For the default model and the paper's 10 ms period:
-  0.178 s (at 100 commands/s a trip in normal operation once in about 3 hours).
+  0.196 s (at 100 commands/s a trip in normal operation once in about 3 hours).
 - **Owner lapse** (`plant.owner_lapse_s`): 5 watchdogs. The watchdog closes the valve; only a
   silence this much longer gives the plant to another controller, so a transient silence of
   the owner costs a closed valve, never the ownership.

@@ -7,7 +7,11 @@ each segment the response is normalised, e = (y − r_before)/(r_after − r_bef
 - rise_time_s: time from e >= 0.1 to e >= 0.9;
 - settling_time_2_s / settling_time_5_s: last time |e − 1| exceeds the band, from the step
   (None if the response is not inside the band at the end of the segment);
-- steady_state_error_m: mean of y − r_after over the last 10 % of the segment.
+- steady_state_error_m: mean of y − r_after over the last 10 % of the segment;
+- oscillations: how often the response swings through the target from one side of the 2 %
+  band to the other (0 for a monotone approach, 1 for a single overshoot that then settles,
+  more for ringing): the sign changes of its excursions outside the band, the approach from
+  the old level counting as the first excursion.
 
 A last segment cut short by the end of the record is left out (`find_steps`).
 
@@ -63,6 +67,18 @@ def find_steps(reference: np.ndarray, step_threshold: float = 1e-3) -> list[Step
     return segments
 
 
+def oscillations(e: np.ndarray, band: float = 0.02) -> np.ndarray:
+    """Swings through the target of normalised responses e (runs, n): sign changes of e − 1
+    over the samples outside the band (module docstring)."""
+    d = e - 1.0
+    side = np.where(d > band, 1, np.where(d < -band, -1, 0))
+    out = np.zeros(e.shape[0], dtype=np.int64)
+    for r in range(e.shape[0]):
+        outside = side[r][side[r] != 0]
+        out[r] = int(np.count_nonzero(np.diff(outside))) if outside.size else 0
+    return out
+
+
 def _first_index(mask: np.ndarray) -> np.ndarray:
     """Index of the first True along the last axis; -1 where there is none."""
     idx = np.argmax(mask, axis=-1)
@@ -82,7 +98,7 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
     y = np.atleast_2d(np.asarray(position, dtype=float))
     runs = y.shape[0]
     nan = np.full(runs, np.nan)
-    overshoot, rise, settle2, settle5, sse = [], [], [], [], []
+    overshoot, rise, settle2, settle5, sse, swings = [], [], [], [], [], []
     settled = np.ones(runs, dtype=bool)
     growing = np.zeros(runs, dtype=bool)
     steps = find_steps(r, step_threshold)
@@ -103,6 +119,7 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
             out.append(np.where(ok, value, np.nan))
             if band == 0.05:
                 settled &= ok
+        swings.append(oscillations(e))
         tail = max(1, (seg.stop - seg.start) // 10)
         sse.append((y[:, seg.stop - tail:seg.stop] - seg.after).mean(axis=1))
         n = e.shape[1]
@@ -142,21 +159,26 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
     out["unstable"] = ~settled
     out["undamped"] = growing
     out["steps"] = len(steps)
+    out["oscillations"] = np.vstack(swings).max(axis=0) if swings else np.zeros(runs, np.int64)
     per_step = [{"start_s": float(t[seg.start]), "before_m": seg.before, "after_m": seg.after,
                  "overshoot": overshoot[k], "rise_time_s": rise[k],
                  "settling_time_2_s": settle2[k], "settling_time_5_s": settle5[k],
-                 "steady_state_error_m": sse[k]} for k, seg in enumerate(steps)]
+                 "steady_state_error_m": sse[k], "oscillations": swings[k]}
+                for k, seg in enumerate(steps)]
     if np.ndim(position) == 1:
-        out = {k: (v if k == "steps" else _scalar(v[0])) for k, v in out.items()}
-        per_step = [{k: (v if isinstance(v, float) else _scalar(v[0])) for k, v in step.items()}
+        out = {k: (v if k == "steps" else scalar(v[0])) for k, v in out.items()}
+        per_step = [{k: (v if isinstance(v, float) else scalar(v[0])) for k, v in step.items()}
                     for step in per_step]
     out["per_step"] = per_step
     return out
 
 
-def _scalar(value: Any) -> Any:
+def scalar(value: Any) -> Any:
+    """A numpy value as JSON wants it: bool, int, float, or None for NaN."""
     if isinstance(value, np.bool_ | bool):
         return bool(value)
+    if isinstance(value, np.integer | int):
+        return int(value)
     f = float(value)
     return None if math.isnan(f) else f
 

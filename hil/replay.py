@@ -25,6 +25,8 @@ writer did not finish it raises `RecordingError` (from `hil.recording.read`), wh
 
 from __future__ import annotations
 
+import datetime
+import functools
 import json
 import math
 import os
@@ -37,7 +39,7 @@ import numpy as np
 
 from hil.errors import DesignError, HilError, RecordingError
 from hil.jsonsafe import json_safe
-from hil.metrics import tracking_metrics
+from hil.metrics import find_steps, tracking_metrics
 from hil.profiles import Profile
 from hil.recording.read import TopicTable, read_metadata, read_tables, recording_info
 from hil.status import STATUS_WATCHDOG
@@ -111,15 +113,37 @@ class RecordedSession:
         """The topic's messages, None if no file has any."""
         return self.tables.get(topic)
 
-    @property
+    @functools.cached_property
     def t0_ns(self) -> int:
-        """The time origin of the analysis: the first plant sample's stamp, else the first
-        controller message's, else the first log time."""
-        for topic in ("/plant/state", "/controller/command", "/controller/reference"):
-            tab = self.tables.get(topic)
-            if tab is not None:
-                return int(tab.publish_time_ns.min())
-        return min((int(t.log_time_ns.min()) for t in self.tables.values()), default=0)
+        """The time origin of every time in the analysis (tables, plots, CSV, JSON): the first
+        reference step, the first sample of the controller's reference that differs from its
+        start by more than the step threshold (`hil.metrics.find_steps`); without a step, the
+        first reference sample; without a reference, the first plant sample's stamp, else the
+        first log time. `time_origin` says which."""
+        return self.time_origin["t0_ns"]
+
+    @functools.cached_property
+    def time_origin(self) -> dict[str, Any]:
+        """``t0_ns`` (wall-clock ns), ``t0_utc`` (ISO 8601) and ``basis`` (what t = 0 is)."""
+        reference = _reference(self, [])
+        t0, basis = None, ""
+        if reference is not None and len(reference[0]):
+            ref_t, ref_v = reference
+            steps = find_steps(ref_v)
+            if steps:
+                t0, basis = int(ref_t[steps[0].start]), "first reference step"
+            else:
+                t0, basis = int(ref_t[0]), "first reference sample (no step)"
+        if t0 is None:
+            state = self.tables.get("/plant/state")
+            if state is not None:
+                t0, basis = int(state.publish_time_ns.min()), "first plant sample (no reference)"
+            else:
+                t0 = min((int(t.log_time_ns.min()) for t in self.tables.values()), default=0)
+                basis = "first message (no reference, no plant state)"
+        utc = datetime.datetime.fromtimestamp(t0 // 1_000_000_000, datetime.UTC).replace(
+            microsecond=(t0 // 1000) % 1_000_000)
+        return {"t0_ns": t0, "t0_utc": utc.isoformat().replace("+00:00", "Z"), "basis": basis}
 
 
 def _merge(topic: str, parts: list[TopicTable]) -> TopicTable:
@@ -222,6 +246,9 @@ class ReplayReport:
         Messages per topic (merged over the files).
     duration_s : float
         From the first to the last log time.
+    time_origin : dict
+        What t = 0 is in every time of the report (`RecordedSession.time_origin`): the first
+        reference step, as wall-clock ns and UTC.
     tracking, rtt, netem, timing, watchdog, rejected_frames, recorder : dict or None
     node_stats : dict or None
         Each node's final "stats" event (by source), as the node wrote it.
@@ -241,6 +268,7 @@ class ReplayReport:
     files: list[str]
     topics: dict[str, int]
     duration_s: float
+    time_origin: dict[str, Any] = field(default_factory=dict)
     tracking: dict[str, Any] | None = None
     rtt: dict[str, Any] | None = None
     netem: dict[str, Any] | None = None
@@ -258,9 +286,9 @@ class ReplayReport:
 
     def to_dict(self) -> dict[str, Any]:
         """Nested, JSON-ready (SI units, fractions; non-finite numbers become None)."""
-        keys = ("files", "topics", "duration_s", "tracking", "rtt", "netem", "timing",
-                "watchdog", "rejected_frames", "recorder", "node_stats", "design", "refit",
-                "resimulation", "warnings")
+        keys = ("files", "topics", "duration_s", "time_origin", "tracking", "rtt", "netem",
+                "timing", "watchdog", "rejected_frames", "recorder", "node_stats", "design",
+                "refit", "resimulation", "warnings")
         return json_safe({k: getattr(self, k) for k in keys})
 
 
@@ -335,10 +363,9 @@ def _tracking(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
         u = np.asarray(state["valve_applied"], dtype=float)
     else:
         u = None
-    t = (stamps - stamps[0]) * 1e-9
+    t = (stamps - s.t0_ns) * 1e-9
     out = tracking_metrics(t, r, y, u)
-    out.update(source=source, samples=len(t), start_s=(stamps[0] - s.t0_ns) * 1e-9,
-               duration_s=float(t[-1]))
+    out.update(source=source, samples=len(t), start_s=float(t[0]), duration_s=float(t[-1] - t[0]))
     return out
 
 
@@ -371,6 +398,7 @@ def _netem(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
     direction = tab["direction"]
     delay = np.asarray(tab["delay_s"], dtype=float)
     dropped = np.asarray(tab["dropped"], dtype=bool)
+    reason = tab["reason"] if "reason" in tab.columns else np.full(len(tab), "", dtype=object)
     out: dict[str, Any] = {"n": len(tab), "dropped": int(dropped.sum())}
     for name in ("uplink", "downlink"):
         sel = direction == name
@@ -383,7 +411,12 @@ def _netem(s: RecordedSession, warnings: list[str]) -> dict[str, Any] | None:
             "p99_s": float(np.percentile(d, 99)) if d.size else None,
             "max_s": float(d.max()) if d.size else None,
             "dropped": int((sel & dropped).sum()),
-            "dropped_fraction": float((sel & dropped).sum() / n) if n else None}
+            "dropped_fraction": float((sel & dropped).sum() / n) if n else None,
+            # loss and partition are the injected faults; undeliverable frames had no
+            # receiver (before a peer connected or after it left), which is not packet loss
+            "dropped_by_reason": {str(k): int(v) for k, v in zip(
+                *np.unique(reason[sel & dropped].astype(str), return_counts=True),
+                strict=True)}}
     return out
 
 
@@ -590,6 +623,23 @@ def refit_design(fit: Any, design: dict[str, Any] | None, params: Any = None) ->
             "session": session, "redesigned": redesigned}
 
 
+def _design_command(s: RecordedSession, rtt_quantum: float) -> str:
+    """The `hil design` command that makes the redesign from the recording itself (with the
+    shipped plant: `hil replay --params` adds its own)."""
+    import shlex
+
+    with_rtt = [p for p in s.paths if recording_info(p).message_counts.get("/link/rtt")]
+    if len(with_rtt) == 1:
+        source = str(with_rtt[0])
+    else:
+        folders = {p.parent for p in with_rtt}
+        source = str(folders.pop()) if len(folders) == 1 else str(with_rtt[0])
+    words = ["hil", "design", "--rtt-samples", source]
+    if rtt_quantum:
+        words += ["--rtt-quantum", f"{rtt_quantum:g}"]
+    return shlex.join(words + ["--out", "redesigned.toml"])
+
+
 @dataclass(frozen=True, eq=False)
 class HeldProfile(Profile):
     """A recorded reference: each sample held until the next (zero-order hold), the first one
@@ -729,7 +779,9 @@ def resimulate(s: RecordedSession, params: Any = None,
     err = result.position[0] - recorded
     err = err[np.isfinite(err)]
     out: dict[str, Any] = {
-        "ticks": int(err.size), "periods": n_ctrl, "start_s": offset * tick,
+        # where the resimulation starts (the controller's first period), from t = 0
+        "ticks": int(err.size), "periods": n_ctrl,
+        "start_s": (int(state.publish_time_ns[at[0]]) - s.t0_ns) * 1e-9,
         "position_error_max_m": float(np.abs(err).max()) if err.size else None,
         "position_error_rms_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
         "settings": {"tick_s": tick, "seed": settings.seed, "plant": kind,
@@ -814,7 +866,7 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
             warnings.append(f"{path} was rebuilt by `hil recover`: what its writer had not "
                             "flushed when it died is missing")
     report = ReplayReport(files=[str(p) for p in s.paths], topics=counts, duration_s=duration,
-                          session=s)
+                          time_origin=s.time_origin, session=s)
     report.design = s.metadata.get("design")
     report.tracking = _tracking(s, warnings)
     report.rtt, report.rtt_fit = _rtt(s, warnings, rtt_quantum)
@@ -824,7 +876,9 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
     _events(s, warnings, report)
     state = s.table("/plant/state")
     if report.watchdog is not None and state is not None:
-        report.watchdog["episodes"] = watchdog_episodes(state)[:100]
+        report.watchdog["episodes"] = [
+            {"trip_s": (e["trip_ns"] - s.t0_ns) * 1e-9, **e}
+            for e in watchdog_episodes(state)[:100]]
     if report.design is None:
         warnings.append("no 'design' metadata: the session's controller configuration is "
                         "unknown")
@@ -834,6 +888,7 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
         else:
             try:
                 report.refit = refit_design(report.rtt_fit, report.design, params)
+                report.refit["command"] = _design_command(s, rtt_quantum)
             except DesignError as exc:
                 warnings.append(f"the design method failed on the fitted RTT model: {exc}")
     if resim:
@@ -856,17 +911,22 @@ def _csv_cell(value: Any) -> Any:
 
 
 def write_csv(s: RecordedSession, directory: str | Path) -> list[Path]:
-    """One CSV per topic (``plant_state.csv`` for /plant/state): log_time_ns, publish_time_ns,
-    then the message fields; nested values as JSON, null as an empty cell."""
+    """One CSV per topic (``plant_state.csv`` for /plant/state): t_s (seconds from the first
+    reference step, by the message's own stamp), log_time_ns, publish_time_ns (wall clock),
+    then the message fields; nested values as JSON, null as an empty cell. ``time_origin.json``
+    beside them says what t = 0 is, in wall-clock ns and UTC (`RecordedSession.time_origin`).
+    ``hil design --rtt-samples DIR`` reads ``link_rtt.csv``'s rtt_s column."""
     import csv
 
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
+    t0 = s.t0_ns
     for topic, tab in sorted(s.tables.items()):
         path = out / (topic.strip("/").replace("/", "_") + ".csv")
         names = list(tab.columns)
-        columns = [tab.log_time_ns.tolist(), tab.publish_time_ns.tolist()]
+        t_s = [f"{v:.9f}" for v in ((tab.publish_time_ns - t0) * 1e-9).tolist()]
+        columns = [t_s, tab.log_time_ns.tolist(), tab.publish_time_ns.tolist()]
         for name in names:
             col = tab.columns[name]
             col = col.tolist()
@@ -875,9 +935,13 @@ def write_csv(s: RecordedSession, directory: str | Path) -> list[Path]:
             columns.append(col)
         with open(path, "w", newline="") as f:
             writer = csv.writer(f)
-            writer.writerow(["log_time_ns", "publish_time_ns", *names])
+            writer.writerow(["t_s", "log_time_ns", "publish_time_ns", *names])
             writer.writerows(zip(*columns, strict=True))
         paths.append(path)
+    origin = out / "time_origin.json"
+    origin.write_text(json.dumps({**s.time_origin, "recordings": [str(p) for p in s.paths]},
+                                 indent=2) + "\n")
+    paths.append(origin)
     return paths
 
 

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 from typing import Any
 
 from hil.errors import ConfigError
-
-#: Steps listed in the text report (all of them are in --json).
-MAX_STEP_ROWS = 20
+from hil.report_tables import fmt as _fmt
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -48,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         written += write_plots(report, args.plot)
     data = report.to_dict()
+    if data["refit"] and args.params:
+        data["refit"]["command"] += f" --params {shlex.quote(args.params)}"
     if args.json:
         print(json.dumps(data, indent=2))
     else:
@@ -57,44 +58,33 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fmt(value: Any, scale: float = 1.0, digits: int = 4) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, int | float):
-        return f"{value * scale:.{digits}g}"
-    return str(value)
+#: What each netem drop reason means to a reader of the report.
+DROP_REASONS = {"loss": "lost (loss model)", "partition": "lost (partition)",
+                "undeliverable": "not delivered: no receiver connected"}
+
+
+def _drops(by_reason: dict[str, int]) -> str:
+    if not by_reason:
+        return "no frame dropped"
+    return ", ".join(f"{DROP_REASONS.get(k, k)} {n}" for k, n in sorted(by_reason.items()))
 
 
 def _print_report(d: dict[str, Any]) -> None:
     from rich.console import Console
-    from rich.table import Table
+
+    from hil.command_gate import BY_DESIGN, split_rejections
+    from hil.report_tables import step_table, tracking_summary
 
     console = Console()
     console.print(f"[bold]hil replay[/bold]: {', '.join(d['files'])} "
                   f"({d['duration_s']:.3f} s, {sum(d['topics'].values())} messages)")
+    origin = d["time_origin"]
+    console.print(f"t = 0 s: the {origin['basis']}, {origin['t0_utc']} "
+                  f"({origin['t0_ns']} ns); every time below counts from it")
     tr = d["tracking"]
     if tr:
-        table = Table(title=f"tracking ({tr['source']}, {tr['steps']} steps)")
-        for col in ("step (s)", "from→to (m)", "overshoot", "rise (s)", "ts 5% (s)",
-                    "ts 2% (s)", "sse (m)"):
-            table.add_column(col, justify="right")
-        shown = tr["per_step"][:MAX_STEP_ROWS]
-        for st in shown:
-            table.add_row(_fmt(st["start_s"]), f"{st['before_m']:.4g}→{st['after_m']:.4g}",
-                          _fmt(st["overshoot"]), _fmt(st["rise_time_s"]),
-                          _fmt(st["settling_time_5_s"]), _fmt(st["settling_time_2_s"]),
-                          _fmt(st["steady_state_error_m"]))
-        if len(tr["per_step"]) > len(shown):
-            table.add_row("…", f"{len(tr['per_step']) - len(shown)} more (--json)", "", "", "",
-                          "", "")
-        table.add_row("all", "", _fmt(tr["overshoot"]), _fmt(tr["rise_time_s"]),
-                      _fmt(tr["settling_time_5_s"]), _fmt(tr["settling_time_2_s"]),
-                      _fmt(tr["steady_state_error_m"]))
-        console.print(table)
-        console.print(f"IAE {_fmt(tr['iae'])} m·s, u peak {_fmt(tr.get('u_peak'))}, "
-                      f"u rms {_fmt(tr.get('u_rms'))}, unstable: {_fmt(tr['unstable'])}")
+        console.print(step_table(tr, f"tracking ({tr['source']}, {tr['steps']} steps)"))
+        console.print(tracking_summary(tr))
     rtt = d["rtt"]
     if rtt:
         fit = rtt["fit"]
@@ -110,7 +100,7 @@ def _print_report(d: dict[str, Any]) -> None:
         for name in ("uplink", "downlink"):
             x = ne[name]
             console.print(f"netem {name}: n {x['n']}, mean {_fmt(x['mean_s'], 1e3)} ms, p99 "
-                          f"{_fmt(x['p99_s'], 1e3)} ms, dropped {x['dropped']}")
+                          f"{_fmt(x['p99_s'], 1e3)} ms, " + _drops(x["dropped_by_reason"]))
     ti = d["timing"]
     if ti:
         console.print(f"plant timing: {ti['ticks']} ticks, lateness p50 "
@@ -122,7 +112,11 @@ def _print_report(d: dict[str, Any]) -> None:
                       f"{d['watchdog']['clears']} clears")
     if d["rejected_frames"]:
         rf = d["rejected_frames"]
-        console.print(f"rejected frames: {rf['total']} {json.dumps(rf['by_reason'])}")
+        by_design, bad = split_rejections(rf["by_reason"])
+        for reason, n in sorted(by_design.items()):
+            console.print(f"commands {BY_DESIGN[reason]}: {n}")
+        console.print("rejected frames: " + (", ".join(f"{k} {n}" for k, n in sorted(
+            bad.items())) or "none"))
     if d["recorder"]:
         console.print(f"recorder drops: {d['recorder']['dropped']}")
     if d["refit"]:
@@ -159,3 +153,5 @@ def _print_refit(console: Any, rf: dict[str, Any]) -> None:
     table.add_row("robust up to τ_max", _fmt(sess.get("robust_to_tau_max")),
                   _fmt(new["robust_to_tau_max"]))
     console.print(table)
+    if rf.get("command"):
+        console.print(f"the redesign from the recording: {rf['command']}", soft_wrap=True)

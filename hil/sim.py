@@ -36,7 +36,7 @@ from hil.hydraulics.linear import LinearCylinder
 from hil.hydraulics.model import Cylinder
 from hil.hydraulics.params import HydraulicParams
 from hil.law import ControllerConfig, TwoDofPid
-from hil.metrics import METRIC_NAMES, distribution, tracking_metrics
+from hil.metrics import METRIC_NAMES, distribution, find_steps, scalar, tracking_metrics
 from hil.profiles import DEFAULT_PROFILE_SPEC, Profile, parse_profile
 
 PlantKind = Literal["nonlinear", "linear"]
@@ -97,19 +97,33 @@ class SimResult:
     downlink_delay_s: np.ndarray  # injected per command (runs, periods)
     extra: dict[str, np.ndarray] = field(default_factory=dict)  # velocity, pressure, spool
 
+    @property
+    def t0_s(self) -> float:
+        """The time origin of what `hil sim` reports and plots: the first reference step, in
+        seconds from the simulation's start (the start itself without a step), as `hil replay`
+        counts from the recording's first reference step."""
+        steps = find_steps(self.reference)
+        return float(self.t[steps[0].start]) if steps else 0.0
+
     def metrics(self) -> dict[str, Any]:
-        """`hil sim --json` metrics: flat for one run, distributions for several."""
-        m = tracking_metrics(self.t, self.reference, self.position, self.command_u)
+        """`hil sim --json` metrics: flat for one run (with each step's own), distributions
+        for several; times from the first reference step (`t0_s`)."""
+        m = tracking_metrics(self.t - self.t0_s, self.reference, self.position, self.command_u)
         rtt = self.rtt_s
+        origin = {"basis": "first reference step", "t0_from_start_s": self.t0_s}
         if self.settings.runs == 1:
-            out = {k: _py(m[k][0]) for k in METRIC_NAMES}
+            out: dict[str, Any] = {"time_origin": origin}
+            out.update({k: _py(m[k][0]) for k in METRIC_NAMES})
+            out["oscillations"] = int(m["oscillations"][0])
+            out["per_step"] = [{k: scalar(np.ravel(v)[0]) for k, v in st.items()}
+                               for st in m["per_step"]]
             r = rtt[0][np.isfinite(rtt[0])]
             out["unstable"] = bool(m["unstable"][0])
             out["rtt"] = {"mean_s": _py(r.mean()) if r.size else None,
                           "p99_s": _py(np.percentile(r, 99)) if r.size else None,
                           "n": int(r.size)}
             return out
-        out = {"runs": self.settings.runs,
+        out = {"time_origin": origin, "runs": self.settings.runs,
                "unstable_fraction": float(np.mean(m["unstable"]))}
         for k in METRIC_NAMES:
             out[k] = distribution(m[k])
@@ -303,8 +317,6 @@ def simulate_metrics(controller: ControllerConfig, settings: SimSettings | None 
         pp, resolution = cyl.kernel_params(), params.sensor_resolution
         lin_a, lin_b, lin_c = np.zeros((1, 1)), np.zeros(1), np.zeros(1)
     law, fsp, fn = TwoDofPid(controller).coefficients()
-    from hil.metrics import find_steps
-
     seg = np.array([[x.start, x.stop, x.before, x.after] for x in find_steps(g.reference)],
                    dtype=float).reshape(-1, 4)
     runs = g.d_up.shape[0]
@@ -415,8 +427,6 @@ def simulate_seeded(controller: ControllerConfig, settings: SimSettings, seeds: 
     the compiled kernel: no channel array is kept, and a run's result depends on its seed
     alone, not on how runs are split over threads, processes or machines (campaigns)."""
     from hil import sim_kernel
-    from hil.metrics import find_steps
-
     params = params or HydraulicParams.default()
     dt, ts = settings.tick_s, controller.period_s
     ratio = round(ts / dt)

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.config import load_session
+from hil.config import load_session, setpoint_weight
 from hil.errors import ConfigError
 from hil.hydraulics.params import HydraulicParams
 from hil.law import ControllerConfig
@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--uplink-fraction", type=float, help="share of the RTT on the uplink")
     p.add_argument("--seed", type=int)
     p.add_argument("--period", type=float, help="controller period (s)")
+    p.add_argument("--scenario", help="one of the paper's experiments: paper-ethernet, "
+                                      "paper-wifi, paper-wifi-fsp (docs/scenarios.md)")
     p.add_argument("--b", type=float, help="set-point weight (overrides the design)")
     p.add_argument("--no-fsp", action="store_true", help="no set-point filter")
     p.add_argument("--no-antiwindup", action="store_true")
@@ -53,11 +55,12 @@ def settings_from_args(args: argparse.Namespace) -> tuple[ControllerConfig, SimS
         "session.seed": args.seed, "netem.delay": args.delay,
         "netem.uplink_fraction": args.uplink_fraction, "controller.period_s": args.period,
         "controller.profile": args.profile, "controller.design": args.design,
-        "plant.params": args.params,
+        "plant.params": args.params, "session.scenario": args.scenario,
     })
     controller = ControllerConfig.load(
         session.path("controller.design"), period_s=session["controller.period_s"],
-        b=args.b, setpoint_filter=False if args.no_fsp else session["controller.setpoint_filter"],
+        b=args.b if args.b is not None else setpoint_weight(session),
+        setpoint_filter=False if args.no_fsp else session["controller.setpoint_filter"],
         antiwindup=False if args.no_antiwindup else session["controller.antiwindup"])
     params = HydraulicParams.load(session.path("plant.params"))
     duration = args.duration if args.duration is not None else (
@@ -122,15 +125,32 @@ def _print_summary(metrics: dict[str, Any], settings: SimSettings) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"hil sim: {settings.runs} run(s) of {settings.duration_s:g} s, "
-                        f"delay {settings.delay} ×{settings.delay_scale:g}, "
-                        f"{settings.plant} plant")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    for key, value in metrics.items():
-        table.add_row(key, json.dumps(value) if isinstance(value, dict) else
-                      ("-" if value is None else f"{value:.6g}"))
-    Console().print(table)
+    from hil.report_tables import fmt, percent, step_table, tracking_summary
+
+    console = Console()
+    console.print(f"[bold]hil sim[/bold]: {settings.runs} run(s) of {settings.duration_s:g} s, "
+                  f"delay {settings.delay} ×{settings.delay_scale:g}, {settings.plant} plant; "
+                  f"t = 0 s at the first reference step "
+                  f"({metrics['time_origin']['t0_from_start_s']:g} s into the run)")
+    if settings.runs == 1:
+        console.print(step_table(metrics, "tracking"))
+        console.print(tracking_summary(metrics))
+        rtt = metrics["rtt"]
+        console.print(f"RTT: n {rtt['n']}, mean {fmt(rtt['mean_s'], 1e3)} ms, p99 "
+                      f"{fmt(rtt['p99_s'], 1e3)} ms")
+    else:
+        table = Table(title=f"{settings.runs} runs: the spread of each metric")
+        for col in ("metric", "mean", "p50", "p95", "max"):
+            table.add_column(col, justify="right", overflow="fold")
+        for key in ("overshoot", "rise_time_s", "settling_time_5_s", "settling_time_2_s",
+                    "steady_state_error_m", "iae", "u_peak"):
+            d = metrics[key]
+            show = percent if key == "overshoot" else fmt
+            table.add_row(key, *(show(d.get(k)) for k in ("mean", "p50", "p95", "max")))
+        console.print(table)
+        console.print(f"unstable: {percent(metrics['unstable_fraction'])} of the runs")
+    console.print(f"{metrics['wall_time_s']:.2f} s of computing, "
+                  f"{metrics['real_time_factor']:.3g}× real time")
 
 
 def _sweep(args: argparse.Namespace, controller: ControllerConfig, settings: SimSettings,

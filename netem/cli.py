@@ -142,8 +142,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
+    from hil.delay import parse_split
     from netem.core import NetemCore
-    from netem.scheduler import Shaper, parse_split
+    from netem.scheduler import Shaper
 
     transport = session["link.transport"]
     if transport not in ("tcp", "zenoh"):

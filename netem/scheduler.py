@@ -46,10 +46,11 @@ from hil.delay import (
     DelayModel,
     DelayProcess,
     LossModel,
-    TraceDelay,
     parse_delay,
     parse_loss,
     parse_process,
+    parse_split,
+    resolve_order,
 )
 from hil.errors import ConfigError, FrameError
 
@@ -58,26 +59,11 @@ log = logging.getLogger("netem")
 UPLINK, DOWNLINK = "uplink", "downlink"
 DIRECTIONS = (UPLINK, DOWNLINK)
 _SEQ = struct.Struct("<I")
-_DEFAULT_TAU_S = 0.1  # correlation time of a bare "ar1" / "hold"
 
 
 def frame_seq(frame: bytes) -> int:
     """The sequence number in a frame's header (0 if the frame is too short to carry one)."""
     return _SEQ.unpack_from(frame, 8)[0] if len(frame) >= 12 else 0
-
-
-def parse_split(value: str | float) -> str | float:
-    """``"rtt"`` or an uplink fraction in [0, 1]."""
-    if isinstance(value, str) and value.strip().lower() == "rtt":
-        return "rtt"
-    try:
-        f = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"split {value!r} is neither 'rtt' nor an uplink fraction in "
-                          f"[0, 1]") from None
-    if not 0.0 <= f <= 1.0:
-        raise ConfigError(f"split {value!r}: the uplink fraction must be in [0, 1]")
-    return f
 
 
 @dataclass
@@ -161,16 +147,8 @@ class Shaper:
     # -- configuration -------------------------------------------------------------------------
     def _process(self, model: DelayModel, order: str,
                  seed: np.random.SeedSequence) -> DelayProcess:
-        name = order.split(":", 1)[0].strip().lower()
-        if name == "auto":
-            name = order = "fifo" if self.keeps_order else "independent"
-            if name == "fifo" and (model.quantum > 0 or isinstance(model, TraceDelay)):
-                log.warning("netem: %s cannot be kept in order exactly (fifo needs a "
-                            "continuous model); using independent draws in order", model.spec)
-                name = order = "independent"
-        if order.strip().lower() in ("ar1", "hold"):
-            order = f"{name}:tau={_DEFAULT_TAU_S}"
-        return parse_process(order, model, seed)
+        return parse_process(resolve_order(order, model, keeps_order=self.keeps_order), model,
+                             seed)
 
     def configure(self, *, delay: str | None = None, loss: str | None = None,
                   order: str | None = None, split: str | float | None = None) -> dict[str, Any]:

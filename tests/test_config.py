@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from hil.clock import FakeClock
-from hil.config import DEFAULTS, load_session, session_key
+from hil.config import DEFAULTS, link_options, load_session, session_key
 from hil.errors import ConfigError
 from hil.rt import Ticker
 
@@ -38,7 +38,8 @@ def test_layers_later_wins_and_sources_are_kept(tmp_path: Path) -> None:
     ("[plant]\ntick_s = 'fast'\n", "plant.tick_s must be a number"),
     ("[plant]\nticks = 1\n", "unknown configuration key 'plant.ticks'"),
     ("[link]\ntransport = 'carrier-pigeon'\n", "link.transport"),
-    ("[session]\nduration_s = -1\n", "duration_s must be >= 0"),
+    ("[session]\nduration_s = -1\n", r"session.duration_s \(.*bad.toml\) must be >= 0"),
+    ("[link]\nzenoh_congestion = 'sometimes'\n", "link.zenoh_congestion must be"),
     ("plant = 3\n", "must be a \\[section\\]"),
     ("[plant\n", "not valid TOML"),
 ])
@@ -47,6 +48,24 @@ def test_bad_files_are_clear_errors(tmp_path: Path, text: str, match: str) -> No
     f.write_text(text)
     with pytest.raises(ConfigError, match=match):
         load_session(f, env={})
+
+
+def test_zenoh_options_reach_the_link() -> None:
+    s = load_session(None, env={"HIL_LINK_ZENOH_CONGESTION": "block"})
+    assert link_options(s) == {"prefix": "hil/session", "mode": "peer",
+                               "congestion_control": "block", "config": None}
+    assert link_options(load_session(None, env={"HIL_TRANSPORT": "tcp"})) == {}
+
+
+def test_bad_flag_values_name_the_flag() -> None:
+    with pytest.raises(ConfigError, match="^--duration must be >= 0 s, got -5$"):
+        load_session(env={}, overrides={"session.duration_s": -5})
+    with pytest.raises(ConfigError, match="^--seed: must be an integer"):
+        load_session(env={}, overrides={"session.seed": "x"})
+
+
+def test_an_empty_variable_is_not_set() -> None:
+    assert load_session(env={"HIL_DELAY": ""})["netem.delay"] == DEFAULTS["netem"]["delay"]
 
 
 def test_bad_environment_values_name_the_variable() -> None:

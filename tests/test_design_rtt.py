@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.design.rtt import GammaFit, default_model, fit_shifted_gamma, load_rtt_csv
+from hil.delay import DEFAULT_DELAY_SPEC, PAPER_TAU_MAX_QUANTILE, PAPER_TAU_MAX_S, parse_delay
+from hil.design.rtt import (
+    GammaFit,
+    default_model,
+    fit_shifted_gamma,
+    load_rtt_samples,
+    model_of_spec,
+    shape_for,
+)
 from hil.errors import ConfigError, DesignError
 
 
@@ -52,8 +60,12 @@ def test_default_model_has_the_papers_mean_minimum_and_tau_max():
     m = default_model()
     assert m.mean == pytest.approx(0.03)
     assert m.loc == 0.01
-    assert m.ppf(0.999) == pytest.approx(0.11)
-    assert m.shape == pytest.approx(1.7303, abs=1e-3)
+    # the shape rounded to 1.73 keeps tau_max within 0.1 ms of the paper's 0.11 s
+    assert m.ppf(PAPER_TAU_MAX_QUANTILE) == pytest.approx(PAPER_TAU_MAX_S, abs=1e-4)
+    assert m.shape == pytest.approx(shape_for(), abs=1e-3)
+    # one default: the model the lab injects is the one the design assumes
+    lab = parse_delay(DEFAULT_DELAY_SPEC)
+    assert (lab.shape, lab.scale, lab.loc) == (m.shape, m.scale, m.loc)
     draws = m.rvs(200000, seed=1)
     assert draws.min() >= 0.01 and draws.mean() == pytest.approx(0.03, rel=0.01)
 
@@ -77,18 +89,45 @@ def test_bad_quantile_is_an_error():
 
 def test_csv_with_and_without_header(tmp_path):
     a = tmp_path / "a.csv"
-    a.write_text("rtt_s\n0.01\n0.02\n\n0.03\n")
+    a.write_text("rtt\n0.01\n0.02\n\n0.03\n")
     b = tmp_path / "b.csv"
     b.write_text("0.01,extra\n0.04,x\n")
-    np.testing.assert_allclose(load_rtt_csv(a), [0.01, 0.02, 0.03])
-    np.testing.assert_allclose(load_rtt_csv(b), [0.01, 0.04])
+    one = load_rtt_samples(a)
+    np.testing.assert_allclose(one.values, [0.01, 0.02, 0.03])
+    assert one.quantum is None  # a plain CSV: the caller assumes the paper's 0.01 s
+    np.testing.assert_allclose(load_rtt_samples(b).values, [0.01, 0.04])
+    # the rtt_s column of `hil replay --csv`, wherever it is: exact samples
+    c = tmp_path / "link_rtt.csv"
+    c.write_text("t_s,log_time_ns,publish_time_ns,seq,stamp_ns,rtt_s\n"
+                 "0.5,1800000000500000000,1800000000500000000,1,1800000000500000000,0.021\n"
+                 "0.6,1800000000600000000,1800000000600000000,2,1800000000600000000,0.034\n")
+    rec = load_rtt_samples(c)
+    np.testing.assert_allclose(rec.values, [0.021, 0.034])
+    assert rec.quantum == 0.0
+    np.testing.assert_allclose(load_rtt_samples(tmp_path).values, rec.values)  # the folder
     bad = tmp_path / "bad.csv"
     bad.write_text("0.01\nfast\n")
     with pytest.raises(ConfigError, match="bad.csv:2"):
-        load_rtt_csv(bad)
+        load_rtt_samples(bad)
     with pytest.raises(ConfigError, match="cannot read"):
-        load_rtt_csv(tmp_path / "missing.csv")
+        load_rtt_samples(tmp_path / "missing.csv")
     empty = tmp_path / "empty.csv"
     empty.write_text("rtt\n")
     with pytest.raises(ConfigError, match="no RTT samples"):
-        load_rtt_csv(empty)
+        load_rtt_samples(empty)
+    # a column of wall-clock stamps is not RTTs: said so, not a failed fit
+    stamps = tmp_path / "stamps.csv"
+    stamps.write_text("log_time_ns,x\n1800000000500000000,1\n1800000000600000000,2\n")
+    with pytest.raises(ConfigError, match="not round-trip times in seconds"):
+        load_rtt_samples(stamps)
+    with pytest.raises(ConfigError, match="neither MCAP recordings nor a link_rtt.csv"):
+        load_rtt_samples(tmp_path / "nothing_here" if (tmp_path / "nothing_here").mkdir()
+                         is None else tmp_path)
+
+
+def test_a_delay_spec_is_a_design_model():
+    gamma = model_of_spec("gamma:shape=2,scale=0.01,loc=0.005")
+    assert (gamma.shape, gamma.scale, gamma.loc) == (2.0, 0.01, 0.005)
+    # any other model: the fit the paper makes to measured RTTs, on draws from it
+    lognormal = model_of_spec("lognormal:mean=0.03,std=0.01,loc=0.01")
+    assert lognormal.mean == pytest.approx(0.03, rel=0.02) and lognormal.n == 20_000

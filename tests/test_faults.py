@@ -212,7 +212,7 @@ def test_zenoh_a_second_controller_is_refused_then_takes_over_when_the_first_die
     second = controller(ep, "zenoh")
     time.sleep(2.5)
     t_kill = kill(first)
-    time.sleep(3.5)  # the owner lapses (0.89 s), then the standby drives
+    time.sleep(3.5)  # the owner lapses (0.98 s), then the standby drives
     summary = final(second)
     final(p)
     out = Outcome(tmp_path / "plant.mcap", t_kill)

@@ -36,3 +36,19 @@ def test_lab_session_writes_recordings_summary_and_plots(tmp_path: Path,
     for node in ("plant", "controller"):
         assert "signed and verified with the session key" in (out / f"{node}.log").read_text()
     assert json.loads((out / "session.json").read_text())["session"]["key"] == ""
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--delay", "gamma:shap=2"], "--delay: spec 'gamma:shap=2': unknown parameter(s) shap"),
+    (["--duration", "-5"], "--duration must be >= 0 s, got -5"),
+    (["--profile", "square:0.1"], "--profile: profile spec 'square:0.1'"),
+    (["--scenario", "paper-lan"], "--scenario: unknown scenario 'paper-lan'"),
+])
+def test_bad_input_is_one_error_before_anything_starts(tmp_path: Path, argv: list[str],
+                                                       message: str) -> None:
+    out = tmp_path / "lab"
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "lab", "--no-live", "--out", str(out),
+                        *argv], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    assert message in p.stderr, p.stderr
+    assert not out.exists()  # no half-made session folder

@@ -24,9 +24,9 @@ def test_the_default_watchdog_is_derived_from_the_papers_link() -> None:
     # in 20 s at 100 commands/s)
     old_tail = 1.0 - float(model.cdf(0.1 - 0.01 + float(model.ppf(0.0))))
     assert old_tail * 100 * 20 > 1
-    assert w == 0.178
+    assert w == 0.196
     assert limits.owner_lapse_s(s) == pytest.approx(5 * w)
-    assert limits.echo_max_age_s(s) == 0.5
+    assert limits.echo_max_age_s(s) == 0.555
     assert limits.controller_stale_s(s) == w
 
 

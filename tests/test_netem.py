@@ -20,14 +20,14 @@ from scipy import stats
 
 from hil import wire
 from hil.clock import FakeClock
-from hil.delay import DEFAULT_DELAY_SPEC, netem_table, parse_delay
+from hil.delay import DEFAULT_DELAY_SPEC, netem_table, parse_delay, parse_split
 from hil.errors import ConfigError
 from hil.recording import Recorder
 from hil.recording.read import read_tables
 from hil.transport import free_tcp_port, open_link
 from netem.control import ControlServer, send_control
 from netem.core import NetemCore
-from netem.scheduler import DOWNLINK, UPLINK, Shaper, parse_split
+from netem.scheduler import DOWNLINK, UPLINK, Shaper
 from netem.tcp_proxy import TcpProxy, cut_frames
 
 MODEL = parse_delay(DEFAULT_DELAY_SPEC)
@@ -170,7 +170,7 @@ def test_split_mode_divides_the_round_trip() -> None:
     assert shaper.decide(UPLINK, state(1), T0).delay_s == pytest.approx(0.01)
     assert shaper.decide(DOWNLINK, command(1, 1, T0 - 5_000_000), T0).delay_s == \
         pytest.approx(0.03)
-    gamma = Shaper(DEFAULT_DELAY_SPEC, split=0.5, keeps_order=False)
+    gamma = Shaper("gamma:shape=2,scale=0.01,loc=0.01", split=0.5, keeps_order=False)
     assert gamma.config["uplink_delay"] == "gamma:shape=1,scale=0.01,loc=0.005"
     with pytest.raises(ConfigError, match="split"):
         parse_split("1.5")

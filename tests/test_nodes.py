@@ -56,7 +56,7 @@ def test_the_loop_tracks_the_reference_and_every_command_gives_an_rtt() -> None:
 
 def test_watchdog_closes_the_valve_and_the_owner_reopens_it_bumplessly() -> None:
     session, clock, plant, ctrl, *_ = make_pair()
-    assert plant.limits["watchdog_s"] == 0.178  # derived from the default delay model
+    assert plant.limits["watchdog_s"] == 0.196  # derived from the default delay model
     run(plant, ctrl, 2000)  # 1 s: the pulse has started, the valve is open
     assert plant.valve != 0.0
     owner = plant.owner

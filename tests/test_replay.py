@@ -158,7 +158,8 @@ def test_tracking_equals_what_hil_sim_printed(sim_gamma: tuple[Path, dict[str, A
     # Per pulse: the square pulse's rise at 0.5 s and fall at 3.5 s; the worst of them is
     # the overall value.
     steps = report["tracking"]["per_step"]
-    assert [s["start_s"] for s in steps] == pytest.approx([0.5, 3.5])
+    assert [s["start_s"] for s in steps] == pytest.approx([0.0, 3.0])  # from the first step
+    assert report["time_origin"]["basis"] == "first reference step"
     assert [s["before_m"] for s in steps] == pytest.approx([0.05, 0.15])
     assert [s["after_m"] for s in steps] == pytest.approx([0.15, 0.05])
     assert max(s["settling_time_5_s"] for s in steps) == pytest.approx(
@@ -236,7 +237,8 @@ def test_resimulation_starts_with_the_controller(
     net.columns["frame_seq"] = np.where(up, net.columns["frame_seq"] + pad,
                                         net.columns["frame_seq"])
     r = resimulate(s)
-    assert r["start_s"] == pytest.approx(0.5)
+    # from the controller's first period: 0.5 s before the first step, 1000 plant samples in
+    assert r["start_s"] == pytest.approx(-0.5)
     assert r["ticks"] == 14000
     assert r["position_error_max_m"] < 1e-6
 
@@ -290,7 +292,8 @@ def test_node_files_merged_from_a_directory(node_session: tuple[Path, dict[str, 
     # the reference (controller file) is held onto the plant's stamps (plant file)
     tr = d["tracking"]
     assert tr["source"] == "/plant/state" and tr["steps"] == 2
-    assert [s["start_s"] for s in tr["per_step"]] == pytest.approx([0.5, 2.0])
+    assert [s["start_s"] for s in tr["per_step"]] == pytest.approx([0.0, 1.5])
+    assert d["time_origin"]["t0_ns"] == T0 + 50 * PERIOD_NS  # the first reference step
     assert tr["overshoot"] == 0.0
     # first order, 0.2 s: 5 % band after 3 time constants, 10-90 % rise 2.2 time constants
     assert tr["settling_time_5_s"] == pytest.approx(0.6, abs=0.002)
@@ -332,10 +335,14 @@ def test_csv_and_plots_are_written(node_session: tuple[Path, dict[str, Any]],
     assert code == 0
     with open(tmp_path / "csv" / "plant_timing.csv") as f:
         rows = list(csv.reader(f))
-    assert rows[0] == ["log_time_ns", "publish_time_ns", "seq", "stamp_ns", "lateness_ns",
-                       "compute_ns", "overrun", "overruns_total"]
+    assert rows[0][:8] == ["t_s", "log_time_ns", "publish_time_ns", "seq", "stamp_ns",
+                           "lateness_ns", "compute_ns", "overrun"]
     assert len(rows) == 1 + node_session[1]["ticks"]
-    assert int(rows[1][1]) == T0 and int(rows[1][2]) == 1
+    # t = 0 at the first reference step (period 50 of the controller), as in every table
+    assert float(rows[1][0]) == pytest.approx(-0.5) and int(rows[1][2]) == T0
+    assert int(rows[1][3]) == 1
+    origin = json.loads((tmp_path / "csv" / "time_origin.json").read_text())
+    assert origin["t0_ns"] == T0 + 50 * PERIOD_NS and origin["basis"] == "first reference step"
     names = {p.name for p in (tmp_path / "csv").iterdir()}
     assert {"plant_state.csv", "controller_command.csv", "controller_reference.csv",
             "link_rtt.csv", "events.csv", "recorder_stats.csv"} <= names
@@ -343,6 +350,38 @@ def test_csv_and_plots_are_written(node_session: tuple[Path, dict[str, Any]],
         data = (tmp_path / "png" / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, png
         assert f"wrote {tmp_path / 'png' / png}" in out
+
+
+def test_replay_csv_feeds_the_design(node_session: tuple[Path, dict[str, Any]],
+                                     tmp_path: Path) -> None:
+    """`hil replay SESSION --csv DIR && hil design --rtt-samples DIR`, as the README shows: the
+    design fits the same RTTs whether it reads the export, the folder or the recording."""
+    directory = node_session[0]
+    assert _run(["replay", str(directory), "--csv", str(tmp_path / "csv")])[0] == 0
+    fits = []
+    for source in (tmp_path / "csv", tmp_path / "csv" / "link_rtt.csv", directory,
+                   directory / "plant.mcap"):
+        code, out = _run(["design", "--rtt-samples", str(source), "--json"])
+        assert code == 0, source
+        d = json.loads(out)["delay"]
+        assert d["n_samples"] == 3000 and d["quantum"] == 0.0  # exact: the plant's clock
+        fits.append((d["shape"], d["scale"], d["loc"]))
+    assert all(f == pytest.approx(fits[0], rel=1e-9) for f in fits)
+    assert fits[0] == pytest.approx((SHAPE, SCALE, LOC), rel=0.1)
+
+
+def test_refit_design_gives_the_command_that_reproduces_it(
+        node_session: tuple[Path, dict[str, Any]]) -> None:
+    code, out = _run(["replay", str(node_session[0]), "--refit-design", "--json"])
+    assert code == 0
+    refit = json.loads(out)["refit"]
+    words = refit["command"].split()
+    assert words[:2] == ["hil", "design"] and words[-2:] == ["--out", "redesigned.toml"]
+    code, out = _run(words[1:-2] + ["--json"])
+    assert code == 0
+    again = json.loads(out)
+    assert again["pid"]["ki"] == pytest.approx(refit["redesigned"]["ki"], rel=1e-9)
+    assert again["delay"]["tau_max"] == pytest.approx(refit["tau_max_s"], rel=1e-9)
 
 
 def test_partial_file_gives_partial_results(tmp_path: Path) -> None:

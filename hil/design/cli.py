@@ -6,6 +6,7 @@ Options override the session TOML of `--config` (see `hil.design.config`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from typing import Any
@@ -26,8 +27,11 @@ def register(subparsers: Any) -> None:
                      help="transfer-function numerator, highest power first")
     src.add_argument("--den", type=float, nargs="+", metavar="C",
                      help="transfer-function denominator, highest power first")
-    src.add_argument("--delay", type=float, metavar="S",
-                     help="plant delay in s (default: mean of the RTT model)")
+    src.add_argument("--delay", metavar="S|SPEC",
+                     help="a number: the plant delay in s (default: the mean of the RTT model); "
+                          "a delay spec (docs/delay-models.md, e.g. gamma:mean=0.03,min=0.01,"
+                          "shape=1.73): the RTT model to design for (default: the session's "
+                          "default, the paper's)")
     d = p.add_argument_group("design")
     d.add_argument("--ms", type=float, help="maximum sensitivity (default 1.1)")
     d.add_argument("--pi", action="store_true", default=None, help="PI instead of PID")
@@ -37,10 +41,13 @@ def register(subparsers: Any) -> None:
                         "N = 10, applied by itself on a plant of relative degree 1)")
     d.add_argument("--derivative-tf", type=float, metavar="S",
                    help="filter the derivative with this fixed T_f in s instead")
-    d.add_argument("--rtt-samples", metavar="FILE",
-                   help="CSV of RTT samples in s (one column, header optional)")
+    d.add_argument("--rtt-samples", metavar="PATH",
+                   help="RTT samples: a recording (.mcap) or session folder (/link/rtt), the "
+                        "folder of `hil replay --csv` (link_rtt.csv), or a CSV (its rtt_s "
+                        "column, else the first; header optional)")
     d.add_argument("--rtt-quantum", type=float, metavar="S",
-                   help="quantisation of the samples (default 0.01 s; 0 = exact)")
+                   help="quantisation of the samples (default: 0 = exact for a recording's "
+                        "RTTs, the paper's 0.01 s for a plain CSV)")
     d.add_argument("--tau-max-quantile", type=float, metavar="Q",
                    help="tau_max = this quantile of the RTT model (default 0.999)")
     d.add_argument("--uncertainty-delay", choices=("excess", "total"),
@@ -62,7 +69,7 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil.design.config import load_design_config
-    from hil.design.rtt import load_rtt_csv
+    from hil.design.rtt import QUANTUM, fit_shifted_gamma, load_rtt_samples
     from hil.design.run import run_design
     from hil.hydraulics.params import HydraulicParams
 
@@ -79,12 +86,30 @@ def run(args: argparse.Namespace) -> int:
         kwargs.pop("params", None)
         kwargs["num"], kwargs["den"] = args.num, args.den
     if args.rtt_samples:
-        kwargs["rtt_samples"] = load_rtt_csv(args.rtt_samples)
+        samples = load_rtt_samples(args.rtt_samples)
+        quantum = args.rtt_quantum if args.rtt_quantum is not None else (
+            QUANTUM if samples.quantum is None else samples.quantum)
+        kwargs["rtt_samples"] = samples.values
+        kwargs["rtt_model"] = dataclasses.replace(
+            fit_shifted_gamma(samples.values, quantum), source=samples.source)
+    if args.delay is not None:
+        try:
+            kwargs["delay"] = float(args.delay)
+        except ValueError:
+            if args.rtt_samples:
+                raise ConfigError("give the RTT model either as --delay SPEC or by "
+                                  "--rtt-samples, not both") from None
+            from hil.design.rtt import model_of_spec
+
+            kwargs["rtt_model"] = model_of_spec(args.delay)
+        else:
+            if not (math.isfinite(kwargs["delay"]) and kwargs["delay"] >= 0):
+                raise ConfigError(f"--delay must be >= 0 s, got {args.delay}")
     # A derivative filter on the command line replaces the file's, whichever form it has.
     if args.derivative_n is not None or args.derivative_tf is not None:
         kwargs.pop("derivative_n", None)
         kwargs.pop("derivative_tf", None)
-    for flag, key in (("delay", "delay"), ("ms", "ms"), ("pi", "pi_only"), ("kd_max", "kd_max"),
+    for flag, key in (("ms", "ms"), ("pi", "pi_only"), ("kd_max", "kd_max"),
                       ("rtt_quantum", "rtt_quantum"), ("tau_max_quantile", "tau_max_quantile"),
                       ("uncertainty_delay", "uncertainty_delay"), ("omega0", "omega0"),
                       ("b", "b"), ("overlap", "overlap"), ("period", "period_s"),
@@ -157,7 +182,8 @@ def _summary(d: dict[str, Any], out: str | None, plots: list) -> None:
          f"{_fmt(pl['dev_k'])}, {_fmt(pl['dev_wn'])}, {_fmt(pl['dev_zeta'])}"),
         ("", "gain range k/k_nom", f"{_fmt(pl['gain_range'])} ({pl['gain_range_source']})"),
         ("RTT", "shifted gamma", f"shape {_fmt(de['shape'])}, scale {_fmt(de['scale'], 's')}, "
-                                 f"loc {_fmt(de['loc'], 's')} ({de['source']})"),
+                                 f"loc {_fmt(de['loc'], 's')}"),
+        ("", "from", de["source"]),
         ("", "KS statistic, p", f"{_fmt(de['ks_statistic'])}, {_fmt(de['ks_pvalue'])}"),
         ("", "τ_nom, τ_max", f"{_fmt(de['tau_nom'], 's')}, {_fmt(de['tau_max'], 's')} "
                              f"(q{de['tau_max_quantile']})"),
@@ -197,7 +223,7 @@ def _summary(d: dict[str, Any], out: str | None, plots: list) -> None:
     ]
     table = Table(title="hil design", show_header=False)
     for _ in range(3):
-        table.add_column()
+        table.add_column(overflow="fold")  # 80 columns: fold a long cell, never cut it
     for row in rows:
         table.add_row(*row)
     console = Console()

@@ -32,7 +32,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from hil.design.rtt import load_rtt_csv
+from hil.design.rtt import load_rtt_samples
 from hil.errors import ConfigError
 from hil.hydraulics.params import HydraulicParams
 
@@ -87,7 +87,10 @@ def load_design_config(path: str | Path) -> dict[str, Any]:
         if key == "pi":
             out["pi_only"] = value
         elif key == "rtt_samples":
-            out["rtt_samples"] = load_rtt_csv(base / value)
+            samples = load_rtt_samples(base / value)
+            out["rtt_samples"] = samples.values
+            if samples.quantum is not None and "rtt_quantum" not in design:
+                out["rtt_quantum"] = samples.quantum
         elif key == "gain_range":
             if len(value) != 2 or not all(_is_number(v) for v in value):
                 raise ConfigError(f"{path}: design.gain_range must be [lo, hi], got {value!r}")

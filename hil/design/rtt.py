@@ -25,16 +25,20 @@ from pathlib import Path
 import numpy as np
 from scipy import optimize, special, stats
 
+from hil.delay import (
+    DEFAULT_DELAY_SPEC,
+    PAPER_TAU_MAX_QUANTILE,
+    PAPER_TAU_MAX_S,
+    PAPER_TAU_MIN_S,
+    PAPER_TAU_NOM_S,
+    GammaDelay,
+    parse_delay,
+)
 from hil.errors import ConfigError, DesignError
 
 #: The paper's RTT quantisation (the controller's communication period), s.
 QUANTUM = 0.01
-#: The default model when there are no samples: the paper's τ_nom = 0.03 s and τ_min = 0.01 s.
-DEFAULT_MEAN = 0.03
-DEFAULT_LOC = 0.01
-#: ... and the shape that puts the 99.9 % quantile at the paper's τ_max = 0.11 s.
-DEFAULT_TAU_MAX = 0.11
-DEFAULT_QUANTILE = 0.999
+DEFAULT_QUANTILE = PAPER_TAU_MAX_QUANTILE
 
 
 @dataclass(frozen=True)
@@ -92,14 +96,30 @@ class GammaFit:
         return d
 
 
-def default_model(mean: float = DEFAULT_MEAN, loc: float = DEFAULT_LOC,
-                  tau_max: float = DEFAULT_TAU_MAX,
-                  quantile: float = DEFAULT_QUANTILE) -> GammaFit:
-    """The model used without samples: mean and minimum fixed, shape from a quantile.
+def default_model() -> GammaFit:
+    """The model used without samples: the session's default delay model
+    (`hil.delay.DEFAULT_DELAY_SPEC`, the one every command shares)."""
+    return model_of_spec(DEFAULT_DELAY_SPEC)
 
-    With the defaults (mean 0.03 s, minimum 0.01 s, 99.9 % quantile at 0.11 s, all from the
-    paper) the shape is ≈ 1.730 and the scale ≈ 0.01156 s.
-    """
+
+def model_of_spec(spec: str, *, draws: int = 20_000, seed: int = 0) -> GammaFit:
+    """The RTT model of a delay spec (docs/delay-models.md): a shifted gamma as it is; any
+    other model by the fit the paper makes to measured RTTs, on `draws` seeded draws from it
+    (exact samples: quantum 0)."""
+    model = parse_delay(spec)
+    if isinstance(model, GammaDelay) and model.factor == 1.0 and not model.quantum:
+        return GammaFit(shape=model.shape, scale=model.scale, loc=model.loc,
+                        source=f"delay model {model.spec}")
+    x = np.asarray(model.sample(np.random.default_rng(seed), draws), dtype=float)
+    fit = fit_shifted_gamma(x, 0.0)
+    return GammaFit(**{**asdict(fit), "source": f"fit to {draws} draws of {model.spec}"})
+
+
+def shape_for(mean: float = PAPER_TAU_NOM_S, loc: float = PAPER_TAU_MIN_S,
+              tau_max: float = PAPER_TAU_MAX_S, quantile: float = PAPER_TAU_MAX_QUANTILE
+              ) -> float:
+    """The shape of the shifted gamma with this mean and minimum whose `quantile` is
+    `tau_max`: with the paper's numbers ≈ 1.7303 (the default model rounds it to 1.73)."""
     if not (0 <= loc < mean < tau_max):
         raise DesignError(f"need 0 <= loc < mean < tau_max, got {loc!r}, {mean!r}, {tau_max!r}")
     excess = mean - loc
@@ -107,9 +127,7 @@ def default_model(mean: float = DEFAULT_MEAN, loc: float = DEFAULT_LOC,
     def gap(shape: float) -> float:
         return float(stats.gamma.ppf(quantile, shape, scale=excess / shape)) - (tau_max - loc)
 
-    shape = optimize.brentq(gap, 1e-3, 1e4, xtol=1e-12)
-    return GammaFit(shape=shape, scale=excess / shape, loc=loc,
-                    source=f"default (mean {mean} s, min {loc} s, q{quantile} = {tau_max} s)")
+    return float(optimize.brentq(gap, 1e-3, 1e4, xtol=1e-12))
 
 
 def fit_shifted_gamma(samples: np.ndarray, quantum: float = QUANTUM,
@@ -169,8 +187,9 @@ def _fit_binned(x: np.ndarray, quantum: float, loc: float) -> tuple[float, float
     values, counts = _bins(x, quantum)
     if values.size < 3:
         raise DesignError(
-            f"RTT samples fall in only {values.size} quantisation step(s) of {quantum} s: "
-            "too few to fit a gamma distribution")
+            f"RTT samples fall in only {values.size} quantisation step(s) of {quantum} s "
+            f"(from {x.min():.6g} to {x.max():.6g} s): too few to fit a gamma distribution; "
+            "samples measured exactly (a recording's /link/rtt) take quantum 0")
     lo = np.maximum(values - quantum / 2 - loc, 0.0)
     hi = values + quantum / 2 - loc
 
@@ -202,22 +221,109 @@ def _ks_binned(x: np.ndarray, quantum: float, loc: float, shape: float,
     return d, float(stats.kstwo.sf(d, x.size))
 
 
-def load_rtt_csv(path: str | Path) -> np.ndarray:
-    """RTT samples from a CSV file: the first column, in seconds; a header line is optional."""
+@dataclass(frozen=True)
+class RttSamples:
+    """RTT samples read from a file, with what the file says about them.
+
+    Attributes
+    ----------
+    values : ndarray
+        RTTs in seconds.
+    quantum : float or None
+        Their quantisation when the source knows it: 0 for a recording's /link/rtt (the plant
+        stamps both ends on its own clock, so they are exact), None for a plain CSV (the caller
+        assumes the paper's 0.01 s).
+    source : str
+        Where they came from, for the design report.
+    """
+
+    values: np.ndarray
+    quantum: float | None
+    source: str
+
+
+#: The CSV column `hil replay --csv` writes the RTTs into (link_rtt.csv).
+RTT_COLUMN = "rtt_s"
+
+
+def load_rtt_samples(path: str | Path) -> RttSamples:
+    """RTT samples from a recording or a CSV file.
+
+    - a ``.mcap`` recording, or a session directory holding some: the /link/rtt topic;
+    - a directory of `hil replay --csv` output: its ``link_rtt.csv``;
+    - a CSV file: the ``rtt_s`` column when the header names one (as `hil replay --csv`
+      writes it), else the first column; a header line is optional. Only the export of a
+      recording (``stamp_ns`` and ``rtt_s`` columns) says its samples are exact.
+
+    Raises
+    ------
+    ConfigError
+        A path that holds none of these, an unreadable file, no samples, or values that are
+        not round-trip times in seconds.
+    """
+    p = Path(path)
+    if p.is_dir():
+        if sorted(p.glob("*.mcap")):
+            return _from_recordings(sorted(p.glob("*.mcap")), f"recordings in {p}")
+        if (p / "link_rtt.csv").is_file():
+            return load_rtt_samples(p / "link_rtt.csv")
+        raise ConfigError(f"{p}: neither MCAP recordings nor a link_rtt.csv (hil replay --csv)")
+    if p.suffix == ".mcap":
+        return _from_recordings([p], str(p))
+    values, column, exported = _read_csv(p)
+    return RttSamples(values, 0.0 if exported else None,
+                      f"{values.size} samples from {p}" + (f" ({column})" if column else ""))
+
+
+def _from_recordings(paths: list[Path], where: str) -> RttSamples:
+    from hil.errors import RecordingError
+    from hil.recording.read import read_tables
+
+    parts = []
     try:
-        text = Path(path).read_text()
+        for path in paths:
+            tab = read_tables(path, "/link/rtt").get("/link/rtt")
+            if tab is not None and "rtt_s" in tab.columns:  # only the plant records RTTs
+                parts.append(np.asarray(tab["rtt_s"], dtype=float))
+    except RecordingError as exc:
+        raise ConfigError(str(exc)) from None
+    values = np.concatenate(parts) if parts else np.empty(0)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        raise ConfigError(f"{where}: no /link/rtt samples (the plant records them)")
+    return RttSamples(values, 0.0, f"{values.size} samples of /link/rtt from {where}")
+
+
+def _read_csv(path: Path) -> tuple[np.ndarray, str, bool]:
+    """The samples, the name of the column they came from ("" for the first, unnamed), and
+    whether the file is `hil replay --csv`'s export of /link/rtt (its stamp_ns and rtt_s
+    columns: the plant's exact RTTs)."""
+    try:
+        text = path.read_text()
     except OSError as exc:
         raise ConfigError(f"cannot read RTT samples {path}: {exc}") from None
-    out: list[float] = []
+    column, name, exported, out = 0, "", False, []
     for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
         if not row or not row[0].strip():
             continue
+        cell = row[column].strip() if column < len(row) else ""
         try:
-            out.append(float(row[0]))
+            out.append(float(cell))
         except ValueError:
-            if lineno == 1 and not out:
-                continue  # a header
-            raise ConfigError(f"{path}:{lineno}: not a number of seconds: {row[0]!r}") from None
+            if not out and not name and lineno == 1:  # a header
+                header = [h.strip() for h in row]
+                if RTT_COLUMN in header:
+                    column, name = header.index(RTT_COLUMN), RTT_COLUMN
+                    exported = "stamp_ns" in header
+                continue
+            raise ConfigError(f"{path}:{lineno}: not a number of seconds in column "
+                              f"{column + 1}: {cell!r}") from None
     if not out:
         raise ConfigError(f"{path}: no RTT samples")
-    return np.asarray(out)
+    values = np.asarray(out)
+    if not np.all(np.isfinite(values)) or values.min() < 0 or values.max() > 60:
+        raise ConfigError(
+            f"{path}: column {column + 1} holds values from {values.min():.6g} to "
+            f"{values.max():.6g}, not round-trip times in seconds (give a one-column CSV, or "
+            f"one with an {RTT_COLUMN} column as `hil replay --csv` writes link_rtt.csv)")
+    return values, name, exported

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from hil.delay import PAPER_TAU_MAX_S
 from hil.design.controller import DEFAULT_N, IDEAL, PidForm
 from hil.design.discrete import discrete_loop_ms
 from hil.design.loop import Loop
@@ -35,7 +36,7 @@ from hil.hydraulics.params import HydraulicParams
 from hil.law import ControllerConfig
 
 #: The paper's claim to check: robust stability up to τ_max = 0.11 s.
-PAPER_TAU_MAX = 0.11
+PAPER_TAU_MAX = PAPER_TAU_MAX_S
 #: The paper's gain deviation (±71.37 %): the gain range of a plant given as a transfer function.
 PAPER_DEV_K = 0.7137
 
