@@ -216,11 +216,13 @@ class PlantNode:
         clock, stats, gate = self.clock, self.stats, self.gate
         mono = clock.monotonic_ns
         woke = t.woke_ns
+        self._receive(woke)
+        # after receiving: a TCP candidate is admitted inside recv, and the new peer's first
+        # frame must be our HELLO, not this tick's STATE (P-26)
         peers = self.link.peers
-        if peers != self._peer_epoch:  # a new peer: our HELLO goes before its first STATE
+        if peers != self._peer_epoch:
             self._peer_epoch = peers
             self._hello()
-        self._receive(woke)
         t_received = mono()
         seq = wire.next_seq(self._seq)
         tripped, released = gate.expire(t_received, seq)

@@ -34,6 +34,7 @@ import sys
 import time
 from typing import Any, ClassVar
 
+from hil import wire
 from hil.errors import ConfigError, TransportError
 from hil.recording.ring import FRAME_SLOT, FrameReader, FrameWriter, RingFile
 from hil.transport.base import Link, LinkCounters
@@ -224,6 +225,7 @@ def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
     orphaned = False
     going = False
     next_check = 0.0
+    peer = [link.peers, False]  # the peers seen, and whether the newest awaits our HELLO
     try:
         while not rf.closed:
             try:
@@ -232,12 +234,14 @@ def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
                 pass
             while b"\n" in control:
                 line, control = control.split(b"\n", 1)
-                going = _apply(link, json.loads(line)) or going
+                message = json.loads(line)
+                if "drop_peer" in message:  # what the caller sent before it goes first
+                    _send_out(link, out, peer)
+                going = _apply(link, message) or going
             if not going:
                 time.sleep(poll_s)
                 continue
-            while (frame := out.take()) is not None:
-                link.send(bytes(frame))
+            _send_out(link, out, peer)
             if int(w[rf.user(_U_VOUCH)]) != vouched:
                 vouched = int(w[rf.user(_U_VOUCH)])
                 link.vouch()
@@ -258,6 +262,22 @@ def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
         link.close()
         rf.unlink() if orphaned else rf.close()
     return 0
+
+
+def _send_out(link: Link, out: FrameReader, peer: list[Any]) -> None:
+    """Send what the caller wrote. A new peer hears nothing before the caller's HELLO (P-26):
+    the STATEs the caller wrote before it saw the peer are dropped."""
+    while (frame := out.take()) is not None:
+        if link.peers != peer[0]:
+            peer[0], peer[1] = link.peers, True
+        ftype = frame[3]
+        # no STATE to a peer awaiting the HELLO, nor to none (a TCP client's `send` would
+        # connect for it, and the new peer would hear it first)
+        if ftype == wire.FrameType.STATE and (peer[1] or not link.connected):
+            link.counters.dropped += 1
+            continue
+        peer[1] = peer[1] and ftype != wire.FrameType.HELLO
+        link.send(bytes(frame))
 
 
 def _apply(link: Link, message: dict[str, Any]) -> bool:
