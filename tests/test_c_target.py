@@ -892,6 +892,27 @@ def _probe_period(plant: Plant, peers: list[Peer]) -> bool:
     return float(np.median(np.diff(stamps))) < 1.5 * announced  # 0.5 ms, not 1 ms
 
 
+def _probe_apply(plant: Plant, peers: list[Peer]) -> bool:
+    peer, st = _admitted(plant, peers)
+    t = peer.send(peer.command(st[-1], 0.4))
+    shown = [s for s in peer.states(20, after_ns=t) if s.applied_seq == 1]
+    return len(shown) > 5 and all(s.valve_applied == 0.4 for s in shown[1:])  # held
+
+
+def _probe_lapse(plant: Plant, peers: list[Peer]) -> bool:
+    peer, st = _admitted(plant, peers)
+    assert _takes(peer, peer.command(st[-1], 0.1, cid=0xA))
+    return any(s.owner == 0 for s in peer.states(600))  # 0.3 s: --owner-lapse 0.1
+
+
+def _oversized(peer: Peer, echo: wire.State) -> bytes:
+    """A COMMAND with 8 bytes more than its type's size, the length field saying so."""
+    data = peer.command(echo, 0.5)
+    body = bytearray(data[:-20]) + bytes(8)
+    body[4:6] = struct.pack("<H", len(body) + 20)
+    return reseal(bytes(body) + bytes(20), KEY)
+
+
 PROBES: dict[str, tuple[tuple[str, ...], Probe, str | None]] = {
     # rule: (plant options, probe, the rejection reason counted when the rule holds)
     "crc": ((), _probe_damaged(_flip_crc), "crc"),
@@ -914,6 +935,11 @@ PROBES: dict[str, tuple[tuple[str, ...], Probe, str | None]] = {
     "framing": ((), _probe_framing, "garbage"),
     "hello": ((), _probe_hello, None),
     "period": ((), _probe_period, None),
+    "apply": ((), _probe_apply, None),
+    "lapse": (("--watchdog", "0.05", "--owner-lapse", "0.1"), _probe_lapse, None),
+    "size": ((), _probe_damaged(_oversized), "size"),
+    "flags": ((), _probe_damaged(lambda p, e: patch(p.command(e, 0.5), COMMAND, "flags",
+                                                    struct.pack("<H", 5), KEY)), "flags"),
 }
 
 

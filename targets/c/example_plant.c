@@ -67,11 +67,13 @@ enum {
     BRK_CRC = 1 << 0, BRK_AUTH = 1 << 1, BRK_SESSION = 1 << 2, BRK_FORGED_ECHO = 1 << 3,
     BRK_STALE_ECHO = 1 << 4, BRK_OWNER = 1 << 5, BRK_EARLY_CLAIM = 1 << 6, BRK_SEQ = 1 << 7,
     BRK_VALUE = 1 << 8, BRK_VERSION = 1 << 9, BRK_WATCHDOG = 1 << 10, BRK_ADMISSION = 1 << 11,
-    BRK_FRAMING = 1 << 12, BRK_HELLO = 1 << 13, BRK_PERIOD = 1 << 14
+    BRK_FRAMING = 1 << 12, BRK_HELLO = 1 << 13, BRK_PERIOD = 1 << 14, BRK_APPLY = 1 << 15,
+    BRK_LAPSE = 1 << 16, BRK_SIZE = 1 << 17, BRK_FLAGS = 1 << 18
 };
 static const char *const break_names[] = {
     "crc", "auth", "session", "forged-echo", "stale-echo", "owner", "early-claim", "seq",
-    "value", "version", "watchdog", "admission", "framing", "hello", "period"};
+    "value", "version", "watchdog", "admission", "framing", "hello", "period", "apply", "lapse",
+    "size", "flags"};
 #define N_BREAKS ((int)(sizeof break_names / sizeof break_names[0]))
 
 /* --- rejection reasons: hil.wire's, then the plant's ------------------------------------- */
@@ -401,17 +403,21 @@ static hil_decode_opts_t decode_opts(const plant_t *p)
     o.key_len = p->opt.key_len;
     o.verify = p->opt.key_len && !broken(p, BRK_AUTH);
     o.lax = (broken(p, BRK_CRC) ? HIL_LAX_CRC : 0u) | (broken(p, BRK_VERSION) ? HIL_LAX_VERSION : 0u)
-            | (broken(p, BRK_VALUE) ? HIL_LAX_VALUE_U : 0u);
+            | (broken(p, BRK_VALUE) ? HIL_LAX_VALUE_U : 0u) | (broken(p, BRK_SIZE) ? HIL_LAX_SIZE : 0u)
+            | (broken(p, BRK_FLAGS) ? HIL_LAX_FLAGS : 0u);
     return o;
 }
 
 /* Proof of key: a valid tag (with a key), else a frame that decodes or speaks another
- * version (which is answered and closed once admitted). Failures are counted by reason. */
+ * version (which is answered and closed once admitted). Failures are counted by reason.
+ * (The admission test keeps the tag check with --break auth, so that switch breaks P-14
+ * alone; --break admission is P-27's.) */
 static int proves(plant_t *p, const uint8_t *d, size_t n)
 {
     hil_decode_opts_t o = decode_opts(p);
     hil_frame_t fr;
     int r;
+    o.verify = p->opt.key_len != 0;  /* --break auth is the peer's commands only */
     if (o.verify && hil_authentic(d, n, o.key, o.key_len))
         return 1;
     r = hil_decode(d, n, &o, &fr);
@@ -536,7 +542,10 @@ static void take_peer_frame(plant_t *p, conn_t *c, const uint8_t *d, size_t n,
         return;
     }
     switch (fr.type) {
-    case HIL_TYPE_HELLO: send_hello(p, c); break;  /* the answer names our session */
+    case HIL_TYPE_HELLO:  /* the answer names our session; never to another plant */
+        if (fr.f.hello.role == HIL_ROLE_CONTROLLER)
+            send_hello(p, c);
+        break;
     case HIL_TYPE_COMMAND: take_command(p, c, &fr.f.command, read_wall, now); break;
     default: reject(p, R_UNEXPECTED_TYPE); break;
     }
@@ -927,7 +936,7 @@ static void tick(plant_t *p, int64_t now, int64_t now_wall, int64_t dt_ns)
         }
         p->u = 0.0;  /* the valve's safe state; the owner is kept */
     }
-    if (p->owner && now - p->last_accept_ns > lapse_ns) {
+    if (p->owner && now - p->last_accept_ns > lapse_ns && !broken(p, BRK_LAPSE)) {
         say("owner_released: controller %08lx lapsed", (unsigned long)p->owner);
         p->owner = 0;
         p->released = 1;
@@ -935,6 +944,8 @@ static void tick(plant_t *p, int64_t now, int64_t now_wall, int64_t dt_ns)
     }
     send_state(p, now_wall);
     integrate(p, dt_ns);
+    if (broken(p, BRK_APPLY))
+        p->u = 0.0;  /* no zero-order hold: a command moves the valve for its own tick only */
 }
 
 /* --- start-up and the loop --------------------------------------------------------------- */

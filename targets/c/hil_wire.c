@@ -592,14 +592,18 @@ int hil_decode(const uint8_t *d, size_t n, const hil_decode_opts_t *opts, hil_fr
     size = size_of_type(out->type);
     if (size == 0)
         return HIL_ERR_TYPE;
-    if (n != size || get_u16(d + OFF(hil_header_t, length)) != size)
+    if (opts->lax & HIL_LAX_SIZE) {
+        if (n < size || get_u16(d + OFF(hil_header_t, length)) != n)
+            return HIL_ERR_SIZE;
+    } else if (n != size || get_u16(d + OFF(hil_header_t, length)) != size) {
         return HIL_ERR_SIZE;
+    }
     get_trailer(d, n, tag, &crc);
     if (hil_crc32(d, n - 4) != crc && !(opts->lax & HIL_LAX_CRC))
         return HIL_ERR_CRC;
     unpack(d, n, out);
     flags = out->f.header.flags;
-    if (flags & ~(unsigned)HIL_FLAG_AUTH)
+    if (flags & ~(unsigned)HIL_FLAG_AUTH && !(opts->lax & HIL_LAX_FLAGS))
         return HIL_ERR_FLAGS;
     if (opts->verify) {
         uint8_t want[HIL_TAG_SIZE];

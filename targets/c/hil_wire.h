@@ -175,6 +175,8 @@ int hil_encode_hello(const hil_hello_t *h, const uint8_t *key, size_t key_len,
 #define HIL_LAX_CRC 0x1u      /* do not check the CRC */
 #define HIL_LAX_VERSION 0x2u  /* decode any version as v1 */
 #define HIL_LAX_VALUE_U 0x4u  /* accept any COMMAND u (non-finite, out of range) */
+#define HIL_LAX_SIZE 0x8u     /* accept a frame longer than its type's size (the rest ignored) */
+#define HIL_LAX_FLAGS 0x10u   /* ignore unknown flag bits */
 
 typedef struct {
     const uint8_t *key;  /* NULL: no key */
