@@ -189,7 +189,9 @@ class ControllerNode:
         self.stats.lateness.add(lateness_ns)
         sample = self._sample
         now = self.clock.monotonic_ns()
-        if sample is None or now - self._sample_ns > self.stale_ns:
+        # no peer: nothing to send to (and a TCP client's send would connect for it, so that
+        # the new connection heard a COMMAND before our HELLO, P-28)
+        if sample is None or now - self._sample_ns > self.stale_ns or not self.link.connected:
             self.stats.held += 1
             return
         fresh = sample.seq != self._used_seq
@@ -236,11 +238,18 @@ class ControllerNode:
                                   role=wire.ROLE_CONTROLLER, period_ns=period,
                                   nonce=random.getrandbits(64)).encode(self.key))
 
+    def _greet(self, peers: int) -> int:
+        """Our HELLO on every new connection of the link, before anything else on it (P-28):
+        called after each receive (a TCP connection completes inside it) and before the step
+        that could send a COMMAND. Returns the peer count greeted."""
+        if self.link.peers != peers and self.link.connected:
+            self.hello()
+            return self.link.peers
+        return peers
+
     def _run(self, duration_s: float, on_status: Any, status_ns: int) -> ControllerStats:
         clock = self.clock
-        connected = self.link.connected
-        if connected:
-            self.hello()
+        peers = self._greet(-1)
         end = None if duration_s <= 0 else clock.monotonic_ns() + int(duration_s * 1e9)
         next_status = clock.monotonic_ns() + status_ns
         ticker = Ticker(int(round(self.config.period_s * 1e9)), clock) \
@@ -248,16 +257,18 @@ class ControllerNode:
         while not self._stop and (end is None or clock.monotonic_ns() < end):
             if ticker is not None:
                 tick = ticker.wait()
-                self._take(self.link.recv_latest())
+                data = self.link.recv_latest()
+                peers = self._greet(peers)
+                self._take(data)
                 self.step(tick.lateness_ns)
-            elif self._take(self.link.recv(0.05)):  # every sample: wait for one, newest only
-                while self._take(self.link.recv(0)):
-                    pass
-                self.step()
-            if self.link.connected != connected:
-                connected = not connected
-                if connected:
-                    self.hello()  # on every (re)connection: a HELLO sent before it is lost
+            else:  # every sample: wait for one, newest only
+                data = self.link.recv(0.05)
+                peers = self._greet(peers)
+                if self._take(data):
+                    while self._take(self.link.recv(0)):
+                        pass
+                    peers = self._greet(peers)
+                    self.step()
             if clock.monotonic_ns() >= next_status:
                 next_status += status_ns
                 if on_status is not None:
