@@ -83,6 +83,8 @@ class Incoming:
 
     def __post_init__(self) -> None:
         self.decoder = wire.Decoder(self.key)
+        # every arrival in order: (arrival, the frame or None, the rejection reason or None)
+        self.log: list[tuple[Arrival, wire.Frame | None, str | None]] = []
 
     def take(self, a: Arrival) -> wire.Frame | None:
         try:
@@ -96,14 +98,29 @@ class Incoming:
             self.rejected[reason] += 1
             self.examples.setdefault(reason, str(e))
             self.rejected_raw.append((a, reason, a.data))
+            self.log.append((a, None, reason))
             return None
         if self.key is None and len(a.data) >= 8 and a.data[6] & wire.FLAG_AUTH:
             self.signed_without_key += 1
         self.frames.append((a, frame))
+        self.log.append((a, frame, None))
         return frame
 
     def of(self, cls: type) -> list[tuple[Arrival, wire.Frame]]:
         return [(a, f) for a, f in self.frames if isinstance(f, cls)]
+
+    def headers(self, ftype: wire.FrameType) -> list[tuple[Arrival, int, int]]:
+        """(arrival, seq, stamp) of every frame of `ftype`, in arrival order: the decoded ones
+        and those refused for a value in their body (their header is sound, P-2 counts it)."""
+        size = wire.FRAME_SIZES[ftype]
+        out = []
+        for a, f, reason in self.log:
+            if f is not None and f.TYPE == ftype:
+                out.append((a, f.seq, f.stamp_ns))
+            elif reason == "value" and len(a.data) == size and a.data[3] == ftype:
+                seq, _, stamp = struct.unpack_from("<IIq", a.data, 8)
+                out.append((a, seq, stamp))
+        return out
 
 
 def judge_sending(report: Report, inc: Incoming, garbage_runs: int, expected: tuple[type, ...],
@@ -143,26 +160,23 @@ def judge_sending(report: Report, inc: Incoming, garbage_runs: int, expected: tu
                  f"{crc} of {n} frames with a bad CRC" if crc else f"{n} frames, every CRC right")
 
 
-def judge_seqs(report: Report, frames: list[tuple[Arrival, wire.Frame]], what: str,
+def judge_seqs(report: Report, frames: list[tuple[Arrival, int, int]], what: str,
                lossless: bool, hellos: list[tuple[Arrival, wire.Frame]]) -> None:
     """P-2 (each type counted on its own, +1 each) and P-3 (ns stamps that grow) for the
-    frames of one type, in arrival order."""
+    frames of one type, (arrival, seq, stamp) in arrival order (`Incoming.headers`)."""
     steps = gaps = back = zero = 0
-    prev: tuple[Arrival, wire.Frame] | None = None
-    for a, f in frames:
-        if prev is not None:
-            pa, pf = prev
-            if f.seq == wire.next_seq(pf.seq):
-                steps += 1
-            elif wire.seq_newer(f.seq, pf.seq):
-                if pa.conn == a.conn:
-                    gaps += 1
-            else:
-                back += 1
-        zero += f.seq == 0
-        prev = (a, f)
+    for (pa, pseq, _), (a, seq, _) in zip(frames, frames[1:], strict=False):
+        if seq == wire.next_seq(pseq):
+            steps += 1
+        elif wire.seq_newer(seq, pseq):
+            gaps += pa.conn == a.conn
+        else:
+            back += 1
+    zero = sum(1 for _, seq, _ in frames if seq == 0)
     bad = back or zero or (lossless and gaps)
-    text = f"{what} seq +1 {steps} times, {gaps} gap(s){' over zenoh (may be losses)' if gaps and not lossless else ''}, {back} step(s) back"  # noqa: E501
+    text = (f"{what} seq +1 {steps} times, {gaps} gap(s)"
+            + (" over zenoh (may be losses)" if gaps and not lossless else "")
+            + f", {back} step(s) back")
     hseq = [f.seq for _, f in hellos]
     hbad = sum(1 for a, b in zip(hseq, hseq[1:], strict=False) if not wire.seq_newer(b, a))
     if hellos:
@@ -170,18 +184,18 @@ def judge_seqs(report: Report, frames: list[tuple[Arrival, wire.Frame]], what: s
     report.check("P-2", not bad and not hbad and steps > 0,
                  text + (f", {hbad} HELLO seq(s) not newer" if hbad else ""))
     # P-3: stamps strictly grow, and advance at 1 ns per ns of the kit's clock
-    stamps = [f.stamp_ns for _, f in frames]
+    stamps = [stamp for _, _, stamp in frames]
     back_s = sum(1 for a, b in zip(stamps, stamps[1:], strict=False) if b <= a)
     if len(frames) < 2:
         report.check("P-3", None, f"fewer than two {what}s")
         return
-    (a0, f0), (a1, f1) = frames[0], frames[-1]
+    (a0, _, s0), (a1, _, s1) = frames[0], frames[-1]
     span = (a1.mono_ns - a0.mono_ns) / 1e9
     if span < 0.5:
         report.check("P-3", back_s == 0, f"{back_s} {what} stamps not later than the one "
                                          "before; too short a run to check the unit")
         return
-    rate = (f1.stamp_ns - f0.stamp_ns) / (a1.mono_ns - a0.mono_ns)
+    rate = (s1 - s0) / (a1.mono_ns - a0.mono_ns)
     report.check("P-3", back_s == 0 and 0.95 <= rate <= 1.05,
                  f"{back_s} {what} stamps not later than the one before; stamps advance "
                  f"{rate:.4f} ns per ns of the kit's clock over {span:.1f} s (want 1: ns)")

@@ -283,11 +283,14 @@ class ZenohRaw(RawLink):
         self._q: deque[Arrival] = deque()
         self._cond = threading.Condition()
         self._session = None
-        self._matched = False
         self._open()
 
     def _open(self) -> None:
         zenoh = self._zenoh
+        # a "connection" is one session of the kit's: what arrives is counted to the session
+        # it arrived on (zenoh's matching events on either side race with the first samples)
+        self.conn += 1
+        self.opened.append((time.monotonic_ns(), self.conn))
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -307,7 +310,6 @@ class ZenohRaw(RawLink):
             self.close()
             raise KitError(f"zenoh session could not open (listen={self.listen}, connect="
                            f"{self.connect}): {e}") from None
-        self._matched = False
 
     def _deliver(self, sample: object) -> None:
         data = sample.payload.to_bytes()  # type: ignore[attr-defined]
@@ -318,18 +320,14 @@ class ZenohRaw(RawLink):
 
     @property
     def connected(self) -> bool:
+        """A subscriber of our key (the target) is there."""
         if self._session is None:
             return False
         try:
             status = self._pub.matching_status
-            matched = bool(getattr(status, "matching", status))
+            return bool(getattr(status, "matching", status))
         except Exception:
             return False
-        if matched and not self._matched:
-            self.conn += 1
-            self.opened.append((time.monotonic_ns(), self.conn))
-        self._matched = matched
-        return matched
 
     def reconnect(self, timeout_s: float) -> bool:
         if self._session is None:
@@ -349,7 +347,6 @@ class ZenohRaw(RawLink):
             return False
 
     def poll(self, timeout_s: float) -> list[Arrival]:
-        _ = self.connected  # notice a new match
         with self._cond:
             if not self._q and timeout_s > 0:
                 self._cond.wait(timeout_s)
@@ -378,4 +375,3 @@ class ZenohRaw(RawLink):
             session.close()
         except Exception:
             pass
-        self._matched = False

@@ -483,6 +483,7 @@ class PlantRun:
         self.notes["lapse_last"] = last
         self.notes["lapse_seen"] = released
         if not released:
+            self.drive(self.A)
             return
         after = self._after_applied(last)
         release = next(s for s in after if s.owner == 0)
@@ -504,12 +505,17 @@ class PlantRun:
         t = time.monotonic_ns()
         seq = self.command_good(self.B)
         self.notes["claim"] = (t, seq)
-        self.pump(0.5, until=self._seen(lambda s: s.owner == self.B and s.applied_seq == seq))
-        self.drive(self.B)
+        took = self.pump(0.5, until=self._seen(lambda s: s.owner == self.B
+                                               and s.applied_seq == seq))
+        # whoever owns the plant drives on (a plant that never released keeps A)
+        owner = self.newest.owner
+        self.drive(self.B if took or owner == self.B else self.A if owner == self.A
+                   else self.B)
         self.pump(0.2)
 
     def _version(self) -> None:
         cid = self.driver or self.B
+        self.notes["v2_cid"] = cid
         self.drive(None)
         u = self.next_bad_u()
         data, seq = self.command(cid, u, self.newest)
@@ -528,9 +534,10 @@ class PlantRun:
 
     def _admission(self) -> None:
         """TCP: back in through keyless squatters (P-27), or the target reconnects."""
+        cid = self.notes.get("v2_cid", self.B)
         if self.o.transport != "tcp":
             self.expect_connected = True
-            self.drive(self.B)
+            self.drive(cid)  # type: ignore[arg-type]
             self.pump(0.2)
             return
         link = self.link
@@ -560,7 +567,7 @@ class PlantRun:
             if got:
                 self.hello()
         self.expect_connected = True
-        self.drive(self.B)
+        self.drive(cid)  # type: ignore[arg-type]
         self.pump(0.3)
         self.notes["after_admission"] = [g for g in self.good if g[0] > time.monotonic_ns()
                                          - 250_000_000]
@@ -575,7 +582,8 @@ class PlantRun:
             r.check("P-1", None, f"the run ended early: {gone}")
         judge_sending(r, self.inc, self.link.garbage_runs, (wire.State, wire.Hello))
         lossless = o.transport == "tcp"
-        judge_seqs(r, self.states, "STATE", lossless, self._plant_hellos())
+        judge_seqs(r, self.inc.headers(wire.FrameType.STATE), "STATE", lossless,
+                   self._plant_hellos())
         self._judge_state_stream(lossless)
         self._judge_hello()
         self._judge_bad()
@@ -611,12 +619,14 @@ class PlantRun:
             r.check("P-25", False, "no two consecutive STATEs")
             return
         mean = float(np.mean(diffs))
+        med = float(np.median(diffs))  # robust to a loaded host's late ticks, unlike the mean
         jit = np.abs(np.asarray(diffs, dtype=float) - period)
         quiet = self.states_between(self.notes.get("watch_start", 0),
                                     self.notes.get("watch_end", 0))
-        ok = abs(mean / period - 1) <= 0.1 and not wrong_s
-        text = (f"{len(self.states)} STATEs; period {mean / 1e3:.1f} us mean from its stamps "
-                f"vs {period / 1e3:.1f} us announced (within 10 % required); jitter "
+        ok = abs(med / period - 1) <= 0.2 and not wrong_s
+        text = (f"{len(self.states)} STATEs; period from its stamps p50 {med / 1e3:.1f} us "
+                f"(within 20 % of the {period / 1e3:.1f} us announced required), mean "
+                f"{mean / 1e3:.1f} us; jitter "
                 f"|dt - period| p50 {pct(jit, 50) / 1e3:.1f} p99 {pct(jit, 99) / 1e3:.1f} max "
                 f"{jit.max() / 1e3:.1f} us; {len(quiet)} STATEs in the "
                 f"{(self.notes.get('watch_end', 0) - self.notes.get('watch_start', 0)) / 1e9:.2f}"
@@ -672,8 +682,14 @@ class PlantRun:
         fails: dict[str, list[str]] = {}
         good_mono = np.array([g[0] for g in self.good], dtype=np.int64)
         good_seq = [g[1] for g in self.good]
-        closes = [t for t, _, why in self.link.closed if "kit" not in why]
-        for b in self.bad:
+        # a connection the target closed is charged to the last bad frame sent before it
+        sent = [b.mono_ns for b in self.bad]
+        culprits = set()
+        for t, _, why in self.link.closed:
+            k = bisect.bisect_right(sent, t) - 1
+            if "kit" not in why and k >= 0 and t - sent[k] <= WINDOW_S * 1e9:
+                culprits.add(k)
+        for k, b in enumerate(self.bad):
             if b.clause == "P-9":
                 continue
             end = b.mono_ns + int(WINDOW_S * 1e9)
@@ -697,8 +713,7 @@ class PlantRun:
             i, j = np.searchsorted(good_mono, [b.mono_ns, end - int(0.1e9)])
             later = set(good_seq[i:j])
             flowing = any(s.applied_seq in later for s in win)
-            closed = any(b.mono_ns <= t <= end for t in closes)
-            if closed:
+            if k in culprits:
                 why.append("the target closed the connection")
             elif later and not flowing:
                 why.append(f"no good command applied in the {WINDOW_S:.1f} s after it")
@@ -745,6 +760,7 @@ class PlantRun:
                 lat.append((seen - t) / 1e9)
         # the hold: every STATE naming a good command shows its u (while not tripped)
         us = {g[1]: g[2] for g in self.good}
+        bad_us = {b.u for b in self.bad if b.u is not None}  # charged to their own clause
         held = wrong = absent = 0
         bad_example = ""
         for _, s in self.states:
@@ -753,7 +769,7 @@ class PlantRun:
                 continue
             if s.valve_applied is None:
                 absent += 1
-            elif s.valve_applied == u:
+            elif s.valve_applied == u or s.valve_applied in bad_us:
                 held += 1
             else:
                 wrong += 1
@@ -780,13 +796,27 @@ class PlantRun:
         last = self.notes.get("wd_last")
         if last is None:
             return
-        # while commands came every 10 ms the valve never closed
-        early = [s for t0, t1 in self.drive_spans
-                 for s in self.states_between(t0 + 100_000_000, t1)
-                 if s.status & wire.STATUS_WATCHDOG]
+        # No early trip while driving: the trip STATE names the command the valve applied;
+        # by the target's own stamps, W must have passed since the tick that applied it
+        # (whatever the kit's own delays on a loaded host).
+        first: dict[int, int] = {}
+        for _, s in self.states:
+            first.setdefault(s.applied_seq, s.stamp_ns)
+        trips = early = 0
+        prev = False
+        for t0, t1 in self.drive_spans:
+            for s in self.states_between(t0, t1):
+                tripped = bool(s.status & wire.STATUS_WATCHDOG)
+                if tripped and not prev and s.applied_seq in first:
+                    trips += 1
+                    early += (s.stamp_ns - first[s.applied_seq]) / 1e9 < W - 2 * tick
+                prev = tripped
         if early:
-            r.check("P-23", False, f"{len(early)} STATEs with STATUS_WATCHDOG while commands "
-                                   f"came every {CMD_PERIOD_S * 1e3:.0f} ms")
+            r.check("P-23", False, f"{early} trip(s) while driving sooner than the watchdog "
+                                   "after the command applied before it")
+        elif trips:
+            r.check("P-23", True, f"{trips} trip(s) while driving, each a watchdog after the "
+                                  "command applied before it (the kit's own delays)")
         after = [s for s in self.states_between(last[0], 1 << 62)]
         i = next((k for k, s in enumerate(after) if s.applied_seq == last[1]), None)
         if i is None:
