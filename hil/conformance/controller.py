@@ -485,7 +485,10 @@ class ControllerRun:
         ok: dict[str, list[str]] = {}
         sent = [b.mono_ns for b in self.bad]
         culprits = set()
-        for t, _, why in self.link.closed:
+        last_conn = max((c for _, c in self.link.opened), default=0)
+        for t, conn, why in self.link.closed:
+            if self.notes.get("gone") and conn == last_conn:
+                continue  # the target went for good: no frame of ours is to blame
             k = bisect.bisect_right(sent, t) - 1
             if "kit" not in why and k >= 0 and t - sent[k] <= WINDOW_S * 1e9:
                 culprits.add(k)

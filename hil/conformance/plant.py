@@ -685,7 +685,10 @@ class PlantRun:
         # a connection the target closed is charged to the last bad frame sent before it
         sent = [b.mono_ns for b in self.bad]
         culprits = set()
-        for t, _, why in self.link.closed:
+        last_conn = max((c for _, c in self.link.opened), default=0)
+        for t, conn, why in self.link.closed:
+            if self.notes.get("gone") and conn == last_conn:
+                continue  # the target went for good: no frame of ours is to blame
             k = bisect.bisect_right(sent, t) - 1
             if "kit" not in why and k >= 0 and t - sent[k] <= WINDOW_S * 1e9:
                 culprits.add(k)
@@ -803,9 +806,10 @@ class PlantRun:
         for _, s in self.states:
             first.setdefault(s.applied_seq, s.stamp_ns)
         trips = early = 0
-        prev = False
         for t0, t1 in self.drive_spans:
-            for s in self.states_between(t0, t1):
+            span = self.states_between(t0, t1)
+            prev = bool(span and span[0].status & wire.STATUS_WATCHDOG)  # tripped before it
+            for s in span:
                 tripped = bool(s.status & wire.STATUS_WATCHDOG)
                 if tripped and not prev and s.applied_seq in first:
                     trips += 1
