@@ -258,7 +258,13 @@ def test_controller_node_conforms(side: str, stop: list[subprocess.Popen[str]]) 
     rc, report, text = kit("controller", "--transport", transport, "--listen", ep, "--prefix",
                            f"c{port}", *track)
     assert_conforms(rc, report, text, "P-9", "P-28", "P-29", "P-30", "P-31", "P-32")
-    assert "tracking: the cylinder at 0.1" in text
+    # the kit's cylinder followed the controller to the set-point (the evidence, from the JSON:
+    # the table folds it at any word)
+    p29 = next(r for r in report["rows"] if r["clause"] == "P-29")
+    tracking = [c for c in p29["checks"] if c["text"].startswith("tracking:")]
+    assert len(tracking) == 1 and tracking[0]["ok"], p29
+    position = float(re.match(r"tracking: the cylinder at (\S+) m", tracking[0]["text"])[1])
+    assert abs(position - 0.1) <= 0.005, tracking[0]["text"]  # the kit's default tolerance
 
 
 BROKEN_CONTROLLERS = {"no-hello": "P-28", "echo-stamp": "P-29", "changing-id": "P-29",

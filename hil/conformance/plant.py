@@ -40,6 +40,7 @@ from hil.conformance.report import Report
 
 CMD_PERIOD_S = 0.01   # the kit's command period (the paper's controller)
 WINDOW_S = 0.3        # how long after a bad frame the valve is watched
+BAD_QUIET_S = 0.005  # 10 ticks of the 2 kHz plant, a tenth of the fastest watchdog
 BAD_EVERY_S = 0.04
 
 
@@ -194,6 +195,9 @@ class PlantRun:
                  cid: int, regress: bool = False) -> None:
         self.bad.append(Sent(kind, clause, time.monotonic_ns(), seq, u, cid, regress))
         self.link.send(data)
+        # No good command for a while: a target that wrongly takes the bad one gets ticks to
+        # show it before a newer good one supersedes it (a loaded kit sends the two together).
+        self.next_cmd = max(self.next_cmd, time.monotonic() + BAD_QUIET_S)
 
     def states_between(self, t0: int, t1: int) -> list[wire.State]:
         i, j = bisect.bisect_left(self.mono, t0), bisect.bisect_right(self.mono, t1)
@@ -592,12 +596,11 @@ class PlantRun:
         self._judge_lapse()
         self._judge_version()
         self._judge_admission()
-        if gone:
-            for row in r.rows.values():
-                if row.verdict == "n/a" and any(c in row.clause for c in ("P-",)) and \
-                        row.clause in ("P-9", "P-20", "P-23", "P-24", "P-27") and \
-                        not any("binds" in c.text for c in row.checks):
-                    r.check(row.clause, False, f"not reached: {gone}")
+        if gone:  # the phases it did not reach fail: a clause is never passed by default
+            for clause in ("P-9", "P-20", "P-23", "P-24") + (
+                    ("P-27",) if self.tcp_server_target else ()):
+                if r.rows[clause].verdict == "n/a":
+                    r.check(clause, False, f"not reached: {gone}")
 
     def _judge_state_stream(self, lossless: bool) -> None:
         r = self.r
