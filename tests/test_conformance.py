@@ -24,6 +24,8 @@ import pytest
 from helpers import Node
 from test_c_target import Plant, build
 
+from hil import limits
+from hil.config import load_session
 from hil.conformance.clauses import CLAUSES
 from hil.conformance.options import Options
 from hil.conformance.plant import run_plant
@@ -34,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 KEY = secrets.token_hex(32)
 ENV = dict(os.environ, HIL_KEY=KEY)
 # short limits, the same on the target and the kit (plant_node has no echo age flag: the kit
-# keeps the derived 0.5 s for it)
+# keeps the derived 0.555 s for it)
 FAST = {"watchdog": "0.1", "owner-lapse": "0.3"}
 C_FAST = {"watchdog": "0.05", "owner-lapse": "0.25", "echo-max-age": "0.2"}
 
@@ -105,7 +107,8 @@ def test_plant_node_conforms_over_tcp_with_the_derived_limits() -> None:
         plant.stop()
     assert_conforms(rc, report, text, "P-6", "P-9", "P-14", "P-20", "P-22", "P-23", "P-24",
                     "P-25", "P-26", "P-27")
-    assert report["limits"]["watchdog_s"] == 0.178  # the session's derived value
+    # the session's derived value (the paper's link: 0.196 s), not a round number
+    assert report["limits"]["watchdog_s"] == limits.watchdog_s(load_session(env={})) == 0.196
 
 
 @pytest.mark.slow

@@ -1000,9 +1000,9 @@ static int parse_args(int argc, char **argv, options_t *o)
     int i;
     const char *key_hex = NULL, *key_file = NULL;
     memset(o, 0, sizeof *o);
-    o->watchdog_s = 0.178;
-    o->owner_lapse_s = 0.89;
-    o->echo_max_age_s = 0.5;
+    o->watchdog_s = 0.196;
+    o->owner_lapse_s = 0.98;
+    o->echo_max_age_s = 0.555;
     o->cpu = -1;
     for (i = 1; i < argc; i++) {
         const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;

@@ -344,7 +344,7 @@ static void seal(uint8_t *out, size_t n, const uint8_t *key, size_t key_len)
 
 /* --- value checks, shared by encode and decode (hil.wire's order) ------------------------ */
 
-static int finite(double x) { return isfinite(x) != 0; }
+static int is_finite(double x) { return isfinite(x) != 0; }
 static int unit(double x) { return x >= -1.0 && x <= 1.0; }  /* false for NaN */
 
 static int check_common(uint32_t seq, int64_t stamp_ns)
@@ -357,7 +357,7 @@ static int check_common(uint32_t seq, int64_t stamp_ns)
 static int check_channel(uint32_t channels, uint32_t bit, double v)
 {
     if (channels & bit)
-        return finite(v) ? HIL_OK : HIL_ERR_VALUE;
+        return is_finite(v) ? HIL_OK : HIL_ERR_VALUE;
     return isnan(v) ? HIL_OK : HIL_ERR_VALUE;  /* absent: any NaN */
 }
 
@@ -368,7 +368,7 @@ static int check_state(const hil_state_t *s)
         return r;
     if ((s->status & ~(uint32_t)HIL_STATUS_ALL) || (s->channels & ~(uint32_t)HIL_CHANNEL_ALL))
         return HIL_ERR_FLAGS;
-    if (!finite(s->position_m))
+    if (!is_finite(s->position_m))
         return HIL_ERR_VALUE;
     if (check_channel(s->channels, HIL_CHANNEL_VELOCITY, s->velocity_m_s)
         || check_channel(s->channels, HIL_CHANNEL_LOAD_PRESSURE, s->load_pressure_pa)
