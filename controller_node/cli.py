@@ -71,8 +71,12 @@ def run(args: argparse.Namespace) -> int:
             CONTROLLER_COMMAND, CONTROLLER_REFERENCE, EVENTS]).start()
         recorder.add_metadata("session", session.to_dict())
         recorder.add_metadata("design", config.to_dict())
-    link = open_link(session["link.transport"], "controller", **endpoints,
-                     **link_options(session))
+    options = link_options(session)
+    if session["link.transport"] == "zenoh" and session["controller.mode"] == "periodic":
+        # A periodic law acts on the newest sample only: zenoh's own ring keeps it and drops
+        # the rest without Python touching them (2 kHz in, 100 Hz used; docs/protocol.md).
+        options["newest_only"] = True
+    link = open_link(session["link.transport"], "controller", **endpoints, **options)
     node = ControllerNode(session, link, config, clock, recorder=recorder,
                           key=key)
     stop.attach(node.stop)

@@ -267,10 +267,14 @@ class ReleaseQueue:
         self._cond = threading.Condition(threading.Lock())
 
     def push(self, decision: Decision, frame: bytes) -> None:
+        # Wake a waiting release thread only when its next release moved earlier, to a time
+        # still ahead (a frame due at arrival is released by whoever pushed it): at 2 kHz a
+        # wake-up per frame cost the shim's thread switches for nothing.
+        item = _Item(decision.release_ns, next(self._count), decision, frame)
         with self._cond:
-            heapq.heappush(self._heap, _Item(decision.release_ns, next(self._count), decision,
-                                             frame))
-            self._cond.notify()
+            heapq.heappush(self._heap, item)
+            if self._heap[0] is item and decision.release_ns > decision.arrival_ns:
+                self._cond.notify()
 
     def next_ns(self) -> int | None:
         """Release time of the first frame, None if empty."""

@@ -14,14 +14,18 @@ Measured on this 2-core machine from the plant's SCHED_FIFO tick on its own CPU:
 `ProcessLink` moves the back-end into a helper process (`python -m hil.transport.process`) and
 exchanges frames with it through two rings in shared memory (`hil.recording.ring`): `send`
 writes one slot, `recv(0)` reads the inbound ring, and neither wakes anything. The helper, in a
-loop of its own every `poll_s` (0.1 ms), sends what was written, receives into the inbound
-ring, and publishes the link's counters, `connected` and `peers` in the file's user words; a
-frame's way out or in is longer by at most `poll_s`. What a node asks of the link besides
-frames is forwarded: `vouch` as a counter word, `set_admission` (with the key) and `drop_peer`
-as lines on a pipe, so no key is written to any file. The helper services its link only once
-the caller first receives (a "go" on the pipe), so that a rule the caller sets while it starts
-(admission) holds from the first connection on. It ends when the caller closes the link or
-dies.
+loop of its own every `poll_s` (0.25 ms, half a plant tick), sends what was written; it waits
+for inbound frames in between (a socket's select; zenoh hands them over on its own thread), so
+an inbound frame reaches the ring at once and an outbound one waits at most `poll_s`. It
+publishes `peers` at once and the link's counters and `connected` 20 times a second, in the
+file's user words. (A 0.1 ms poll that also polled inbound cost the helper 17 % of a CPU in a
+compose session, on the CPU that netem and the controller share.)
+
+What a node asks of the link besides frames is forwarded: `vouch` as a counter word,
+`set_admission` (with the key) and `drop_peer` as lines on a pipe, so no key is written to any
+file. The helper services its link only once the caller first receives (a "go" on the pipe), so
+that a rule the caller sets while it starts (admission) holds from the first connection on. It
+ends when the caller closes the link or dies.
 """
 
 from __future__ import annotations
@@ -70,7 +74,7 @@ class ProcessLink(Link):
     name: ClassVar[str] = "process"
 
     def __init__(self, inner: str, role: str, *, listen: Any = None, connect: Any = None,
-                 cpus: set[int] | frozenset[int] | None = None, poll_s: float = 1e-4,
+                 cpus: set[int] | frozenset[int] | None = None, poll_s: float = 2.5e-4,
                  start_timeout_s: float = 30.0, **options: Any) -> None:
         super().__init__(role)
         self.inner = inner
@@ -207,15 +211,30 @@ class ProcessLink(Link):
 
 def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
     """Run the real link for a `ProcessLink` until the caller closes it or dies."""
+    import threading
+
     from hil.rt import configure_realtime
     from hil.transport.base import open_link
 
     configure_realtime(switch_interval_s=None)  # 1 ns timer slack: the poll wakes on time
     rf = RingFile.attach(ring_path)
     caller, w = rf.writer_pid, rf.words
-    link = open_link(spec["inner"], spec["role"], listen=spec["listen"],
-                     connect=spec["connect"], **spec["options"])
     out, inbound = FrameReader(rf, _OUT), FrameWriter(rf, _IN)
+    options = dict(spec["options"])
+    if spec["inner"] == "zenoh":
+        # Inbound frames go into the ring on zenoh's thread as they arrive, so that the loop
+        # below need not poll for them (locked: zenoh may call back from more than one thread).
+        pushed = threading.Lock()
+
+        def into_ring(frame: bytes) -> None:
+            with pushed:
+                inbound.write(frame)
+        options["on_frame"] = into_ring
+    link = open_link(spec["inner"], spec["role"], listen=spec["listen"],
+                     connect=spec["connect"], **options)
+    import gc
+
+    gc.freeze()  # what start-up made stays out of every later collection (short pauses)
     poll_s = float(spec["poll_s"])
     os.set_blocking(control_fd, False)
     control = b""
@@ -226,6 +245,11 @@ def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
     going = False
     next_check = 0.0
     peer = [link.peers, False]  # the peers seen, and whether the newest awaits our HELLO
+
+    def publish_counters() -> None:
+        for i, name in enumerate(_FIELDS):
+            w[base + i] = getattr(link.counters, name)
+
     try:
         while not rf.closed:
             try:
@@ -245,20 +269,24 @@ def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
             if int(w[rf.user(_U_VOUCH)]) != vouched:
                 vouched = int(w[rf.user(_U_VOUCH)])
                 link.vouch()
-            while (frame := link.recv(0)) is not None:
+            # Wait up to poll_s for an inbound frame (a socket's select; for zenoh, whose
+            # frames arrive above, a sleep): inbound frames reach the ring at once, outbound
+            # ones wait at most poll_s.
+            frame = link.recv(poll_s)
+            while frame is not None:
                 inbound.write(frame)
+                frame = link.recv(0)
+            w[rf.user(_U_PEERS)] = link.peers  # at once: the caller's new-peer rule reads it
             now = time.monotonic()
             if now >= next_check:  # the slow things, 20 times a second
                 next_check = now + 0.05
                 w[rf.user(_U_CONNECTED)] = int(link.connected)
+                publish_counters()
                 if not _alive(caller):
                     orphaned = True
                     break
-            w[rf.user(_U_PEERS)] = link.peers
-            for i, name in enumerate(_FIELDS):
-                w[base + i] = getattr(link.counters, name)
-            time.sleep(poll_s)
     finally:
+        publish_counters()  # the last ones: the caller reads them after we exit
         link.close()
         rf.unlink() if orphaned else rf.close()
     return 0
@@ -267,15 +295,19 @@ def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
 def _send_out(link: Link, out: FrameReader, peer: list[Any]) -> None:
     """Send what the caller wrote. A new peer hears nothing before the caller's HELLO (P-26):
     the STATEs the caller wrote before it saw the peer are dropped."""
+    connected = None  # asked once per pass, and only when there is a STATE to send
     while (frame := out.take()) is not None:
         if link.peers != peer[0]:
             peer[0], peer[1] = link.peers, True
         ftype = frame[3]
         # no STATE to a peer awaiting the HELLO, nor to none (a TCP client's `send` would
         # connect for it, and the new peer would hear it first)
-        if ftype == wire.FrameType.STATE and (peer[1] or not link.connected):
-            link.counters.dropped += 1
-            continue
+        if ftype == wire.FrameType.STATE:
+            if connected is None:
+                connected = link.connected
+            if peer[1] or not connected:
+                link.counters.dropped += 1
+                continue
         peer[1] = peer[1] and ftype != wire.FrameType.HELLO
         link.send(bytes(frame))
 

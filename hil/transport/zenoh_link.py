@@ -39,6 +39,8 @@ from hil.transport.base import DEFAULT_PREFIX, Link
 
 log = logging.getLogger(__name__)
 
+DROP_WAIT_US = 50  # a tenth of the plant's 0.5 ms tick (see ZenohLink.__init__)
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9]*/\S+$")
 _open_links: weakref.WeakSet[ZenohLink] = weakref.WeakSet()
@@ -196,6 +198,16 @@ class ZenohLink(Link):
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("listen/endpoints", json.dumps(listen_eps))
         conf.insert_json5("connect/endpoints", json.dumps(connect_eps))
+        if congestion_control == "drop" and not config:
+            # zenoh's defaults hold 2 express samples per priority and make a `put` that finds
+            # them unsent wait 1 ms before it drops: longer than two plant ticks, and in netem
+            # that wait blocks the thread receiving the other side, whose socket then buffers
+            # seconds of samples (seen in compose). 16 slots (zenoh's maximum) absorb a busy
+            # moment of the sending thread; past them a sample is dropped within a tenth of a
+            # tick, superseded by the next (docs/protocol.md, "zenoh QoS").
+            conf.insert_json5("transport/link/tx/queue/size/real_time", "16")
+            conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                              str(DROP_WAIT_US))
         if connect_eps:
             # zenoh retries a missing or lost peer in the background; retry it quickly (the
             # default starts at 1 s) so a restarted plant is back within ~0.1 s
