@@ -4,7 +4,8 @@
 #   HIL_TRANSPORT=tcp HIL_DURATION=20 docker-compose up --build     # ends by itself
 #   HIL_DURATION=0 docker-compose up -d; ...; docker-compose down  # runs until stopped
 #
-# Recordings: ./recordings/$HIL_SESSION/{plant,netem,controller}.mcap (finished files also
+# Recordings: ./recordings/$HIL_SESSION/{plant,netem,controller}.mcap, HIL_SESSION by default
+# compose-YYYYmmdd-HHMMSS (UTC; keygen prints it), a new one per `up` (finished files also
 # after `docker-compose down`: SIGTERM makes every node close its recording).
 # The controller runs HIL_DURATION s; the plant and netem, started before it, linger 30 and
 # 15 s longer (--linger), so the session ends by itself with the plant the last to stop.
@@ -16,15 +17,18 @@
 # must have: dockerd --cpu-rt-runtime=950000) and the zero wake-up latency request
 # (/dev/cpu_dma_latency). Without them the plant runs under SCHED_OTHER and says so in the log.
 x-node: &node
-  build: .
-  image: hydraulic-hil:latest
+  image: hydraulic-hil:latest    # built once, by keygen (the first service to start)
+  # Each node runs in the session's folder, /recordings/NAME, NAME from keygen (below).
+  entrypoint: [sh, -c, 'd="/recordings/$$(cat /keys/session.name)" && mkdir -p "$$d" && cd "$$d" && exec hil "$$@"', hil]
   environment:
     HIL_TRANSPORT: ${HIL_TRANSPORT:-zenoh}
     HIL_DURATION: ${HIL_DURATION:-30}
     HIL_DELAY: ${HIL_DELAY:-}  # empty: the session default, the paper's RTT
     HIL_SEED: ${HIL_SEED:-0}
+    HIL_SCENARIO: ${HIL_SCENARIO:-}
   volumes:
     - ${HIL_RECORDINGS:-./recordings}:/recordings
+    - keys:/keys:ro
   stop_grace_period: 15s
 
 services:
@@ -33,16 +37,19 @@ services:
   keygen:
     image: hydraulic-hil:latest
     build: .
-    entrypoint: [python, -c, "import os, secrets; k = os.environ.get('HIL_KEY') or secrets.token_hex(32); f = os.open('/keys/session.key', os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600); os.write(f, k.encode()); os.close(f)"]
+    # and the session's name: $HIL_SESSION, else a fresh dated one (as `hil lab` does), so that
+    # one session never overwrites another's recordings
+    entrypoint: [python, -c, "import os, secrets, time; k = os.environ.get('HIL_KEY') or secrets.token_hex(32); f = os.open('/keys/session.key', os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600); os.write(f, k.encode()); os.close(f); n = os.environ.get('HIL_SESSION') or time.strftime('compose-%Y%m%d-%H%M%S', time.gmtime()); open('/keys/session.name', 'w').write(n); print('session', n)"]
     environment:
       HIL_KEY: ${HIL_KEY:-}
+      HIL_SESSION: ${HIL_SESSION:-}
     volumes: [keys:/keys]
     network_mode: none
 
   plant:
     <<: *node
     command: [plant, --listen, "tcp/0.0.0.0:7400", --prefix, hil/plant,
-              --record, "/recordings/${HIL_SESSION:-compose}/plant.mcap",
+              --record, plant.mcap,
               --health-file, /tmp/health, --linger, "30"]
     networks: [plantnet]
     environment: &keyed
@@ -50,6 +57,7 @@ services:
       HIL_DURATION: ${HIL_DURATION:-30}
       HIL_DELAY: ${HIL_DELAY:-}  # empty: the session default, the paper's RTT
       HIL_SEED: ${HIL_SEED:-0}
+      HIL_SCENARIO: ${HIL_SCENARIO:-}
       HIL_KEY_FILE: /keys/session.key
     volumes:
       - ${HIL_RECORDINGS:-./recordings}:/recordings
@@ -72,7 +80,7 @@ services:
     <<: *node
     command: [netem, --listen, "tcp/0.0.0.0:7401", --connect, "tcp/plant:7400", --rt-priority, "0",
               --plant-prefix, hil/plant, --controller-prefix, hil/controller,
-              --record, "/recordings/${HIL_SESSION:-compose}/netem.mcap",
+              --record, netem.mcap,
               --health-file, /tmp/health, --linger, "15"]
     networks: [plantnet, ctrlnet]
     environment: *keyed
@@ -96,7 +104,7 @@ services:
   controller:
     <<: *node
     command: [controller, --connect, "tcp/netem:7401", --prefix, hil/controller,
-              --record, "/recordings/${HIL_SESSION:-compose}/controller.mcap",
+              --record, controller.mcap,
               --health-file, /tmp/health]
     networks: [ctrlnet]
     environment: *keyed
@@ -104,9 +112,11 @@ services:
       - ${HIL_RECORDINGS:-./recordings}:/recordings
       - keys:/keys:ro
     cpuset: "${HIL_NODES_CPUSET:-0}"
+    # Started with netem, not after it is healthy: it connects when netem listens (it retries),
+    # and a loaded host's serial start-up could outlast the plant's duration + linger.
     depends_on:
       netem:
-        condition: service_healthy
+        condition: service_started
     healthcheck:
       test: [CMD, python, -c, "import os,sys,time; sys.exit(time.time() - os.path.getmtime('/tmp/health') > 3)"]
       interval: 1s
@@ -128,7 +138,7 @@ services:
     profiles: [recorder]
     command: [record-bus, --transport, zenoh, --prefix, hil,
               --connect, "tcp/plant:7400,tcp/netem:7401", --linger, "15",
-              --record, "/recordings/${HIL_SESSION:-compose}/bus.mcap"]
+              --record, bus.mcap]
     networks: [plantnet, ctrlnet]
     depends_on: [plant, netem]
 

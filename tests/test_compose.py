@@ -5,6 +5,7 @@ brings one up where it exists (CI); elsewhere without Docker the test is skipped
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import uuid
@@ -47,6 +48,8 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
     delay = "gamma:shape=2,scale=0.01,loc=0.01"
     env = dict(os.environ, HIL_TRANSPORT=transport, HIL_DURATION="14", HIL_DELAY=delay,
                HIL_SEED="3", HIL_SESSION="t", HIL_RECORDINGS=str(tmp_path))
+    if transport == "tcp":  # no name given: a fresh dated folder, as `hil lab` makes
+        del env["HIL_SESSION"]
     base = [*compose, "-p", project, "-f", str(ROOT / "docker-compose.yml")]
     if transport == "zenoh":  # and the optional bus recorder (a compose profile)
         base += ["--profile", "recorder"]
@@ -67,7 +70,13 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
     finally:
         subprocess.run([*base, "down", "--volumes", "--remove-orphans"], env=env,
                        capture_output=True, timeout=300)
-    out = tmp_path / "t"
+    folders = [p.name for p in tmp_path.iterdir()]
+    if transport == "tcp":
+        assert len(folders) == 1 and re.fullmatch(r"compose-\d{8}-\d{6}", folders[0]), folders
+        assert f"session {folders[0]}" in up.stdout  # keygen says which
+    else:
+        assert folders == ["t"]
+    out = tmp_path / folders[0]
     plant = read_tables(out / "plant.mcap")
     ctrl = read_tables(out / "controller.mcap")
     netem = read_tables(out / "netem.mcap")
