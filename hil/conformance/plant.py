@@ -575,6 +575,7 @@ class PlantRun:
         self.pump(0.3)
         self.notes["after_admission"] = [g for g in self.good if g[0] > time.monotonic_ns()
                                          - 250_000_000]
+        self.pump(0.2)  # for the STATEs that show them
         for s in self.squatters:
             s._close()
 
@@ -935,7 +936,9 @@ class PlantRun:
                                        f"that connected {conns} times (within 1 s required)")
         r.check("P-27", got == 0, f"the squatters were sent {got} bytes (nothing required)")
         after = self.notes.get("after_admission", [])
-        applied = {s.applied_seq for _, s in self.states[-200:]}
+        # every STATE since the re-admission (not only the last ones: a loaded kit may have
+        # stopped driving, and the watchdog closed the valve, before the run ended)
+        applied = {s.applied_seq for s in self.states_between(t0, 1 << 62)}
         r.check("P-27", any(g[1] in applied for g in after),
                 "commands applied again after re-admission" if any(
                     g[1] in applied for g in after) else "no command applied after re-admission")
