@@ -98,6 +98,7 @@ typedef struct {
     size_t key_len;
     double duration_s, watchdog_s, owner_lapse_s, echo_max_age_s;
     int rt_priority, cpu;
+    double spin_us;
     unsigned breaks;
 } options_t;
 
@@ -988,7 +989,8 @@ static void usage(void)
             "usage: example_plant [--listen HOST:PORT | --connect HOST:PORT]\n"
             "         [--key-hex HEX | --key-file FILE] (else env HIL_KEY / HIL_KEY_FILE)\n"
             "         [--duration S] [--watchdog S] [--owner-lapse S] [--echo-max-age S]\n"
-            "         [--rt-priority N] [--cpu N] [--stats-json FILE] [--break RULE]...\n"
+            "         [--rt-priority N] [--cpu N] [--spin-us US] [--stats-json FILE]\n"
+            "         [--break RULE]...\n"
             "  RULE:");
     for (i = 0; i < N_BREAKS; i++)
         fprintf(stderr, " %s", break_names[i]);
@@ -1027,6 +1029,7 @@ static int parse_args(int argc, char **argv, options_t *o)
         else if (strcmp(a, "--echo-max-age") == 0) o->echo_max_age_s = strtod(v, &end);
         else if (strcmp(a, "--rt-priority") == 0) o->rt_priority = (int)strtol(v, &end, 10);
         else if (strcmp(a, "--cpu") == 0) o->cpu = (int)strtol(v, &end, 10);
+        else if (strcmp(a, "--spin-us") == 0) o->spin_us = strtod(v, &end);
         else if (strcmp(a, "--break") == 0) {
             int b;
             for (b = 0; b < N_BREAKS && strcmp(v, break_names[b]) != 0; b++)
@@ -1051,6 +1054,10 @@ static int parse_args(int argc, char **argv, options_t *o)
     }
     if (!o->listen && !o->connect)
         o->listen = "127.0.0.1:7600";
+    if (o->spin_us < 0 || o->spin_us >= 500) {
+        say("--spin-us must be in [0, 500)");
+        return -1;
+    }
     if (o->duration_s < 0 || o->watchdog_s <= 0 || o->owner_lapse_s <= 0
         || o->echo_max_age_s <= 0) {
         say("durations must be > 0 (--duration >= 0)");
@@ -1080,6 +1087,12 @@ static void realtime(const options_t *o)
 {
 #if defined(__linux__) && !defined(HIL_POSIX_ONLY)
     prctl(PR_SET_TIMERSLACK, 1UL, 0UL, 0UL, 0UL);  /* wake at the deadline, not 50 us later */
+    {   /* no deep idle state between ticks while we run (PM QoS; held until exit) */
+        int fd = open("/dev/cpu_dma_latency", O_WRONLY);
+        int32_t zero = 0;
+        if (fd < 0 || write(fd, &zero, sizeof zero) != (ssize_t)sizeof zero)
+            say("no zero wake-up latency request (/dev/cpu_dma_latency): wake-ups may be late");
+    }
 #endif
     if (o->rt_priority > 0) {
         struct sched_param sp;
@@ -1232,10 +1245,17 @@ int main(int argc, char **argv)
         deadline += p->period_ns;
         ts.tv_sec = (time_t)(deadline / NS);
         ts.tv_nsec = (long)(deadline % NS);
+        if (p->opt.spin_us > 0) {  /* sleep to spin_us before the deadline, then spin */
+            int64_t wake = deadline - (int64_t)(p->opt.spin_us * 1e3);
+            ts.tv_sec = (time_t)(wake / NS);
+            ts.tv_nsec = (long)(wake % NS);
+        }
         while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR && !g_stop)
             ;
         if (g_stop)
             break;
+        while (p->opt.spin_us > 0 && mono_ns() < deadline)
+            ;
         woke = mono_ns();
         if (woke - deadline > p->stats.worst_late_ns)
             p->stats.worst_late_ns = woke - deadline;
