@@ -4,7 +4,8 @@ The reference is split into segments at its steps (jumps larger than `step_thres
 each segment the response is normalised, e = (y − r_before)/(r_after − r_before), and:
 
 - overshoot: max(0, max e − 1), as a fraction of the step;
-- rise_time_s: time from e >= 0.1 to e >= 0.9;
+- rise_time_s: time from e >= 0.1 to e >= 0.9 (per step, `rise_start_s` says when, from the
+  step, e first reached 0.1, so a figure can mark the rise where it was measured);
 - settling_time_2_s / settling_time_5_s: last time |e − 1| exceeds the band, from the step
   (None if the response is not inside the band at the end of the segment);
 - steady_state_error_m: mean of y − r_after over the last 10 % of the segment;
@@ -24,7 +25,8 @@ quarter (an oscillation that grows, or one the valve's limits hold at a steady a
 rather than a loop that is only slow to settle).
 
 Arrays may carry a leading run axis: y of shape (runs, n) gives one value per run.
-`per_step` lists each step's own values (start time, levels and the five step metrics).
+`per_step` lists each step's own values (start time, levels, the five step metrics and
+`rise_start_s`).
 """
 
 from __future__ import annotations
@@ -98,7 +100,7 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
     y = np.atleast_2d(np.asarray(position, dtype=float))
     runs = y.shape[0]
     nan = np.full(runs, np.nan)
-    overshoot, rise, settle2, settle5, sse, swings = [], [], [], [], [], []
+    overshoot, rise, rise_start, settle2, settle5, sse, swings = [], [], [], [], [], [], []
     settled = np.ones(runs, dtype=bool)
     growing = np.zeros(runs, dtype=bool)
     steps = find_steps(r, step_threshold)
@@ -108,7 +110,9 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
         e = (y[:, seg.start:seg.stop] - seg.before) / amp
         overshoot.append(np.maximum(e.max(axis=1) - 1.0, 0.0))
         i10, i90 = _first_index(e >= 0.1), _first_index(e >= 0.9)
-        rise.append(np.where((i10 >= 0) & (i90 >= 0), ts[i90] - ts[np.maximum(i10, 0)], np.nan))
+        rose = (i10 >= 0) & (i90 >= 0)
+        rise.append(np.where(rose, ts[i90] - ts[np.maximum(i10, 0)], np.nan))
+        rise_start.append(np.where(rose, ts[np.maximum(i10, 0)], np.nan))
         for band, out in ((0.02, settle2), (0.05, settle5)):
             outside = np.abs(e - 1.0) > band
             # last index outside the band; settled only if the final sample is inside
@@ -161,7 +165,7 @@ def tracking_metrics(t: np.ndarray, reference: np.ndarray, position: np.ndarray,
     out["steps"] = len(steps)
     out["oscillations"] = np.vstack(swings).max(axis=0) if swings else np.zeros(runs, np.int64)
     per_step = [{"start_s": float(t[seg.start]), "before_m": seg.before, "after_m": seg.after,
-                 "overshoot": overshoot[k], "rise_time_s": rise[k],
+                 "overshoot": overshoot[k], "rise_time_s": rise[k], "rise_start_s": rise_start[k],
                  "settling_time_2_s": settle2[k], "settling_time_5_s": settle5[k],
                  "steady_state_error_m": sse[k], "oscillations": swings[k]}
                 for k, seg in enumerate(steps)]
