@@ -945,99 +945,89 @@ def write_csv(s: RecordedSession, directory: str | Path) -> list[Path]:
     return paths
 
 
-def write_plots(report: ReplayReport, directory: str | Path) -> list[Path]:
-    """The paper's figures from the recording: ``rtt_histogram.png`` (Fig. 4: RTT histogram in
-    0.01 s bins with the fitted gamma), ``response.png`` (Figs. 8–10: reference and position
-    with the RTT above, the control below) and ``lateness.png`` (tick lateness histogram, when
-    /plant/timing exists). Returns the files written."""
-    from hil.plots import plot_response
+def _session_setting(s: RecordedSession, section: str, key: str) -> Any:
+    """A value of the session configuration the recording carries (metadata "session"), or
+    None: `hil lab` and the nodes write the whole session, `hil sim --record` a summary."""
+    meta = s.metadata.get("session") or {}
+    part = meta.get(section)
+    value = part.get(key) if isinstance(part, dict) else meta.get(key)
+    return None if value in (None, "") else value
+
+
+def figures(report: ReplayReport) -> dict[str, Any]:
+    """The figures of the recording, by file name, as matplotlib Figures (`write_plots` saves
+    them): ``response.png`` (paper Figs. 8–10, `hil.plots.response_figure`), when a reference
+    and a position were recorded; ``rtt_histogram.png`` (Fig. 4: histogram and CDFs against
+    the fitted shifted gamma, `hil.plots.rtt_figure`), with /link/rtt; ``lateness.png`` (the
+    plant's tick lateness against its period, `hil.plots.lateness_figure`), with
+    /plant/timing. Every time is in seconds from the first reference step (`t0_ns`)."""
+    from hil.delay import PAPER_TAU_MAX_S
+    from hil.plots import controller_line, lateness_figure, response_figure, rtt_figure
 
     s = report.session
-    assert s is not None, "write_plots needs the report of analyse()"
-    out = Path(directory)
-    out.mkdir(parents=True, exist_ok=True)
+    assert s is not None, "figures need the report of analyse()"
     t0 = s.t0_ns
-    paths: list[Path] = []
+    tick_s = float(_session_setting(s, "plant", "tick_s") or 5e-4)
+    out: dict[str, Any] = {}
     rtt = s.table("/link/rtt")
-    if rtt is not None:
-        paths.append(_plot_rtt(np.asarray(rtt["rtt_s"], dtype=float), report.rtt_fit,
-                               out / "rtt_histogram.png"))
+    if rtt is not None and "rtt_s" in rtt.columns:
+        out["rtt_histogram.png"] = rtt_figure(
+            np.asarray(rtt["rtt_s"], dtype=float), report.rtt_fit, quantum=tick_s,
+            title=f"RTT distribution (paper Fig. 4), {len(rtt)} round trips")
     state, cmd = s.table("/plant/state"), s.table("/controller/command")
     reference = _reference(s, [])
     if reference is not None and (state is not None or cmd is not None):
         ref_t, ref_v = reference
         if state is not None:
-            t = (state.publish_time_ns - t0) * 1e-9
+            stamps = state.publish_time_ns
             y = np.asarray(state["position_m"], dtype=float)
         else:
             assert cmd is not None
-            t = (cmd.publish_time_ns - t0) * 1e-9
+            stamps = cmd.publish_time_ns
             y = np.asarray(cmd["measured_m"], dtype=float)
-        r = ref_v[np.maximum(np.searchsorted(ref_t, t * 1e9 + t0, side="right") - 1, 0)]
-        u_t = u = filtered = None
+        # while the controller ran, as the tracking metrics count (`_tracking`): the plant's
+        # time alone before it says nothing about the loop
+        period = int(np.median(np.diff(ref_t))) if len(ref_t) > 1 else 0
+        keep = (stamps >= ref_t[0]) & (stamps <= ref_t[-1] + period)
+        stamps, y = stamps[keep], y[keep]
+        t = (stamps - t0) * 1e-9
+        r = ref_v[np.maximum(np.searchsorted(ref_t, stamps, side="right") - 1, 0)]
+        u_t = u = filtered_t = filtered = None
         if cmd is not None and "u" in cmd.columns:
             u_t, u = (cmd.publish_time_ns - t0) * 1e-9, np.asarray(cmd["u"], dtype=float)
         ref = s.table("/controller/reference")
-        if ref is not None and u_t is not None and len(ref) == len(u_t) \
-                and "filtered_reference_m" in ref.columns:
+        design = report.design or {}
+        fsp = bool(design.get("setpoint_filter", True)) and float(design.get("tau_sp") or 0) > 0
+        if ref is not None and fsp and "filtered_reference_m" in ref.columns:
+            filtered_t = (ref.publish_time_ns - t0) * 1e-9
             filtered = np.asarray(ref["filtered_reference_m"], dtype=float)
-        paths.append(plot_response(
-            out / "response.png", t, r, y,
-            rtt_t=None if rtt is None else (rtt.publish_time_ns - t0) * 1e-9,
-            rtt_s=None if rtt is None else np.asarray(rtt["rtt_s"], dtype=float),
-            u_t=u_t, u=u, filtered_reference=filtered,
-            title=f"hil replay: {', '.join(Path(p).name for p in report.files)}"))
+        rtt_t = rtt_v = None
+        if rtt is not None and "rtt_s" in rtt.columns:
+            rtt_t = (rtt.publish_time_ns - t0) * 1e-9
+            rtt_v = np.asarray(rtt["rtt_s"], dtype=float)
+        delay = _session_setting(s, "netem", "delay") or "delay model not recorded"
+        scenario = _session_setting(s, "session", "scenario")
+        folders = {str(Path(p).parent) for p in report.files}
+        names = ", ".join(Path(p).stem for p in report.files)
+        names = f"{folders.pop()} ({names})" if len(folders) == 1 else names
+        out["response.png"] = response_figure(
+            t, r, y, steps=(report.tracking or {}).get("per_step") or [],
+            filtered_t=filtered_t, filtered_reference=filtered, u_t=u_t, u=u, rtt_t=rtt_t,
+            rtt_s=rtt_v, tau_max_s=PAPER_TAU_MAX_S,
+            title=f"hil replay{f' (scenario {scenario})' if scenario else ''}: {names}\n"
+                  f"RTT {delay};  {controller_line(report.design)}")
     timing = s.table("/plant/timing")
     if timing is not None:
-        paths.append(_plot_lateness(np.asarray(timing["lateness_ns"], dtype=float) / 1e3,
-                                    out / "lateness.png"))
-    return paths
+        out["lateness.png"] = lateness_figure(
+            np.asarray(timing["lateness_ns"], dtype=float) / 1e3, period_us=tick_s * 1e6,
+            overruns=None if report.timing is None else report.timing["overruns"])
+    return out
 
 
-def _plot_rtt(x: np.ndarray, fit: Any, path: Path) -> Path:
-    import matplotlib
+def write_plots(report: ReplayReport, directory: str | Path) -> list[Path]:
+    """Write `figures(report)` into the directory as PNG; returns the files written."""
+    from hil.plots import save
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    x = x[np.isfinite(x)]
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    top = max(0.15, float(x.max(initial=0.0)) + 0.01)
-    edges = np.arange(0.0, top + 0.01, 0.01)  # the paper's 0.01 s bins
-    ax.hist(x, bins=edges, density=True, color="tab:blue", alpha=0.6, edgecolor="white",
-            label=f"recorded RTT ({x.size} samples)")
-    if fit is not None:
-        grid = np.linspace(0.0, top, 600)
-        ax.plot(grid, fit.pdf(grid), "r", lw=1.5,
-                label=f"shifted gamma: shape {fit.shape:.3g}, scale {fit.scale * 1e3:.3g} ms, "
-                      f"loc {fit.loc * 1e3:.3g} ms (KS {fit.ks_statistic:.3f})")
-    ax.set_xlabel("RTT (s)")
-    ax.set_ylabel("density (1/s)")
-    ax.set_title("RTT distribution (paper Fig. 4)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-def _plot_lateness(lateness_us: np.ndarray, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.hist(lateness_us, bins=200, color="tab:purple", log=True)
-    p99 = float(np.percentile(lateness_us, 99))
-    ax.axvline(p99, color="k", ls="--", lw=1, label=f"p99 {p99:.1f} µs")
-    ax.set_xlabel("tick lateness (µs)")
-    ax.set_ylabel("ticks")
-    ax.set_title(f"plant tick lateness ({lateness_us.size} ticks)")
-    ax.grid(True, alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    return [save(fig, out / name) for name, fig in figures(report).items()]

@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     metrics["wall_time_s"] = elapsed
     metrics["real_time_factor"] = settings.duration_s * settings.runs / elapsed
     if args.plot:
-        _plot(result, args.plot)
+        _plot(result, args.plot, metrics, args.scenario)
     if args.record:
         from hil.sim_record import record_sim
 
@@ -109,16 +109,43 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plot(result: SimResult, path: str) -> None:
-    from hil.plots import plot_response
+def response_figure(result: SimResult, metrics: dict[str, Any] | None = None,
+                    scenario: str | None = None) -> Any:
+    """Run 0 as `hil.plots.response_figure` draws it: every time from the first reference step
+    (`SimResult.t0_s`), the per-step metrics of `SimResult.metrics` marked, F_sp·x_ref only when
+    the law filtered the reference."""
+    from dataclasses import asdict
 
+    from hil.delay import PAPER_TAU_MAX_S
+    from hil.plots import controller_line
+    from hil.plots import response_figure as figure
+
+    metrics = result.metrics() if metrics is None else metrics
+    t0 = result.t0_s
     rtt = result.rtt_s[0]
     ok = np.isfinite(rtt)
-    arrival_t = result.arrival_tick[0][ok] * result.settings.tick_s
-    plot_response(path, result.t, result.reference, result.position[0], rtt_t=arrival_t,
-                  rtt_s=rtt[ok], u_t=result.command_t, u=result.command_u[0],
-                  filtered_reference=result.terms["reference_filtered"][0],
-                  title=f"hil sim: {result.settings.delay} ({result.settings.plant} plant)")
+    arrival_t = result.arrival_tick[0][ok] * result.settings.tick_s - t0
+    c = result.controller
+    fsp = c.setpoint_filter and c.tau_sp > 0
+    st = result.settings
+    name = f"scenario {scenario}, " if scenario else ""
+    return figure(
+        result.t - t0, result.reference, result.position[0],
+        steps=metrics.get("per_step") or [],
+        filtered_t=result.command_t - t0 if fsp else None,
+        filtered_reference=result.terms["reference_filtered"][0] if fsp else None,
+        u_t=result.command_t - t0, u=result.command_u[0], rtt_t=arrival_t, rtt_s=rtt[ok],
+        tau_max_s=PAPER_TAU_MAX_S,
+        title=f"hil sim ({name}{st.plant} plant, seed {st.seed}, {st.order} link)\n"
+              f"RTT {st.delay}{f' ×{st.delay_scale:g}' if st.delay_scale != 1 else ''};  "
+              f"{controller_line(asdict(c))}")
+
+
+def _plot(result: SimResult, path: str, metrics: dict[str, Any],
+          scenario: str | None = None) -> None:
+    from hil.plots import save
+
+    save(response_figure(result, metrics, scenario), path)
 
 
 def _print_summary(metrics: dict[str, Any], settings: SimSettings) -> None:
