@@ -201,20 +201,20 @@ def _zoom(ax: Axes, k: int, steps: Sequence[Mapping[str, Any]], span: tuple[floa
     ax.set_ylim(*lim)
     ax.set_xlim(a - 0.3, b)
     t10, tr, ts = st.get("rise_start_s"), st.get("rise_time_s"), st.get("settling_time_2_s")
+    # the numbers go in the title, where they cover no curve
+    rise = settle = ""
     if t10 is not None and tr is not None:
         ax.axvspan(a + t10, a + t10 + tr, color="0.5", alpha=0.15, lw=0, gid="rise")
-        ax.text(a + t10 + tr / 2, 0.04, f"rise\n{tr:.2f} s", transform=ax.get_xaxis_transform(),
-                ha="center", va="bottom", fontsize=8)
+        rise = f"; rise {tr:.2f} s (shaded)"
     if ts is not None:
         ax.axvline(a + ts, color=COLOR["mark"], ls="--", lw=1, gid="settle")
-        ax.text(a + ts, 0.96, f" settled (±2 %)\n {ts:.2f} s after the step",
-                transform=ax.get_xaxis_transform(), ha="left", va="top", fontsize=8)
+        settle = f"settled into ±2 % {ts:.2f} s after the step (dashed)"
     else:
-        ax.text(0.98, 0.96, "never inside ±2 %", transform=ax.transAxes, ha="right", va="top",
-                fontsize=8)
+        settle = "never inside ±2 % before the next step"
+    swings = int(st.get("oscillations") or 0)
     ax.set_title(f"zoom: step {k + 1}, {lo * 1e3:.0f} → {hi * 1e3:.0f} mm at {a:.2f} s\n"
-                 f"overshoot {100 * over:.2g} %, {int(st.get('oscillations') or 0)} swing(s) "
-                 "through the target", fontsize=9)
+                 f"overshoot {100 * over:.2g} %, {swings} swing{'' if swings == 1 else 's'}"
+                 f"{rise}\n{settle}", fontsize=8.5)
     ax.set_ylabel("position (m)")
     ax.set_xlabel("time from first step (s)")
 
@@ -275,7 +275,7 @@ def response_figure(t: np.ndarray, reference: np.ndarray, position: np.ndarray, 
     t = np.asarray(t, dtype=float)
     fig = plt.figure(figsize=(13, 9.2))
     grid = fig.add_gridspec(4, 2, width_ratios=[2.5, 1], height_ratios=[2.6, 1.1, 1.1, 1.1],
-                            left=0.065, right=0.985, top=0.9, bottom=0.06, wspace=0.2,
+                            left=0.065, right=0.985, top=0.87, bottom=0.06, wspace=0.2,
                             hspace=0.12)
     pos = fig.add_subplot(grid[0, 0])
     err = fig.add_subplot(grid[1, 0], sharex=pos)
