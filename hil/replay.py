@@ -1007,6 +1007,9 @@ def figures(report: ReplayReport) -> dict[str, Any]:
             rtt_v = np.asarray(rtt["rtt_s"], dtype=float)
         delay = _session_setting(s, "netem", "delay") or "delay model not recorded"
         scenario = _session_setting(s, "session", "scenario")
+        transport = _session_setting(s, "link", "transport")
+        what = ", ".join(x for x in (f"scenario {scenario}" if scenario else "",
+                                     f"over {transport}" if transport else "") if x)
         folders = {str(Path(p).parent) for p in report.files}
         names = ", ".join(Path(p).stem for p in report.files)
         names = f"{folders.pop()} ({names})" if len(folders) == 1 else names
@@ -1014,7 +1017,7 @@ def figures(report: ReplayReport) -> dict[str, Any]:
             t, r, y, steps=(report.tracking or {}).get("per_step") or [],
             filtered_t=filtered_t, filtered_reference=filtered, u_t=u_t, u=u, rtt_t=rtt_t,
             rtt_s=rtt_v, tau_max_s=PAPER_TAU_MAX_S,
-            title=f"hil replay{f' (scenario {scenario})' if scenario else ''}: {names}\n"
+            title=f"hil replay{f' ({what})' if what else ''}: {names}\n"
                   f"RTT {delay};  {controller_line(report.design)}")
     timing = s.table("/plant/timing")
     if timing is not None:
