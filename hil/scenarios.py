@@ -7,7 +7,8 @@ the environment or a flag sets explicitly wins over it (`hil.config.load_session
 Where each value comes from (docs/scenarios.md has the figures and what they show):
 
 - profile: the paper's series of 0.1 m square pulses (Section IV: "square-pulse-shaped (with
-  0.1 m amplitude) positioning experiments"), 0.05 <-> 0.15 m, 3 s each way;
+  0.1 m amplitude) positioning experiments"), 0.05 <-> 0.15 m, 3 s each way (the amplitude is
+  the paper's; the levels and the width are a choice, the paper's text gives neither);
 - b: the design's set-point weight, 0 for the paper's plant (`hil design`: the largest b in
   [0, 1] with max|W| <= 1 without F_sp; there is none, so b = 0). The paper's G_ff = b kp + ki/s
   carries b in all three experiments and does not report its value;
@@ -57,7 +58,7 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
         {"netem.delay": "reading: the 0.01 s communication floor plus a tight Ethernet spread",
          "controller.setpoint_filter": "paper: not applied at that stage",
          "controller.b": "design: b = 0 for the paper's plant",
-         "controller.profile": "paper: 0.1 m square pulses"}),
+         "controller.profile": "paper: 0.1 m pulses; levels, 3 s width: a choice"}),
     Scenario(
         "paper-wifi", "Fig. 9", "WiFi, no set-point filter",
         {"netem.delay": "gamma:mean=0.03,min=0.01,shape=1.73",
@@ -66,7 +67,7 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
         {"netem.delay": "paper: tau_nom 0.03 s, tau_min 0.01 s, tau_max 0.11 s at q0.999",
          "controller.setpoint_filter": "paper: not applied",
          "controller.b": "design: b = 0 for the paper's plant",
-         "controller.profile": "paper: 0.1 m square pulses"}),
+         "controller.profile": "paper: 0.1 m pulses; levels, 3 s width: a choice"}),
     Scenario(
         "paper-wifi-fsp", "Fig. 10", "WiFi at a larger distance, with the set-point filter",
         {"netem.delay": "gamma:mean=0.04,min=0.01,shape=1.73",
@@ -75,7 +76,7 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
         {"netem.delay": "reading: larger variations, more values near tau_max (mean 0.04 s)",
          "controller.setpoint_filter": "paper: additionally applying F_sp",
          "controller.b": "design: b = 0 for the paper's plant",
-         "controller.profile": "paper: 0.1 m square pulses"}),
+         "controller.profile": "paper: 0.1 m pulses; levels, 3 s width: a choice"}),
 )}
 
 
