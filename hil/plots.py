@@ -108,9 +108,12 @@ def covers_data(ax: Axes, box: Bbox) -> bool:
     return False
 
 
-def place_legend(ax: Axes, *args: Any, **kwargs: Any) -> Legend:
+def place_legend(ax: Axes, *args: Any, **kwargs: Any) -> Legend | None:
     """A legend in the first free corner (or edge) of the axes; outside, right of the axes,
-    when every place inside covers data. Call it after the data and the axis limits are set."""
+    when every place inside covers data; None when nothing has a label. Call it after the data
+    and the axis limits are set."""
+    if not args and not ax.get_legend_handles_labels()[0]:
+        return None
     fig = ax.figure
     renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
     for loc in ("upper right", "upper left", "lower right", "lower left", "center right",
@@ -147,7 +150,7 @@ def _segments(steps: Sequence[Mapping[str, Any]], t_end: float) -> list[tuple[fl
     """(start, end) of each step's segment: until the next step, the last until the record's
     end."""
     starts = [float(s["start_s"]) for s in steps]
-    return [(a, b) for a, b in zip(starts, [*starts[1:], t_end], strict=True)]
+    return list(zip(starts, [*starts[1:], t_end][:len(starts)], strict=True))
 
 
 def _band(ax: Axes, steps: Sequence[Mapping[str, Any]], spans: list[tuple[float, float]],
@@ -315,7 +318,8 @@ def response_figure(t: np.ndarray, reference: np.ndarray, position: np.ndarray, 
     ticks = [band_mm, *(10.0 ** np.arange(np.ceil(np.log10(2.5 * band_mm)),
                                           np.log10(reach) + 1e-9))]
     err.set_yticks([-v for v in ticks[::-1]] + [0.0] + ticks)
-    err.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    err.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(
+        lambda v, _: f"{v:g}".replace("-", "\N{MINUS SIGN}")))
     err.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     err.set_ylabel("error $x_{ref} - x$ (mm)")
     err.tick_params(labelbottom=False)
@@ -423,7 +427,7 @@ def rtt_figure(rtt_s: np.ndarray, fit: Any = None, *, quantum: float = 0.0,
     fig, (hist, cdf) = plt.subplots(1, 2, figsize=(12, 4.6), width_ratios=[1.25, 1])
     ms = 1e3
     edges = bin_edges(x, fit.quantum if fit is not None and fit.quantum > 0 else quantum)
-    heights, _, _ = hist.hist(x * ms, bins=edges * ms, density=True, color=COLOR["data"],
+    heights, _, _ = hist.hist(x * ms, bins=edges * ms, density=bool(x.size), color=COLOR["data"],
                               alpha=0.55, label=f"recorded RTT ({x.size} samples, "
                                                 f"{(edges[1] - edges[0]) * ms:.3g} ms bins)")
     # headroom above the bars (and the marker lines end below it) for the legend
@@ -485,7 +489,7 @@ def lateness_figure(lateness_us: np.ndarray, *, period_us: float = 500.0,
     fig, ax = plt.subplots(figsize=(8, 4.6))
     hi = max(float(lat.max(initial=0.0)), 1.2 * period_us)
     ax.hist(lat, bins=np.linspace(min(0.0, float(lat.min(initial=0.0))), hi, 201),
-            color=COLOR["rtt"], alpha=0.8, log=True, label=f"{lat.size} ticks")
+            color=COLOR["rtt"], alpha=0.8, log=bool(lat.size), label=f"{lat.size} ticks")
     ax.axvline(period_us, color="tab:red", lw=1.5, gid="period",
                label=f"tick period {period_us:g} µs")
     if lat.size:
