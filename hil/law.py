@@ -244,11 +244,19 @@ class TwoDofPid:
 
     # -- lifecycle ----------------------------------------------------------------------------
     def reset(self, reference: Any, measurement: Any, u0: float = 0.0) -> None:
-        """Start at rest on (reference, measurement) with output v = u0 (bumpless start)."""
+        """Start at rest on (reference, measurement) with output v = u0 (bumpless start).
+
+        F_sp starts at the measurement, so the filtered reference leaves from where the piston
+        is: after a watchdog trip or a stand-by the reference is approached through the filter,
+        not stepped to (which made a step after a trip overshoot as if there were no F_sp)."""
         cfg = self.config
-        r = np.asarray(reference, dtype=float)
         y = np.asarray(measurement, dtype=float)
-        sp = self._fsp.steady_state(r) if self._fsp else np.zeros((0, *r.shape))
+        if self._fsp:
+            r = y + 0.0 * np.asarray(reference, dtype=float)
+            sp = self._fsp.steady_state(r)
+        else:
+            r = np.asarray(reference, dtype=float)
+            sp = np.zeros((0, *r.shape))
         fb = self._fn.steady_state(y)
         s0 = u0 - cfg.kp * (cfg.b * r - y) - 0.5 * cfg.period_s * cfg.ki * (r - y)
         self.state = LawState(sp, fb, np.asarray(s0 + 0.0 * y, dtype=float))

@@ -47,6 +47,24 @@ def test_bumpless_start_output_is_u0_whatever_the_set_point_weight() -> None:
         assert abs(out.u) < 1e-9
 
 
+def test_a_reset_starts_the_set_point_filter_at_the_measurement() -> None:
+    # After a watchdog trip or a stand-by the controller resets on the piston's position while
+    # the reference is elsewhere: the filtered reference must leave from the position and
+    # approach the reference at F_sp's pace, bumplessly (v = u0), never step to it.
+    cfg = CFG.with_(tau_sp=0.5, b=0.0)
+    law = TwoDofPid(cfg)
+    law.reset(0.15, 0.05, u0=0.2)
+    out = law.update(0.15, 0.05)
+    assert abs(out.reference_filtered - 0.05) < 0.1 * cfg.period_s / cfg.tau_sp
+    assert abs(out.v - 0.2) < 0.05
+    r_f = [float(law.update(0.15, 0.05).reference_filtered) for _ in range(int(0.5 / cfg.period_s))]
+    assert all(np.diff(r_f) > 0) and 0.05 < r_f[-1] < 0.15 - 0.3 * 0.1  # ~63 % after one tau
+    # without F_sp the reference is used as it is
+    plain = TwoDofPid(CFG.with_(tau_sp=0.0))
+    plain.reset(0.15, 0.05)
+    assert float(plain.update(0.15, 0.05).reference_filtered) == 0.15
+
+
 def test_gain_change_is_bumpless() -> None:
     law = TwoDofPid(CFG)
     law.reset(0.05, 0.05)
