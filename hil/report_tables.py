@@ -34,7 +34,8 @@ def step_table(tracking: dict[str, Any], title: str) -> Any:
     steps = tracking.get("per_step") or []
     shown = steps[:MAX_STEP_ROWS]
     for st in shown:
-        table.add_row(fmt(st["start_s"]), f"{fmt(st['before_m'], 1e3)}→{fmt(st['after_m'], 1e3)}",
+        table.add_row(f"{st['start_s']:.2f}",  # 10 ms: the controller's period
+                      f"{fmt(st['before_m'], 1e3)}→{fmt(st['after_m'], 1e3)}",
                       percent(st["overshoot"]), fmt(st["rise_time_s"]),
                       fmt(st["settling_time_2_s"]), fmt(st.get("oscillations")),
                       fmt(st["steady_state_error_m"], 1e3, 3))
