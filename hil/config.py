@@ -349,6 +349,11 @@ def session_key(session: SessionConfig) -> bytes | None:
             raise ConfigError(f"cannot read {where}: {e.strerror}") from None
         if not text:
             raise ConfigError(f"{where} is empty")
+    return parse_key(text, where)
+
+
+def parse_key(text: str, where: str) -> bytes | None:
+    """A session key from its hex text (None for none); `where` names its source in errors."""
     if not text:
         return None
     try:

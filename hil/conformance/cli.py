@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from hil import limits
-from hil.config import load_session
+from hil.config import load_session, parse_key
 from hil.conformance.links import KitError
 from hil.conformance.options import Options
 from hil.errors import ConfigError, HilError
@@ -23,15 +23,7 @@ def _key(args: argparse.Namespace) -> bytes | None:
         where = f"--key-file {args.key_file}"
     else:
         text, where = os.environ.get("HIL_KEY", "").strip(), "HIL_KEY"
-    if not text:
-        return None
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise ConfigError(f"{where} must be hex (e.g. `openssl rand -hex 32`)") from None
-    if len(key) < 16:
-        raise ConfigError(f"{where} must be at least 16 bytes, got {len(key)}")
-    return key
+    return parse_key(text, where)
 
 
 def _seconds(text: str) -> float:

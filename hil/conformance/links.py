@@ -9,6 +9,7 @@ and QoS as `hil.transport.zenoh_link`.
 
 from __future__ import annotations
 
+import abc
 import json
 import select
 import socket
@@ -37,7 +38,7 @@ def _now() -> tuple[int, int]:
     return time.time_ns(), time.monotonic_ns()
 
 
-class RawLink:
+class RawLink(abc.ABC):
     """What both back-ends offer the kit."""
 
     transport = "?"
@@ -51,23 +52,24 @@ class RawLink:
         self.garbage_bytes = 0
 
     @property
-    def connected(self) -> bool:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def connected(self) -> bool: ...
 
-    def send(self, data: bytes) -> bool:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def send(self, data: bytes) -> bool: ...
 
-    def poll(self, timeout_s: float) -> list[Arrival]:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def poll(self, timeout_s: float) -> list[Arrival]: ...
 
+    @abc.abstractmethod
     def drop(self, why: str) -> None:
         """End the current connection (a TCP client then reconnects on `reconnect`)."""
 
     def reconnect(self, timeout_s: float) -> bool:
         return self.connected
 
-    def close(self) -> None:
-        pass
+    @abc.abstractmethod
+    def close(self) -> None: ...
 
 
 class TcpRaw(RawLink):
