@@ -12,9 +12,12 @@ accepted only if, in this order:
    remembered across watchdog trips and ownership lapses, and than any command already
    accepted from it in this tick (else `out_of_order`).
 
-Only an accepted command gives a round trip (its arrival minus the echoed stamp), so frames
-that fail any rule, a replay among them, cannot move the statistics. The newest accepted
-command of a tick is applied from that tick on.
+A command gives a round trip (its arrival minus the echoed stamp) when it passes rules 1-4 and
+its (controller_id, seq) was never seen before: the accepted ones, and the ones rule 5 refuses
+only because a newer command overtook them (`measured`). On a link that reorders, those are
+the late draws of the delay: leaving them out would censor the distribution the plant
+measures. A frame that fails rules 1-4, or repeats a seq (a replay), cannot move the
+statistics. The newest accepted command of a tick is applied from that tick on.
 
 Time limits (`hil.limits`): no accepted command for `watchdog` closes the valve (the owner is
 kept, and its next command opens it again); for `owner_lapse` frees the plant.
@@ -41,6 +44,10 @@ def split_rejections(by_reason: dict[str, int]) -> tuple[dict[str, int], dict[st
 
 
 RING = 1 << 14  # stamps of the last 16384 STATEs (8 s at 2 kHz): what an echo may refer to
+# (controller_id, seq) of the last 16384 commands that passed rules 1-4: a repeat gives no
+# round trip. 16384 commands outlast the echo age (P-18) at any rate below 29 kHz, so a replay
+# old enough to have left this window is already `stale`.
+SEEN = 1 << 14
 _KNOWN_IDS = 1024  # controllers whose last applied seq is remembered
 
 
@@ -68,6 +75,9 @@ class CommandGate:
         self._tick_seq: dict[int, int] = {}  # controller_id -> newest accepted this tick
         self._last_accept_ns: int | None = None
         self.claimed = False  # the last accepted command made its sender the owner
+        self.measured = False  # the last command checked gives a round trip (see the module)
+        self._seen_seq = [0] * SEEN
+        self._seen_cid = [0] * SEEN
 
     # -- the plant's own samples -------------------------------------------------------------
     def sent(self, seq: int, stamp_ns: int) -> None:
@@ -83,8 +93,8 @@ class CommandGate:
     def check(self, cmd: wire.Command, now_wall_ns: int) -> str | None:
         """Apply the rules to a decoded COMMAND that arrived at `now_wall_ns`: the reason it
         is refused, or None if it is accepted (`claimed` then says whether accepting it made
-        its sender the owner)."""
-        self.claimed = False
+        its sender the owner; `measured` whether it gives a round trip)."""
+        self.claimed = self.measured = False
         i = cmd.echo_seq % RING
         if cmd.echo_seq == 0 or self._seqs[i] != cmd.echo_seq or \
                 self._stamps[i] != cmd.echo_stamp_ns:
@@ -101,6 +111,10 @@ class CommandGate:
                     not wire.seq_newer(cmd.echo_seq, self.free_since):
                 return "early_claim"
             claim = True
+        j = cmd.seq % SEEN
+        if self._seen_seq[j] != cmd.seq or self._seen_cid[j] != cid:
+            self._seen_seq[j], self._seen_cid[j] = cmd.seq, cid
+            self.measured = True
         last = self._tick_seq.get(cid, self._last_seq.get(cid))
         if last is not None and not wire.seq_newer(cmd.seq, last):
             return "out_of_order"

@@ -49,9 +49,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", help="rtt (default: the whole round trip on the downlink, "
                                    "against the echoed sample's stamp) or the uplink fraction "
                                    "0..1 of a per-direction split")
-    p.add_argument("--lead", type=float,
-                   help="rtt mode: release this many seconds early (default half the plant "
-                        "tick, centring the plant's rounding up to its tick)")
+    p.add_argument("--lead", default="auto",
+                   help="rtt mode: release this many seconds early, or auto (default): "
+                        "measured from the STATEs, the latency from a release to the plant's "
+                        "reading of the command (starting at half the plant tick)")
     p.add_argument("--plant-prefix", help="zenoh key prefix of the plant (default: --prefix)")
     p.add_argument("--controller-prefix",
                    help="zenoh key prefix the controller uses (default: PREFIX/netem)")
@@ -152,10 +153,16 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
     tick = session["plant.tick_s"]
     split = parse_split(session["netem.split"])
     clock = SystemClock()
+    auto_lead = args.lead == "auto"
+    try:
+        lead = 0.0 if auto_lead else float(args.lead)
+    except ValueError:
+        raise ConfigError(f"--lead {args.lead!r}: give seconds (e.g. 0.00025) or auto") \
+            from None
     # The processes follow the frames' own times: nothing about the controller is needed.
     shaper = Shaper(session["netem.delay"], session["netem.loss"], session["netem.order"],
                     split, keeps_order=transport == "tcp", seed=session["session.seed"],
-                    lead_s=tick / 2 if args.lead is None else args.lead)
+                    lead_s=tick / 2 if auto_lead else lead, adapt_lead=auto_lead)
     default_listen, default_connect = DEFAULT_TCP if transport == "tcp" else DEFAULT_ZENOH
     listen = session["netem.listen"] or default_listen
     key = node_key(session, "netem", listen)

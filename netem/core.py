@@ -1,7 +1,8 @@
 """The transport-independent part of the shim: shaper + release queue + counters + recording.
 
 A transport (tcp_proxy, zenoh_bridge) calls `on_frame` for each frame that arrives and
-`release_due(send)` when the first queued frame is due; `NetemCore` decides, queues, counts
+`release_due(send)` when the first queued frame is due (`stream=True` on TCP: a train of
+frames leaves in one send); `NetemCore` decides, queues, counts
 and records every frame on ``/netem/delay`` (forwarded or dropped) and every configuration
 change on ``/events`` (kind ``config_change``).
 """
@@ -96,12 +97,36 @@ class NetemCore:
         with self._lock:
             self.counters["rejected"] += n
 
-    def release_due(self, send: Send) -> int:
-        """Send every frame whose release time has come; returns how many were handled."""
-        items = self.queue.pop_due(self.clock.wall_ns())
-        for d, frame in items:
-            ok = send(d.direction, frame)
-            t = self.clock.wall_ns()
+    def release_due(self, send: Send, *, stream: bool = False) -> int:
+        """Send every frame whose release time has come; returns how many were handled.
+
+        Every frame of the batch goes out before any is counted or recorded, so the last
+        frame of a train (a fifo process releases the commands a long draw held back all
+        at once) does not wait for the bookkeeping of those ahead of it. On a byte stream
+        (`stream`, TCP) the frames of one direction leave in one `send`, as a real link
+        carries a train back to back: per-frame sends made the 8th frame of a train leave
+        120 µs late at the median."""
+        wall = self.clock.wall_ns
+        items = self.queue.pop_due(wall())
+        if not items:
+            return 0
+        done: list[tuple[Decision, int, bool]] = []
+        if stream:
+            i = 0
+            while i < len(items):
+                direction, j = items[i][0].direction, i + 1
+                while j < len(items) and items[j][0].direction == direction:
+                    j += 1
+                ok = send(direction, items[i][1] if j == i + 1 else
+                          b"".join(f for _, f in items[i:j]))
+                t = wall()
+                done.extend((d, t, ok) for d, _ in items[i:j])
+                i = j
+        else:
+            for d, frame in items:
+                ok = send(d.direction, frame)
+                done.append((d, wall(), ok))
+        for d, t, ok in done:
             if ok:
                 with self._lock:
                     self.counters["forwarded"] += 1

@@ -9,9 +9,13 @@ partition) or released at a scheduled wall-clock time. Two ways to apply the rou
   ``echo_stamp_ns + d - lead`` with ``d`` drawn from the round-trip model, where
   ``echo_stamp_ns`` is the plant's own stamp of the sample the command answers. The RTT the
   plant measures is then ``d`` whatever the controller waited (as long as the command reaches
-  the shim before its release time), rounded to the plant's tick: ``lead`` (half a plant tick
-  by default) centres that rounding. Needs the shim and the plant to share a clock (one
-  host, or containers on one host).
+  the shim before its release time). ``lead`` is what lies between the release and the
+  plant's reading of the command (the hop, the plant's receive path, its tick): with
+  ``adapt_lead`` the shim measures it from what it forwards, in the plant's own clock. Each
+  STATE says which command the plant applies (``applied_seq``) and when (``stamp_ns``), so
+  for a command released on time, ``stamp - (echo_stamp + d - lead)`` is that latency; the
+  lead is the median of the last `LEAD_WINDOW`, updated every `LEAD_EVERY`. Needs the shim
+  and the plant to share a clock (one host, or containers on one host).
 - a fraction ``f`` in [0, 1]: `DelayModel.split(f)` gives an uplink and a downlink model
   (gamma shapes that add up), each direction drawn on its own from its arrival time.
 
@@ -59,6 +63,15 @@ log = logging.getLogger("netem")
 UPLINK, DOWNLINK = "uplink", "downlink"
 DIRECTIONS = (UPLINK, DOWNLINK)
 _SEQ = struct.Struct("<I")
+_OFFSET = {field: off for off, _, _, field in wire.layout(wire.FrameType.STATE)}
+_STATE_SIZE = wire.FRAME_SIZES[wire.FrameType.STATE]
+_STAMP, _APPLIED = struct.Struct("<q"), struct.Struct("<I")
+LEAD_WINDOW = 512  # latencies the adaptive lead is the median of
+LEAD_EVERY = 64    # new latencies between two updates of the lead
+# The lead never exceeds this: past it a command could not reach the shim in time for the
+# model's 10 ms minimum round trip; the paper's link measures 0.2-0.8 ms here.
+LEAD_MAX_NS = 5_000_000
+_AIMS = 4096       # commands released on time whose application is still awaited
 
 
 def frame_seq(frame: bytes) -> int:
@@ -126,16 +139,23 @@ class Shaper:
         Seeds every draw (each reconfiguration draws new, reproducible streams).
     lead_s : float
         "rtt" mode: release this much earlier than ``echo + d`` (half the plant tick centres
-        the plant's rounding of arrivals up to its next tick).
+        the plant's rounding of arrivals up to its next tick); with `adapt_lead` the start.
+    adapt_lead : bool
+        "rtt" mode: measure the lead from the STATEs (see the module docstring).
     """
 
     def __init__(self, delay: str = DEFAULT_DELAY_SPEC, loss: str = "none", order: str = "auto",
                  split: str | float = "rtt", *, keeps_order: bool, seed: int = 0,
-                 lead_s: float = 0.0) -> None:
+                 lead_s: float = 0.0, adapt_lead: bool = False) -> None:
         self.keeps_order = keeps_order
         if lead_s < 0 or not math.isfinite(lead_s):
             raise ConfigError(f"lead {lead_s!r} s must be a non-negative number")
         self.lead_ns = int(round(lead_s * 1e9))
+        self.adapt_lead = adapt_lead
+        self.lead_samples = 0  # latencies measured so far
+        self._latency = np.zeros(LEAD_WINDOW, dtype=np.int64)
+        self._aims: dict[int, tuple[int, int]] = {}  # command seq -> (echo + d, lead used)
+        self._last_applied = 0
         self._seeds = np.random.SeedSequence(seed)
         self._lock = threading.Lock()
         self._last_release = dict.fromkeys(DIRECTIONS, 0)
@@ -171,6 +191,7 @@ class Shaper:
                 dirs[d] = _Direction(m, self._process(m, order, seeds[i]),
                                      loss_model.process(seeds[2 + i]))
         new = {"delay": model.spec, "loss": loss_model.spec, "order": order, "split": split,
+               "lead": "auto" if self.adapt_lead else self.lead_ns / 1e9,
                "uplink_delay": dirs[UPLINK].model.spec,
                "downlink_delay": dirs[DOWNLINK].model.spec,
                "downlink_process": dirs[DOWNLINK].process.mode  # type: ignore[union-attr]
@@ -193,6 +214,7 @@ class Shaper:
         with self._lock:
             cfg = dict(self.config)
             until = self.partition_until_ns
+            cfg["lead_s"] = self.lead_ns / 1e9
         if now_ns is not None:
             cfg["partition_left_s"] = max(0, until - now_ns) / 1e9
         return cfg
@@ -206,6 +228,8 @@ class Shaper:
         """Decide the fate of one frame that reached the shim at `arrival_ns` (wall ns)."""
         seq = frame_seq(frame)
         with self._lock:
+            if self.adapt_lead and direction == UPLINK:
+                self._observe(frame)
             d = self._dirs[direction]
             anchor = arrival_ns
             if direction == DOWNLINK and self.config["split"] == "rtt":
@@ -233,8 +257,33 @@ class Shaper:
             if not reason and self.keeps_order:
                 release = max(release, self._last_release[direction])
                 self._last_release[direction] = release
+            if self.adapt_lead and anchor != arrival_ns and not reason and release == target:
+                if len(self._aims) >= _AIMS:  # oldest first: dicts keep insertion order
+                    del self._aims[next(iter(self._aims))]
+                self._aims[seq] = (target + self.lead_ns, self.lead_ns)
         return Decision(direction, seq, arrival_ns, release, (release - arrival_ns) / 1e9,
                         drawn, anchor, reason)
+
+
+    def _observe(self, frame: bytes) -> None:
+        """A STATE on its way up: if it shows a command applied that was released on time,
+        one more latency from release to the plant's reading (under the lock)."""
+        if len(frame) != _STATE_SIZE or frame[3] != wire.FrameType.STATE:
+            return
+        applied = _APPLIED.unpack_from(frame, _OFFSET["applied_seq"])[0]
+        if applied == self._last_applied:
+            return
+        self._last_applied = applied
+        aim = self._aims.pop(applied, None)
+        if aim is None:
+            return
+        stamp = _STAMP.unpack_from(frame, _OFFSET["stamp_ns"])[0]
+        self._latency[self.lead_samples % LEAD_WINDOW] = stamp - aim[0] + aim[1]
+        self.lead_samples += 1
+        if self.lead_samples % LEAD_EVERY == 0:
+            n = min(self.lead_samples, LEAD_WINDOW)
+            lead = int(np.median(self._latency[:n]))
+            self.lead_ns = min(max(lead, 0), LEAD_MAX_NS)
 
 
 def _echo_stamp(frame: bytes, default: int) -> int:

@@ -3,7 +3,8 @@
 It listens for the controller on ``--listen`` and connects to the plant at ``--connect``. The
 byte stream is cut into frames by their 6-byte prefix (`hil.wire.frame_length`), each frame is
 delayed on its own and leaves with one ``sendall`` (TCP_NODELAY on every socket), never
-before the frame ahead of it in the same direction (TCP cannot reorder). Bytes that do not
+before the frame ahead of it in the same direction (TCP cannot reorder); frames due at the
+same time leave together in one ``sendall``, as a train. Bytes that do not
 start a frame are skipped up to the next magic and counted once per run (``rejected``); the
 connection stays up. One thread: a `select` loop whose timeout is the next release time,
 finishing with a short spin so frames leave within tens of microseconds of their time.
@@ -155,7 +156,7 @@ class TcpProxy:
                 nxt = self.core.queue.next_ns()
                 if nxt is not None and nxt - clock.wall_ns() <= self.spin_ns:
                     wait_until_wall(clock, nxt, self.spin_ns)
-                    self.core.release_due(self._send)
+                    self.core.release_due(self._send, stream=True)
                 if mono >= next_status:
                     next_status = mono + status_every_s
                     self.core.housekeeping()

@@ -10,9 +10,10 @@ before the next deadline.
 Which commands reach the valve is `hil.command_gate.CommandGate` (docs/protocol.md, P-14 to
 P-22): undecodable frames are rejected by `hil.wire` (framing, CRC, tag, session, values), then
 the echo, freshness, ownership and sequence rules. Each rejection is counted by reason and
-logged at its 1st, 2nd, 4th, ... occurrence. Only an accepted command gives an RTT, stamped
-when the frame was read. The watchdog closes the valve when no command was accepted for
-`plant.watchdog_s` and the owner's next command opens it again; the owner lapses after
+logged at its 1st, 2nd, 4th, ... occurrence. A genuine command gives an RTT, stamped when the
+frame was read: an accepted one, or one a newer command overtook (`CommandGate.measured`).
+The watchdog closes the valve when no command was accepted for `plant.watchdog_s` and the
+owner's next command opens it again; the owner lapses after
 `plant.owner_lapse_s` (both derived from the delay model by default, `hil.limits`).
 
 Recording only writes ring slots (`hil.recording.process`): the file work happens in the
@@ -302,6 +303,13 @@ class PlantNode:
                 continue
             stats.commands += 1
             refused = gate.check(frame, arrived)
+            if gate.measured:
+                rtt_ns = arrived - frame.echo_stamp_ns
+                stats.rtt.add(rtt_ns)
+                stats.last_rtt_s = rtt = rtt_ns / 1e9
+                stats.recent_rtt_s.append(rtt)
+                if self._rec_rtt is not None:
+                    self._rec_rtt(frame.echo_seq, arrived, rtt, frame.seq)
             if refused is not None:
                 if refused == "not_owner":
                     self._refuse(frame.controller_id)
@@ -311,12 +319,6 @@ class PlantNode:
                 stats.owners += 1
                 self._event("owner", f"controller {frame.controller_id:08x} drives the plant")
             stats.accepted += 1
-            rtt_ns = arrived - frame.echo_stamp_ns
-            stats.rtt.add(rtt_ns)
-            stats.last_rtt_s = rtt = rtt_ns / 1e9
-            stats.recent_rtt_s.append(rtt)
-            if self._rec_rtt is not None:
-                self._rec_rtt(frame.echo_seq, arrived, rtt, frame.seq)
             if newest is None or wire.seq_newer(frame.seq, newest.seq):
                 newest = frame
         gate.end_receive()

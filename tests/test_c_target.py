@@ -967,7 +967,10 @@ def test_each_rule_holds_and_its_break_switch_breaks_it(plant_bin: Path, rule: s
         assert held is not broken, f"--break {rule}" if broken else f"{rule} broken: {log}"
         if reason and not broken:
             assert final["rejected"].get(reason, 0) >= 1, final
-        assert final["rtt_n"] == final["accepted"]  # only an accepted command is a sample
+        # P-22: the accepted commands give round trips, and so does one a newer command
+        # overtook (the seq probe's seq 5 after seq 10); no refused frame of another kind
+        overtaken = 1 if rule == "seq" and not broken else 0
+        assert final["rtt_n"] == final["accepted"] + overtaken, final
 
 
 @pytest.mark.slow

@@ -164,6 +164,47 @@ def test_rtt_mode_lead_and_uplink() -> None:
     assert shaper.decide(DOWNLINK, command(3), T0 + 40_000_000).anchor_ns == T0 + 40_000_000
 
 
+@pytest.mark.parametrize("latency_us", [150, 700])
+def test_the_adaptive_lead_measures_what_lies_between_release_and_the_plant(
+        latency_us: int) -> None:
+    # A plant 0.5 ms tick that reads each command `latency_us` after netem releases it (the
+    # hop and its receive path) and stamps its next STATE at the tick it read it: the lead
+    # becomes that latency, so the plant's own RTT (read minus echo) is the draw on median.
+    shaper = Shaper("gamma:shape=1.73,scale=0.01156,loc=0.01", keeps_order=False, seed=4,
+                    lead_s=0.00025, adapt_lead=True)
+    tick, lat = 500_000, latency_us * 1000
+    reads: dict[int, int] = {}  # tick index -> seq read then
+    errors = []
+    applied = 0
+    for k in range(1, 8001):
+        now = T0 + k * tick
+        if k in reads:
+            applied = reads.pop(k)
+        shaper.decide(UPLINK, wire.State(seq=k, stamp_ns=now, position_m=0.05, session=7,
+                                         applied_seq=applied).encode(), now)
+        d = shaper.decide(DOWNLINK, command(k, k, now), now + 300_000)
+        read_at = d.release_ns + lat
+        at_tick = -(-(read_at - T0) // tick)  # the plant sees it at its next tick
+        reads[at_tick] = max(reads.get(at_tick, 0), k)  # the tick applies its newest
+        if k > 4000:
+            errors.append((T0 + at_tick * tick - now) / 1e9 - d.drawn_s)
+    assert shaper.lead_samples > 1000
+    # within a quarter tick of the latency plus the mean tick rounding
+    assert abs(shaper.lead_ns - (lat + tick / 2)) < tick / 4
+    assert abs(float(np.median(errors))) < tick / 4 / 1e9
+    assert shaper.snapshot()["lead"] == "auto"
+
+
+def test_a_fixed_lead_stays_fixed() -> None:
+    shaper = Shaper("const:0.02", keeps_order=True, lead_s=0.0004)
+    for k in range(1, 300):
+        now = T0 + k * 500_000
+        shaper.decide(UPLINK, wire.State(seq=k, stamp_ns=now, position_m=0.05, session=7,
+                                         applied_seq=max(k - 40, 0)).encode(), now)
+        shaper.decide(DOWNLINK, command(k, k, now), now + 300_000)
+    assert shaper.lead_ns == 400_000 and shaper.snapshot()["lead_s"] == 0.0004
+
+
 def test_split_mode_divides_the_round_trip() -> None:
     shaper = Shaper("const:0.04", split=0.25, keeps_order=True)
     assert shaper.config["uplink_delay"] == "const:0.01"

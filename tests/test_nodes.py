@@ -140,6 +140,34 @@ def test_malformed_stale_and_foreign_commands_never_reach_the_valve_nor_the_rtt(
     assert plant.stats.rtt.count == rtt_before  # only accepted commands give a round trip
 
 
+def test_an_overtaken_command_gives_its_round_trip_once_and_moves_no_valve() -> None:
+    # A reordering link delivers its late draws after newer commands: they are refused
+    # (P-21) but their round trips are real, and dropping them would censor the RTT.
+    session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
+    run(plant, ctrl, 200)
+    seq = plant.seq
+    echo = dict(echo_seq=seq, echo_stamp_ns=plant.gate.stamp_of(seq), session=plant.session_id,
+                controller_id=ctrl.controller_id)
+    base = plant.gate.applied_seq
+    newer = wire.Command(seq=base + 10, stamp_ns=1, u=0.3, **echo).encode()
+    older = wire.Command(seq=base + 5, stamp_ns=1, u=-0.9, **echo).encode()
+    ctrl_link.send(newer)
+    plant.tick()
+    rtt, accepted = plant.stats.rtt.count, plant.stats.accepted
+    clock.advance(0.0005)
+    ctrl_link.send(older)
+    plant.tick()
+    assert plant.valve == 0.3 and plant.stats.accepted == accepted
+    assert plant.stats.rejected["out_of_order"] == 1
+    assert plant.stats.rtt.count == rtt + 1
+    for _ in range(3):  # the same frame again is a replay: refused, and no round trip
+        clock.advance(0.0005)
+        ctrl_link.send(older)
+        plant.tick()
+    assert plant.stats.rejected["out_of_order"] == 4
+    assert plant.stats.rtt.count == rtt + 1 and plant.valve == 0.3
+
+
 def test_a_duplicate_within_one_tick_is_out_of_order_not_accepted() -> None:
     session, clock, plant, ctrl, plant_link, ctrl_link = make_pair()
     run(plant, ctrl, 200)

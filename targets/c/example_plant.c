@@ -189,6 +189,7 @@ typedef struct {
     int released;             /* the plant has been released by an owner before */
     uint32_t release_seq;     /* the first STATE sent after the release */
     struct { uint32_t seq; int64_t stamp_ns; } ring[RING];
+    struct { uint32_t id, seq; } seen[RING];  /* commands past P-20: a repeat gives no RTT */
     id_entry_t last_seq[SEQ_IDS];  /* the last seq accepted per controller_id */
     id_entry_t refused_ids[SEQ_IDS];  /* foreign ids already logged */
     uint64_t lru_clock;
@@ -497,6 +498,13 @@ static void take_command(plant_t *p, conn_t *from, const hil_command_t *c, int64
         }
         claim = 1;
     }
+    /* P-22: a command not seen before gives its round trip, accepted or overtaken */
+    if (p->seen[c->seq % RING].seq != c->seq || p->seen[c->seq % RING].id != c->controller_id) {
+        p->seen[c->seq % RING].seq = c->seq;
+        p->seen[c->seq % RING].id = c->controller_id;
+        p->stats.rtt_n++;
+        p->stats.rtt_sum_s += (double)(read_wall - c->echo_stamp_ns) / 1e9;
+    }
     last = id_find(p->last_seq, c->controller_id);
     if (!broken(p, BRK_SEQ) && last && !hil_seq_newer(c->seq, last->seq)) {
         reject(p, R_OUT_OF_ORDER);
@@ -505,8 +513,6 @@ static void take_command(plant_t *p, conn_t *from, const hil_command_t *c, int64
     /* accepted */
     id_insert(p, p->last_seq, c->controller_id)->seq = c->seq;
     p->stats.accepted++;
-    p->stats.rtt_n++;
-    p->stats.rtt_sum_s += (double)(read_wall - c->echo_stamp_ns) / 1e9;
     if (claim) {
         p->owner = c->controller_id;
         p->stats.owners++;
