@@ -5,7 +5,9 @@ without the capability gets it) and each transport:
 
 1. baseline: an empty 2 kHz `hil.rt.Ticker` loop (100 µs spin) in a process of its own, on the
    CPU `hil lab` gives the plant's tick, under the same priority, nothing else in the process;
-   run before and after the session (its figures bracket the session's);
+   run before and after the session (its figures bracket the session's), and beside it the
+   same loop in C (bench/empty_loop.c, when a C compiler exists): what the host gives any
+   program in that place, so a Python loop's own share can be told from the host's;
 2. the session: `hil lab --duration D` (plant, netem and controller as three processes, every
    one recording through its own recorder process, the default placement), then from the
    files: the plant's lateness, overruns, tick compute and its breakdown (receive, driver,
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -78,6 +81,28 @@ def baseline(seconds: float, cpu: int | None, priority: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def build_c_loop(tmp: Path) -> Path | None:
+    """bench/empty_loop.c, compiled: the same loop in C (None without a C compiler)."""
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        return None
+    exe = tmp / "empty_loop"
+    subprocess.run([cc, "-O2", "-o", str(exe), str(Path(__file__).with_name("empty_loop.c"))],
+                   check=True)
+    return exe
+
+
+def c_baseline(exe: Path, seconds: float, cpu: int | None, priority: int, tmp: Path) -> dict:
+    """The C empty loop in the empty loop's configuration: what the host gives any program."""
+    out = tmp / "c_loop.bin"
+    line = subprocess.run([str(exe), str(seconds), str(-1 if cpu is None else cpu),
+                           str(priority), "100", str(out)], capture_output=True, text=True,
+                          timeout=seconds + 60, check=True).stdout.split()
+    late = np.fromfile(out, dtype=np.int64)
+    return {"ticks": int(line[0]) + int(line[1]), "late_ticks": int((late > PERIOD_NS).sum()),
+            "lateness_us": pct(late / 1e3), "realtime": {"scheduler": line[2]}}
+
+
 def session(transport: str, seconds: float, out: Path, mode: str) -> dict[str, Any]:
     plant_prio, netem_prio = PRIORITY[mode]
     env = dict(os.environ, HIL_PLANT_RT_PRIORITY=str(plant_prio),
@@ -116,16 +141,17 @@ def session(transport: str, seconds: float, out: Path, mode: str) -> dict[str, A
             "rtt": report.get("rtt", {})}
 
 
-def show(name: str, base: list[dict], s: dict) -> None:
+def show(name: str, base: list[dict], s: dict, c_base: list[dict]) -> None:
     late_rate = float(np.mean([b["late_ticks"] / b["ticks"] for b in base]))
-    lb = [b["lateness_us"] for b in base]
     ratio = s["overrun_rate"] / late_rate if late_rate else float("inf")
     print(f"\n== {name}")
-    for i, b in enumerate(base):
-        print(f"  empty loop ({'before' if i == 0 else 'after'}): late ticks "
-              f"{b['late_ticks']}/{b['ticks']} = {b['late_ticks'] / b['ticks']:.4%}; lateness "
-              f"p99 {lb[i].get('p99')} p99.9 {lb[i].get('p99.9')} max {lb[i].get('max')} µs; "
-              f"{b['realtime'].get('scheduler')}, {b['realtime'].get('affinity', 'any CPU')}")
+    for label, runs in (("empty loop", base), ("C empty loop", c_base)):
+        for i, b in enumerate(runs):
+            lb = b["lateness_us"]
+            print(f"  {label} ({'before' if i == 0 else 'after'}): late ticks "
+                  f"{b['late_ticks']}/{b['ticks']} = {b['late_ticks'] / b['ticks']:.4%}; "
+                  f"lateness p99 {lb.get('p99')} p99.9 {lb.get('p99.9')} max {lb.get('max')} "
+                  f"µs; {b['realtime'].get('scheduler')}")
     print(f"  plant: overruns {s['overruns']}/{s['ticks']} = {s['overrun_rate']:.4%} "
           f"({ratio:.2f}x the empty loop's late-tick rate); lateness p99 "
           f"{s['lateness_us']['p99']} p99.9 {s['lateness_us']['p99.9']} µs; compute p50 "
@@ -163,16 +189,22 @@ def main() -> int:
     print(f"placement: {placement.why}; load average {os.getloadavg()}")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
+        c_loop = build_c_loop(Path(tmp))
+        cpu = placement.tick_cpu
+
+        def c_base(prio: int) -> list[dict]:
+            return [c_baseline(c_loop, args.baseline_s, cpu, prio, Path(tmp))] if c_loop else []
+
         for mode in args.modes.split(","):
             for transport in args.transports.split(","):
                 prio = PRIORITY[mode][0]
-                before = baseline(args.baseline_s, placement.tick_cpu, prio)
+                before, c_before = baseline(args.baseline_s, cpu, prio), c_base(prio)
                 s = session(transport, args.duration, Path(tmp) / f"{transport}-{mode}", mode)
-                after = baseline(args.baseline_s, placement.tick_cpu, prio)
+                after, c_after = baseline(args.baseline_s, cpu, prio), c_base(prio)
                 name = f"{transport}, {'SCHED_FIFO' if mode == 'fifo' else 'SCHED_OTHER'}"
-                show(name, [before, after], s)
-                results[name] = {"baseline": [before, after], "session": s,
-                                 "load": os.getloadavg()}
+                show(name, [before, after], s, c_before + c_after)
+                results[name] = {"baseline": [before, after], "c_baseline": c_before + c_after,
+                                 "session": s, "load": os.getloadavg()}
     print(f"\nload average at the end {os.getloadavg()}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
