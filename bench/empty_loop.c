@@ -3,7 +3,9 @@
  * The same schedule as hil.rt.Ticker: absolute deadlines every 0.5 ms, sleep (clock_nanosleep
  * TIMER_ABSTIME) to SPIN_US before each, spin the rest; whole periods missed are skipped, on
  * the original grid. SCHED_FIFO PRIORITY (when > 0 and permitted), pinned to CPU (when >= 0),
- * memory locked. Writes each tick's lateness (int64 ns, from the first deadline it missed, so a
+ * memory locked, and what hil.rt.configure_realtime sets besides: a 1 ns timer slack and, with
+ * a priority, a zero wake-up latency target held on /dev/cpu_dma_latency (without it the CPU
+ * idles in deep states between ticks and each wake-up pays their exit latency). Writes each tick's lateness (int64 ns, from the first deadline it missed, so a
  * skip counts as more than a period) to OUT and one line to stdout:
  * "ticks skipped scheduler". Build: gcc -O2 -o empty_loop empty_loop.c
  *
@@ -14,8 +16,11 @@
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include <fcntl.h>
 #include <sys/mman.h>
+#include <sys/prctl.h>
 #include <time.h>
+#include <unistd.h>
 
 #define PERIOD_NS 500000LL
 
@@ -48,6 +53,15 @@ int main(int argc, char **argv)
             sched = "SCHED_FIFO";
     }
     mlockall(MCL_CURRENT | MCL_FUTURE);
+    prctl(PR_SET_TIMERSLACK, 1UL, 0UL, 0UL, 0UL);
+    int latency_fd = -1;
+    if (priority > 0 && (latency_fd = open("/dev/cpu_dma_latency", O_WRONLY)) >= 0) {
+        const int32_t zero = 0;  /* held while the fd is open */
+        if (write(latency_fd, &zero, sizeof zero) != (ssize_t)sizeof zero) {
+            close(latency_fd);
+            latency_fd = -1;
+        }
+    }
     int64_t *late = calloc((size_t)n, sizeof *late);
     if (!late)
         return 1;
@@ -72,6 +86,8 @@ int main(int argc, char **argv)
     if (!f || fwrite(late, sizeof *late, (size_t)n, f) != (size_t)n)
         return 1;
     fclose(f);
+    if (latency_fd >= 0)
+        close(latency_fd);
     printf("%ld %ld %s\n", n, skipped, sched);
     return 0;
 }

@@ -20,9 +20,15 @@ from typing import Any
 
 
 class Node:
+    """A node process under test. Every one started is in `started`: tests/conftest.py ends
+    whatever a test left running (a failed assertion before `end()`), so none outlives it."""
+
+    started: list[Node] = []
+
     def __init__(self, args: list[str], *, env: dict[str, str] | None = None,
                  status: bool = True) -> None:
         self.args = args
+        Node.started.append(self)
         argv = [sys.executable, "-m", *args, *(["--status"] if status else [])]
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env=env if env is not None else dict(os.environ))
@@ -105,6 +111,13 @@ class Node:
             if '"final"' in line:
                 return json.loads(line)["final"]
         raise AssertionError(f"{self.args} printed no final statistics: {self.stderr[-3000:]}")
+
+    def end(self, timeout_s: float = 120.0) -> dict[str, Any]:
+        """Stop a node started with ``--duration 0`` (SIGINT, as Ctrl-C) and return its closing
+        statistics: a test ends the node after its peer is done, however long the peer took
+        to start on a loaded host."""
+        self.signal(signal.SIGINT)
+        return self.final(timeout_s)
 
     def signal(self, sig: int) -> int:
         """Send `sig`; returns the wall-clock time it was sent (ns)."""

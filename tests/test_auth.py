@@ -121,14 +121,14 @@ def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -
     ep = f"127.0.0.1:{free_tcp_port()}"
     plant_env = dict(os.environ, HIL_KEY=KEY)
     rogue_env = {k: v for k, v in os.environ.items() if k != "HIL_KEY"}
-    plant = Node(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "5",
+    plant = Node(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "0",
                   "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
                  env=plant_env).ready()
     rogue = subprocess.run(  # a correct controller, with no key
         [sys.executable, "-m", "controller_node", "--transport", "tcp", "--connect", ep,
          "--duration", "3", "--profile", "const:0.15"],
         capture_output=True, text=True, timeout=60, env=rogue_env)
-    final = plant.final()
+    final = plant.end()
     assert rogue.returncode in (0, 2)
     # Over TCP it never held the plant's slot: its frames fail the admission test (P-23), so
     # it got no sample to answer and none of its frames reached the valve's checks.
@@ -146,7 +146,7 @@ def test_a_zenoh_rogue_that_reads_the_states_but_signs_with_another_key_is_ignor
     from hil.transport import open_link
 
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    plant = Node(["plant_node", "--transport", "zenoh", "--listen", ep, "--duration", "6",
+    plant = Node(["plant_node", "--transport", "zenoh", "--listen", ep, "--duration", "0",
                   "--record", str(tmp_path / "plant.mcap"), "--rt-priority", "0"],
                  env=dict(os.environ, HIL_KEY=KEY)).ready()
     wrong = bytes.fromhex("5a" * 32)
@@ -164,7 +164,7 @@ def test_a_zenoh_rogue_that_reads_the_states_but_signs_with_another_key_is_ignor
                                        session=frame.session, controller_id=77).encode(wrong))
                 sent += 1
                 time.sleep(0.005)
-    final = plant.final()
+    final = plant.end()
     assert sent > 100
     assert final["rejected"]["auth"] >= 0.9 * sent and final["owners"] == 0
     state = read_tables(tmp_path / "plant.mcap")["/plant/state"]
@@ -175,12 +175,12 @@ def test_a_zenoh_rogue_that_reads_the_states_but_signs_with_another_key_is_ignor
 def test_the_keyed_controller_is_obeyed(tmp_path: Path) -> None:
     ep = f"127.0.0.1:{free_tcp_port()}"
     env = dict(os.environ, HIL_KEY=KEY)
-    plant = Node(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "4",
+    plant = Node(["plant_node", "--transport", "tcp", "--listen", ep, "--duration", "0",
                   "--rt-priority", "0"], env=env).ready()
     subprocess.run([sys.executable, "-m", "controller_node", "--transport", "tcp", "--connect",
                     ep, "--duration", "2", "--profile", "const:0.1"], capture_output=True,
                    text=True, timeout=60, env=env, check=True)
-    final = plant.final()
+    final = plant.end()
     assert final["commands"] > 100 and not final["rejected"]
     assert final["accepted"] == final["commands"]
 

@@ -81,14 +81,14 @@ def test_two_processes_track_the_square_pulse(tmp_path: Path, transport: str,
 def test_bus_recorder_records_the_frames_of_the_peers_it_joins(tmp_path: Path) -> None:
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
-    plant = Node(["plant_node", "--listen", ep, "--duration", "6", "--prefix", f"bus{port}/p",
+    plant = Node(["plant_node", "--listen", ep, "--duration", "0", "--prefix", f"bus{port}/p",
                   "--rt-priority", "0"]).ready()
     bus = subprocess.Popen([sys.executable, "-m", "hil.cli", "record-bus", "--connect", ep,
                             "--prefix", f"bus{port}", "--duration", "3",
                             "--record", str(tmp_path / "bus.mcap")],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out, err = bus.communicate(timeout=60)
-    plant.wait()
+    plant.end()
     assert bus.returncode == 0, err
     assert json.loads(out.strip().splitlines()[-1])["final"]["frames"] > 1000
     state = read_tables(tmp_path / "bus.mcap")["/bus/state"]
