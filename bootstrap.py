@@ -34,7 +34,7 @@ def _ensure_env() -> None:
     print("bootstrap: installing the project and its dependencies", flush=True)
     subprocess.run(
         [str(BIN / "python"), "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
-         "-e", f"{ROOT}[dev]"],
+         "-e", f"{ROOT}[dev,fmi]"],
         check=True,
     )
     STAMP.write_text(wanted)

@@ -40,6 +40,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "plant": {
         "params": "",           # HydraulicParams TOML; "" = the shipped default set
         "driver": "sim",        # plant driver by name or entry point (hil.plant_drivers)
+        "fmu": "",              # the fmu driver's co-simulation FMU (docs/fmi.md)
+        "fmu_map": "",          # ... and its map TOML: valve, position, ... variables
         "tick_s": 0.0005,
         "integrator": "semi-implicit",
         "substeps": 10,
@@ -146,7 +148,8 @@ FLAGS = {"session.duration_s": "--duration", "session.seed": "--seed",
          "netem.split": "--split", "controller.profile": "--profile",
          "controller.design": "--design", "controller.period_s": "--period",
          "plant.cpu": "--cpu", "link.transport": "--transport", "link.prefix": "--prefix",
-         "session.scenario": "--scenario", "controller.b": "--b"}
+         "session.scenario": "--scenario", "controller.b": "--b", "plant.driver": "--driver",
+         "plant.fmu": "--fmu", "plant.fmu_map": "--fmu-map"}
 
 
 def describe_source(dotted: str, source: str) -> str:

@@ -211,7 +211,7 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
              params: HydraulicParams | None = None,
              linear_tf: tuple[list[float], list[float]] | None = None,
              channel: tuple[np.ndarray, np.ndarray] | None = None,
-             profile: Profile | None = None) -> SimResult:
+             profile: Profile | None = None, plant_model: Any = None) -> SimResult:
     """Run the closed loop, keeping every trajectory (the vectorised numpy path: the
     reference for `simulate_metrics`'s compiled one).
 
@@ -222,6 +222,10 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
         replay a given delay sequence (e.g. a recording's) instead of drawing one.
     profile : a reference profile object to use instead of `settings.profile` (e.g. one
         rebuilt from a recording).
+    plant_model : a plant to close the loop around instead of the built-in model: one run,
+        `measure()` the position at the start of a tick and `step(u)` one tick (an
+        `hil.fmi.plant.FmuPlant`: `hil sim --driver fmu`). It starts where it starts; the
+        reference's first value is not imposed on it.
     """
     s = settings or SimSettings()
     params = params or HydraulicParams.default()
@@ -239,10 +243,14 @@ def simulate(controller: ControllerConfig, settings: SimSettings | None = None, 
     rtt = np.where((echo >= 0) & (arrival < n_ticks), (arrival - echo) * dt, np.nan)
 
     # -- plant and law --------------------------------------------------------------------------
-    if s.plant == "linear":
+    if plant_model is not None:
+        if runs != 1:
+            raise ConfigError(f"an external plant model runs one loop, not {runs} runs")
+        plant: Any = plant_model
+    elif s.plant == "linear":
         if linear_tf is None:
             raise ConfigError("the linear plant needs its transfer function (linear_tf)")
-        plant: Any = LinearCylinder(*linear_tf, tick_s=dt, initial_position=x0,
+        plant = LinearCylinder(*linear_tf, tick_s=dt, initial_position=x0,
                                     n=None if runs == 1 else runs)
         controller = controller.with_(overlap=0.0)  # the linear plant has no dead-zone
     else:

@@ -36,6 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--profile", help="reference profile spec")
     p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs, vectorised")
     p.add_argument("--plant", choices=["nonlinear", "linear"], default="nonlinear")
+    p.add_argument("--driver", choices=["sim", "fmu"],
+                   help="sim: the built-in model (default); fmu: a co-simulation FMU "
+                        "(--fmu, --fmu-map; docs/fmi.md), one run")
+    p.add_argument("--fmu", help="the FMU of --driver fmu")
+    p.add_argument("--fmu-map", help="the FMU map TOML of --driver fmu")
     p.add_argument("--order", choices=["fifo", "independent"], default="fifo",
                    help="fifo: each direction keeps message order (TCP, default); "
                         "independent: messages overtake each other (zenoh)")
@@ -56,7 +61,10 @@ def settings_from_args(args: argparse.Namespace) -> tuple[ControllerConfig, SimS
         "netem.uplink_fraction": args.uplink_fraction, "controller.period_s": args.period,
         "controller.profile": args.profile, "controller.design": args.design,
         "plant.params": args.params, "session.scenario": args.scenario,
+        "plant.driver": getattr(args, "driver", None), "plant.fmu": getattr(args, "fmu", None),
+        "plant.fmu_map": getattr(args, "fmu_map", None),
     })
+    args.session = session
     controller = ControllerConfig.load(
         session.path("controller.design"), period_s=session["controller.period_s"],
         b=args.b if args.b is not None else setpoint_weight(session),
@@ -85,14 +93,21 @@ def linear_tf(params: HydraulicParams) -> tuple[list[float], list[float]]:
 def run(args: argparse.Namespace) -> int:
     controller, settings, params = settings_from_args(args)
     tf = linear_tf(params) if settings.plant == "linear" else None
+    fmu = _fmu_plant(args, settings)
     if args.sweep_delay_scale:
         return _sweep(args, controller, settings, params, tf)
     t0 = time.perf_counter()
-    result = simulate(controller, settings, params=params, linear_tf=tf)
+    try:
+        result = simulate(controller, settings, params=params, linear_tf=tf, plant_model=fmu)
+    finally:
+        if fmu is not None:
+            fmu.close()
     elapsed = time.perf_counter() - t0
     metrics = result.metrics()
     metrics["wall_time_s"] = elapsed
     metrics["real_time_factor"] = settings.duration_s * settings.runs / elapsed
+    if fmu is not None:
+        metrics["fmu"] = fmu.describe() | fmu.counters()
     if args.plot:
         _plot(result, args.plot, metrics, args.scenario)
     if args.record:
@@ -101,12 +116,33 @@ def run(args: argparse.Namespace) -> int:
         record_sim(result, args.record, metadata={
             "session": {"source": "hil sim", "settings": vars(settings),
                         "profile": settings.profile, "delay": settings.delay},
+            **({"driver": fmu.describe()} if fmu is not None else {}),
             "design": controller.to_dict()})
     if args.json:
         print(json.dumps(metrics, indent=2))
     else:
         _print_summary(metrics, settings)
     return 0
+
+
+def _fmu_plant(args: argparse.Namespace, settings: SimSettings) -> Any:
+    """The FMU plant of `--driver fmu` (None for the built-in model), checked before the run."""
+    session = args.session
+    driver = session["plant.driver"]
+    if driver == "sim":
+        return None
+    if driver != "fmu":
+        raise ConfigError(f"{session.where('plant.driver')}: hil sim runs the built-in model "
+                          f"(sim) or an FMU (fmu), not {driver!r}")
+    if settings.plant != "nonlinear" or settings.runs != 1 or args.sweep_delay_scale:
+        raise ConfigError("--driver fmu runs one loop around the FMU: no --plant linear, "
+                          "--runs or --sweep-delay-scale")
+    fmu, fmu_map = session.path("plant.fmu"), session.path("plant.fmu_map")
+    if fmu is None or fmu_map is None:
+        raise ConfigError("--driver fmu needs --fmu FILE.fmu and --fmu-map MAP.toml")
+    from hil.fmi.plant import FmuPlant
+
+    return FmuPlant(fmu, fmu_map, tick_s=settings.tick_s)
 
 
 def response_figure(result: SimResult, metrics: dict[str, Any] | None = None,

@@ -38,8 +38,10 @@ RING_CAPACITIES = {"/plant/state": 16384, "/plant/timing": 16384, "/link/rtt": 4
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_node_arguments(p)
-    p.add_argument("--driver", help="plant driver: sim (default), an entry-point name, or "
-                                    "module:Class")
+    p.add_argument("--driver", help="plant driver: sim (default), fmu (--fmu, --fmu-map), an "
+                                    "entry-point name, or module:Class")
+    p.add_argument("--fmu", help="the fmu driver's co-simulation FMU (docs/fmi.md)")
+    p.add_argument("--fmu-map", help="the fmu driver's map TOML (docs/fmi.md)")
     p.add_argument("--params", help="HydraulicParams TOML of the simulated cylinder")
     p.add_argument("--watchdog", help="seconds without an accepted command before the valve "
                                       "closes, or auto (default: derived from the delay "
@@ -70,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     stop = StopSignals()  # first: a stop during start-up must not kill the node
     overrides: dict[str, Any] = node_overrides(args, "plant")
     overrides.update({"plant.driver": args.driver, "plant.params": args.params,
+                      "plant.fmu": args.fmu, "plant.fmu_map": args.fmu_map,
                       "plant.watchdog_s": args.watchdog, "plant.owner_lapse_s": args.owner_lapse,
                       "netem.delay": args.delay, "plant.cpu": args.cpu,
                       "plant.rt_priority": args.rt_priority,
@@ -94,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
                                    messages=[PLANT_STATE, PLANT_TIMING, LINK_RTT, EVENTS],
                                    capacities=RING_CAPACITIES).start()
         recorder.add_metadata("session", session.to_dict())
+        recorder.add_metadata("driver", {k: str(v) for k, v in driver.describe().items()})
     link = _open(session, endpoints, placement.others)
     node = PlantNode(session, link, driver, clock, recorder=recorder, key=key,
                      spin_ns=int(args.spin_us * 1e3))
@@ -120,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
         if recorder is not None:
             recorder.close()
     summary = stats.summary() | {"link": link.counters.as_dict(), "realtime": rt,
+                                 "driver": driver.counters(),
                                  "placement": placement.as_dict(), "limits": derived}
     if recorder is not None:
         summary["recordings"] = [str(f) for f in recorder.files()]

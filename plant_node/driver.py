@@ -24,7 +24,8 @@ from hil.config import SessionConfig
 from hil.errors import ConfigError
 
 ENTRY_POINT_GROUP = "hil.plant_drivers"
-BUILTIN = {"sim": "plant_node.sim_driver:SimulatedCylinder"}
+BUILTIN = {"sim": "plant_node.sim_driver:SimulatedCylinder",
+           "fmu": "plant_node.fmu_driver:FmuDriver"}  # docs/fmi.md
 
 
 @dataclass
@@ -60,6 +61,14 @@ class PlantDriver(ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook: most drivers have nothing to release
         """Release the hardware."""
+
+    def counters(self) -> dict[str, Any]:
+        """The driver's own counts for the node's final statistics (e.g. failed FMU steps)."""
+        return {}
+
+    def describe(self) -> dict[str, Any]:
+        """What stands behind the driver, for the recording's metadata."""
+        return {"driver": self.name}
 
 
 def load_driver(name: str) -> type[PlantDriver]:
