@@ -109,6 +109,16 @@ def check_session(session: Any) -> Placement:
         ("plant.watchdog_s", lambda: limits.describe(session)),
         ("controller.b", lambda: setpoint_weight(session)),
     ]
+    if session["plant.driver"] == "fmu":
+        def fmu() -> None:
+            from hil.fmi.plant import FmuPlant
+
+            if session.path("plant.fmu") is None or session.path("plant.fmu_map") is None:
+                raise ConfigError("the fmu driver needs --fmu FILE.fmu and --fmu-map MAP.toml")
+            FmuPlant(session.path("plant.fmu"), session.path("plant.fmu_map"),
+                     tick_s=session["plant.tick_s"], instantiate=False)
+
+        checks.append(("plant.fmu", fmu))
     for key, check in checks:
         try:
             check()
@@ -141,6 +151,10 @@ def build_children(session: Any, out: Path, args: argparse.Namespace,
     plant = ["plant_node", *common, "--listen", plant_ep, "--record", str(out / "plant.mcap"),
              "--status", "--prefix", f"{prefix}/plant", "--cpu", str(cpu),
              "--delay", session["netem.delay"]]
+    for key, flag in (("plant.driver", "--driver"), ("plant.fmu", "--fmu"),
+                      ("plant.fmu_map", "--fmu-map")):
+        if session.sources.get(key) == "flag":  # from a file or the environment the plant
+            plant += [flag, session[key]]         # reads it itself
     netem = ["netem", *common, "--listen", netem_ep, "--connect", plant_ep,
              "--record", str(out / "netem.mcap"), "--status", "--delay", session["netem.delay"],
              "--plant-prefix", f"{prefix}/plant", "--controller-prefix", f"{prefix}/controller"]
@@ -211,7 +225,8 @@ def run_lab(args: argparse.Namespace) -> int:
         "link.transport": args.transport, "session.duration_s": args.duration,
         "controller.profile": args.profile, "netem.delay": args.delay,
         "session.seed": args.seed, "controller.design": args.design, "plant.cpu": args.cpu,
-        "session.scenario": args.scenario})
+        "session.scenario": args.scenario, "plant.driver": args.driver,
+        "plant.fmu": args.fmu, "plant.fmu_map": args.fmu_map})
     duration = session["session.duration_s"]
     placement = check_session(session)
     out = Path(args.out or Path(session["session.out"]) / time.strftime("lab-%Y%m%d-%H%M%S"))
@@ -325,5 +340,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--cpu", help="the plant tick's CPU: auto (default: a CPU of its own, "
                                  "netem, the controller and every recorder on the others), "
                                  "a CPU number, or none")
+    p.add_argument("--driver", help="the plant's driver: sim (default), fmu, an entry-point "
+                                    "name or module:Class (docs/drivers.md)")
+    p.add_argument("--fmu", help="the fmu driver's co-simulation FMU (docs/fmi.md)")
+    p.add_argument("--fmu-map", help="the fmu driver's map TOML (docs/fmi.md)")
     p.add_argument("--no-live", action="store_true", help="no live view (logs only)")
     p.set_defaults(func=run_lab)

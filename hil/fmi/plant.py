@@ -67,10 +67,12 @@ class FmuPlant:
     fmu_path : the .fmu file.
     fmu_map : an `FmuMap` or the path of its TOML.
     tick_s : the plant tick (the session's plant.tick_s).
+    instantiate : False only checks (model description, map, step size) and loads no code:
+        what `hil lab` does before it starts any node.
     """
 
     def __init__(self, fmu_path: str | Path, fmu_map: FmuMap | str | Path, *,
-                 tick_s: float, instance_name: str = "plant") -> None:
+                 tick_s: float, instance_name: str = "plant", instantiate: bool = True) -> None:
         fmpy = _fmpy()
         from fmpy.model_description import ModelDescription
 
@@ -119,7 +121,10 @@ class FmuPlant:
         self.info = FmuInfo(str(path), version, md.modelName, md.generationTool, step,
                             substeps, source)
         self.step_s, self.substeps = step, substeps
-
+        self.fmu: Any = None
+        self._unzipdir: str | None = None
+        if not instantiate:
+            return
         self._unzipdir = fmpy.extract(str(path))
         try:
             self._instantiate(md, instance_name, params, out_vrs)
