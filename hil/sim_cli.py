@@ -129,11 +129,14 @@ def _fmu_plant(args: argparse.Namespace, settings: SimSettings) -> Any:
     """The FMU plant of `--driver fmu` (None for the built-in model), checked before the run."""
     session = args.session
     driver = session["plant.driver"]
-    if driver == "sim":
-        return None
     if driver != "fmu":
-        raise ConfigError(f"{session.where('plant.driver')}: hil sim runs the built-in model "
-                          f"(sim) or an FMU (fmu), not {driver!r}")
+        if driver != "sim":  # a session file's own driver (a rig): offline there is none
+            import logging
+
+            logging.getLogger(__name__).warning(
+                "%s is %r: hil sim runs the built-in model instead (or --driver fmu)",
+                session.where("plant.driver"), driver)
+        return None
     if settings.plant != "nonlinear" or settings.runs != 1 or args.sweep_delay_scale:
         raise ConfigError("--driver fmu runs one loop around the FMU: no --plant linear, "
                           "--runs or --sweep-delay-scale")

@@ -224,8 +224,14 @@ class FmuPlant:
             get, put = fmu.fmi3GetFloat64, fmu.fmi3SetFloat64
             self._get = lambda: get(comp, self._c_out_vrs, n, self._c_out, n)
             self._put = lambda: put(comp, self._c_in_vr, 1, self._c_in, 1)
-            do = fmu.doStep
-            self._do = lambda t, h: do(t, h)
+            from fmpy.fmi3 import fmi3Boolean, fmi3Float64
+
+            do3 = fmu.fmi3DoStep
+            flags = [fmi3Boolean(), fmi3Boolean(), fmi3Boolean()]  # event, terminate, early
+            last = fmi3Float64()
+            refs = [ctypes.byref(f) for f in flags]
+            true, ref_last = fmi3Boolean(True), ctypes.byref(last)
+            self._do = lambda t, h: do3(comp, t, h, true, *refs, ref_last)
         else:
             get, put, do2 = fmu.fmi2GetReal, fmu.fmi2SetReal, fmu.fmi2DoStep
             self._get = lambda: get(comp, self._c_out_vrs, n, self._c_out)
