@@ -90,6 +90,10 @@ def test_export_declares_named_documented_variables_and_the_params_as_start_valu
         bad.write_text(text.replace("moving_mass_kg = 1.762", "moving_mass_kg = -1"))
         export_cylinder(tmp_path / "bad.fmu", params=bad)
     assert not (tmp_path / "bad.fmu").exists()
+    with pytest.raises(ConfigError, match="must end in .fmu"):
+        export_cylinder(tmp_path / "cylinder.zip")
+    with pytest.raises(ConfigError, match="outside the stroke"):
+        export_cylinder(tmp_path / "far.fmu", initial_position_m=0.5)
 
 
 # -- (a) the round trip in hil sim ------------------------------------------------------------
