@@ -127,6 +127,26 @@ def test_round_trip_hil_sim_with_the_exported_fmu_reproduces_the_builtin_driver(
         assert metrics[key] == pytest.approx(builtin.metrics()[key], abs=1e-9)
 
 
+def test_sub_steps_five_fmu_steps_per_tick_give_the_same_trajectory(
+        tmp_path: Path, cylinder: tuple[Path, Path]) -> None:
+    """A 0.1 ms model step of 2 substeps: the plant calls doStep 5 times per tick, and the
+    FMU integrates the same 10 × 50 µs per tick as the built-in model, so the closed loop is
+    the built-in one (a wrong sub-step count or time would change it)."""
+    fine = export_cylinder(tmp_path / "fine.fmu", tick_s=1e-4, substeps=2)
+    plant = FmuPlant(fine, cylinder[1], tick_s=TICK)
+    settings = SimSettings(delay="const:0.03", duration_s=3.0)
+    try:
+        assert plant.substeps == 5
+        x_fmu = simulate(ControllerConfig.load(None), settings, plant_model=plant).position[0]
+        assert plant.counters()["fmu_step_failures"] == 0
+        assert plant.time == pytest.approx(3.0)
+    finally:
+        plant.close()
+    x_ref = simulate(ControllerConfig.load(None), settings).position[0]
+    assert x_ref.max() > 0.12
+    assert np.max(np.abs(x_fmu - x_ref)) <= HydraulicParams.default().sensor_resolution
+
+
 # -- (b) a foreign FMU: FMI 3.0, C sources from FMPy's template, built with gcc ----------------
 
 @pytest.fixture(scope="module")
