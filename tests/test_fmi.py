@@ -15,6 +15,7 @@ against, as the issue words it.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -94,6 +95,31 @@ def test_export_declares_named_documented_variables_and_the_params_as_start_valu
         export_cylinder(tmp_path / "cylinder.zip")
     with pytest.raises(ConfigError, match="outside the stroke"):
         export_cylinder(tmp_path / "far.fmu", initial_position_m=0.5)
+
+
+def test_loading_stepping_and_freeing_the_exported_fmu_leaves_a_sound_heap(
+        tmp_path: Path, cylinder: tuple[Path, Path]) -> None:
+    """Two instances loaded, stepped and freed in one interpreter, which then exits cleanly
+    under Python's debug allocator. Before `hil.fmi.plant` imported a pythonfmu FMU's slave
+    module itself, this aborted at exit ("corrupted double-linked list", exit code 134): the
+    numba kernel was first loaded from inside the FMU library's call."""
+    fmu, fmu_map = cylinder
+    code = (
+        "import sys\n"
+        "from hil.fmi.plant import FmuPlant\n"
+        "for _ in range(2):\n"
+        f"    p = FmuPlant({str(fmu)!r}, {str(fmu_map)!r}, tick_s={TICK!r})\n"
+        "    for _ in range(2000):\n"
+        "        assert p.step(0.6)\n"
+        "    p.close()\n"
+        "print('position', p.values()['position'])\n")
+    script = tmp_path / "load_step_free.py"  # a file: with -c the heap happened to survive
+    script.write_text(code)
+    env = {**os.environ, "PYTHONMALLOC": "debug"}
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                       timeout=120, env=env)
+    assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
+    assert float(r.stdout.split()[-1]) > 0.06  # it moved: the valve was open
 
 
 # -- (a) the round trip in hil sim ------------------------------------------------------------

@@ -29,6 +29,14 @@ from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Status
 
+from hil.hydraulics import kernel as _kernel
+
+# Compile (or load from its cache) the model's numba kernel when this module is imported:
+# hil.fmi.plant imports it in the host interpreter before the FMU's library instantiates the
+# slave, and native initialisation from inside that library's call corrupts the heap when the
+# instance is freed (docs/fmi.md).
+_kernel.warm()
+
 PARAMS_RESOURCE = "hydraulic_params.toml"
 SOLVER_RESOURCE = "solver.json"  # start values of solver.tick_s, solver.substeps, x0
 

@@ -24,6 +24,7 @@ import ctypes
 import logging
 import math
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -206,6 +207,8 @@ class FmuPlant:
             fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzipdir,
                             modelIdentifier=md.coSimulation.modelIdentifier,
                             instanceName=name)
+            if (md.generationTool or "").startswith("PythonFMU"):
+                _pythonfmu_preimport(Path(self._unzipdir))
             fmu.instantiate()
             self._set_params(fmu, params)
             fmu.setupExperiment(startTime=0.0)
@@ -356,6 +359,34 @@ class FmuPlant:
         if unzipdir:
             self._unzipdir = None
             shutil.rmtree(unzipdir, ignore_errors=True)
+
+
+def _pythonfmu_preimport(unzipdir: Path) -> None:
+    """Import a pythonfmu FMU's slave module here, before the FMU's library does.
+
+    The library runs the module in this interpreter anyway (it finds it initialised), but it
+    imports it from inside a foreign call. Native initialisation done there (the exported
+    cylinder compiles or loads its numba kernel) corrupts the heap once the instance is freed
+    ("corrupted double-linked list" at exit, reproduced under PYTHONMALLOC=debug with a single
+    instance); done by this import it does not. The library then finds the module in
+    `sys.modules`.
+    """
+    resources = unzipdir / "resources"
+    try:
+        name = (resources / "slavemodule.txt").read_text().strip()
+    except OSError:
+        return
+    if name in sys.modules:
+        return
+    import importlib
+
+    sys.path.insert(0, str(resources))
+    try:
+        importlib.import_module(name)
+    except Exception as exc:  # the FMU's own instantiate will then report it properly
+        log.warning("pythonfmu slave module %s did not import: %s", name, exc)
+    finally:
+        sys.path.remove(str(resources))
 
 
 def _near(name: str, variables: dict[str, Any]) -> str:
