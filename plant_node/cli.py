@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
                                    messages=[PLANT_STATE, PLANT_TIMING, LINK_RTT, EVENTS],
                                    capacities=RING_CAPACITIES).start()
         recorder.add_metadata("session", session.to_dict())
-        recorder.add_metadata("driver", {k: str(v) for k, v in driver.describe().items()})
+        recorder.add_metadata("driver", driver.describe())
     link = _open(session, endpoints, placement.others)
     node = PlantNode(session, link, driver, clock, recorder=recorder, key=key,
                      spin_ns=int(args.spin_us * 1e3))

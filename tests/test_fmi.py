@@ -392,6 +392,10 @@ def test_a_lab_session_runs_the_fmu_plant_and_its_recording_replays(
                        capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     assert "driver fmu" in (out / "plant.log").read_text()
+    from hil.recording import read_metadata
+
+    driver = read_metadata(out / "plant.mcap")["driver"]
+    assert driver["fmi_version"] == "2.0" and driver["fmu"] == str(fmu)
     r = subprocess.run([*CLI, "replay", str(out / "plant.mcap"), str(out / "controller.mcap"),
                         "--json"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

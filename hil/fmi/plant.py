@@ -234,7 +234,13 @@ class FmuPlant:
             last = fmi3Float64()
             refs = [ctypes.byref(f) for f in flags]
             true, ref_last = fmi3Boolean(True), ctypes.byref(last)
-            self._do = lambda t, h: do3(comp, t, h, true, *refs, ref_last)
+
+            def do(t: float, h: float) -> None:
+                do3(comp, t, h, true, *refs, ref_last)
+                if flags[1].value:  # terminateSimulation: it cannot go on; a failed step
+                    raise RuntimeError("fmi3DoStep: the FMU asks to terminate the simulation")
+
+            self._do = do
         else:
             get, put, do2 = fmu.fmi2GetReal, fmu.fmi2SetReal, fmu.fmi2DoStep
             self._get = lambda: get(comp, self._c_out_vrs, n, self._c_out)
@@ -249,7 +255,7 @@ class FmuPlant:
                     (fmu.setFloat64 if self.fmi3 else fmu.setReal)(vr, [float(value)])
                 elif v.type == "Boolean":
                     fmu.setBoolean(vr, [bool(value)])
-                elif v.type.startswith("Int") or v.type == "Integer":
+                elif v.type in ("Integer", "Int32"):
                     if int(value) != value:
                         raise ConfigError(f"{self._where}: parameters.{name} is an integer "
                                           f"parameter, got {value!r}")
