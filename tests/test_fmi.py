@@ -300,6 +300,18 @@ def test_a_bad_fmu_is_refused_at_load_with_the_reason(tmp_path: Path,
     fine = FmuPlant(export_cylinder(tmp_path / "fine.fmu", tick_s=1e-4), fmu_map,
                     tick_s=TICK, instantiate=False)
     assert (fine.step_s, fine.substeps) == (pytest.approx(1e-4), 5)
+    # an FMU without a binary for this platform (only its win64 one left in the archive)
+    import fmpy
+
+    assert fmpy.platform == "linux64", "this check strips the linux64 binary"
+    win = tmp_path / "win64.fmu"
+    with zipfile.ZipFile(fmu) as zin, zipfile.ZipFile(win, "w") as zout:
+        for item in zin.infolist():
+            if not item.filename.startswith("binaries/linux64"):
+                zout.writestr(item, zin.read(item.filename))
+    with pytest.raises(ConfigError, match=r"no binary for this platform \(linux64\); it has "
+                                          r"win64"):
+        FmuPlant(win, fmu_map, tick_s=TICK, instantiate=False)
     not_zip = tmp_path / "junk.fmu"
     not_zip.write_text("not an FMU")
     with pytest.raises(ConfigError, match="cannot read its model description"):

@@ -119,6 +119,12 @@ class FmuPlant:
                                   f"causality {v.causality!r}, not 'parameter'")
             params[name] = (v, value)
         step, substeps, source = self._step_size(md)
+        platforms = fmpy.supported_platforms(str(path))
+        if fmpy.platform not in platforms:
+            raise ConfigError(
+                f"{self._where}: no binary for this platform ({fmpy.platform}); it has "
+                f"{', '.join(platforms) or 'none'}. Export it on (or for) this platform"
+                + (", or compile its sources (fmpy compile)" if "c-code" in platforms else ""))
         self.info = FmuInfo(str(path), version, md.modelName, md.generationTool, step,
                             substeps, source)
         self.step_s, self.substeps = step, substeps
