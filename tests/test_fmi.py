@@ -426,3 +426,14 @@ def test_a_lab_session_runs_the_fmu_plant_and_its_recording_replays(
         replayed[i] = model.measure()
         model.step(float(u[i]))
     assert np.max(np.abs(replayed - x)) <= HydraulicParams.default().sensor_resolution
+
+
+def test_the_map_in_docs_fmi_md_is_a_valid_map() -> None:
+    import tomllib
+
+    text = (Path(__file__).parents[1] / "docs/fmi.md").read_text()
+    block = re.search(r"```toml\n(valve = .*?)```", text, re.S)
+    assert block is not None
+    m = FmuMap.from_dict(tomllib.loads(block.group(1)), "docs/fmi.md")
+    assert m.load_pressure is not None and m.load_pressure.scale == 1e5
+    assert m.parameters == {"cylinder.moving_mass_kg": 2.0} and m.step_s == 5e-4

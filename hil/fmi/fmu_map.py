@@ -1,9 +1,6 @@
 """The FMU map: which FMU variable is the valve command and which give the measurements.
 
-    [valve]                        # required: the FMU input that takes the valve command
-    name = "u"
-    scale = 1.0                    # fmu_value = scale * u + offset
-    offset = 0.0
+    valve = { name = "u", scale = 1.0, offset = 0.0 }   # required input: fmu = scale*u + offset
     position = "position_m"        # required output (a bare name: scale 1, offset 0)
     velocity = { name = "v", scale = 1e-3 }   # optional outputs: value = scale * fmu + offset
     load_pressure = "load_pressure_pa"
@@ -15,6 +12,7 @@
     [step]
     size_s = 0.0005                # optional: overrides the step size the FMU declares
 
+(The signals come before the tables: in TOML a key after `[parameters]` belongs to it.)
 Every key is checked: an unknown one, a wrong type or a missing signal is a ConfigError that
 names the file and the key.
 """
