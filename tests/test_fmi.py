@@ -99,10 +99,11 @@ def test_export_declares_named_documented_variables_and_the_params_as_start_valu
 
 def test_loading_stepping_and_freeing_the_exported_fmu_leaves_a_sound_heap(
         tmp_path: Path, cylinder: tuple[Path, Path]) -> None:
-    """Two instances loaded, stepped and freed in one interpreter, which then exits cleanly
-    under Python's debug allocator. Before `hil.fmi.plant` imported a pythonfmu FMU's slave
-    module itself, this aborted at exit ("corrupted double-linked list", exit code 134): the
-    numba kernel was first loaded from inside the FMU library's call."""
+    """Two instances loaded, stepped and closed in one interpreter, which then exits cleanly
+    under Python's debug allocator. It aborted ("corrupted double-linked list", exit code 134)
+    before `hil.fmi.plant` imported a pythonfmu FMU's slave module itself (the numba kernel was
+    first loaded from inside the FMU library's call), and in 2 of 8 runs while `close` still
+    freed a pythonfmu instance (it no longer does)."""
     fmu, fmu_map = cylinder
     code = (
         "import sys\n"

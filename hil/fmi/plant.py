@@ -358,11 +358,11 @@ class FmuPlant:
                 pass
             try:
                 if (self.info.generation_tool or "").startswith("PythonFMU"):
-                    # Free the instance but keep the library loaded: unloading a pythonfmu
-                    # library from a running interpreter corrupts its heap (an abort at exit;
-                    # NTNU-IHB/PythonFMU#228). It goes with the process.
-                    free = fmu.fmi3FreeInstance if self.fmi3 else fmu.fmi2FreeInstance
-                    free(fmu.component)
+                    # Neither free the instance nor unload the library: in a Python host,
+                    # freeing a pythonfmu instance corrupts the heap (an abort later or at
+                    # exit, in 2 of 8 runs of tests/test_fmi.py's heap test; none of 8 without
+                    # it; NTNU-IHB/PythonFMU#228). Both go with the process.
+                    pass
                 else:
                     fmu.freeInstance()  # and unload the library
             except Exception as exc:
