@@ -10,7 +10,7 @@
 3. The CLI's start-up: `hil campaign` on a one-run campaign, process start to exit, and the
    part of it that is the run.
 
-    python bench/bench_campaign.py [--runs 10000] [--numpy-runs 1000] [--dask-runs 2000]
+    python bench/bench_campaign.py [--runs 10000] [--numpy-runs 1000] [--dask-runs 6000]
 """
 
 from __future__ import annotations
@@ -58,7 +58,9 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=10_000)
     ap.add_argument("--numpy-runs", type=int, default=1000)
-    ap.add_argument("--dask-runs", type=int, default=2000)
+    # Each timing includes the cluster's start and close and each worker's first kernel load
+    # (about 6-8 s here): 2,000 runs are too few to amortise them (1.2-1.6x measured).
+    ap.add_argument("--dask-runs", type=int, default=6000)
     args = ap.parse_args()
     print(f"{os.cpu_count()} CPUs; load average {os.getloadavg()}")
     with tempfile.TemporaryDirectory() as tmp:
