@@ -15,6 +15,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from itertools import groupby
 from typing import Any
 
 from hil import wire
@@ -112,16 +113,11 @@ class NetemCore:
             return 0
         done: list[tuple[Decision, int, bool]] = []
         if stream:
-            i = 0
-            while i < len(items):
-                direction, j = items[i][0].direction, i + 1
-                while j < len(items) and items[j][0].direction == direction:
-                    j += 1
-                ok = send(direction, items[i][1] if j == i + 1 else
-                          b"".join(f for _, f in items[i:j]))
+            for direction, run in groupby(items, key=lambda item: item[0].direction):
+                train = list(run)
+                ok = send(direction, b"".join(frame for _, frame in train))
                 t = wall()
-                done.extend((d, t, ok) for d, _ in items[i:j])
-                i = j
+                done.extend((d, t, ok) for d, _ in train)
         else:
             for d, frame in items:
                 ok = send(d.direction, frame)
