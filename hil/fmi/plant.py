@@ -230,12 +230,12 @@ class FmuPlant:
         self._n_out = n
         comp = fmu.component
         if self.fmi3:
-            get, put = fmu.fmi3GetFloat64, fmu.fmi3SetFloat64
+            get, put = _held(fmu, "fmi3GetFloat64"), _held(fmu, "fmi3SetFloat64")
             self._get = lambda: get(comp, self._c_out_vrs, n, self._c_out, n)
             self._put = lambda: put(comp, self._c_in_vr, 1, self._c_in, 1)
             from fmpy.fmi3 import fmi3Boolean, fmi3Float64
 
-            do3 = fmu.fmi3DoStep
+            do3 = _held(fmu, "fmi3DoStep")
             flags = [fmi3Boolean(), fmi3Boolean(), fmi3Boolean()]  # event, terminate, early
             last = fmi3Float64()
             refs = [ctypes.byref(f) for f in flags]
@@ -248,7 +248,7 @@ class FmuPlant:
 
             self._do = do
         else:
-            get, put, do2 = fmu.fmi2GetReal, fmu.fmi2SetReal, fmu.fmi2DoStep
+            get, put, do2 = (_held(fmu, f) for f in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"))
             self._get = lambda: get(comp, self._c_out_vrs, n, self._c_out)
             self._put = lambda: put(comp, self._c_in_vr, 1, self._c_in)
             self._do = lambda t, h: do2(comp, t, h, 1)
@@ -304,7 +304,7 @@ class FmuPlant:
             for k in range(self.substeps):
                 self._do(t + k * h, h)
             self._read_outputs()
-        except Exception as exc:  # FMPy's FMICallException for discard/error/fatal, or worse
+        except Exception as exc:  # a status of discard, error or fatal (`_held`), or worse
             self._failed(exc)
             return False
         self.time = t + self.substeps * h
@@ -371,6 +371,27 @@ class FmuPlant:
         if unzipdir:
             self._unzipdir = None
             shutil.rmtree(unzipdir, ignore_errors=True)
+
+
+def _held(fmu: Any, name: str) -> Any:
+    """FMU function `name`, called with the GIL held, raising on a status above warning.
+
+    FMPy loads the library with ctypes.CDLL, which releases the GIL around every call: on the
+    tick thread each of the tick's three calls then let any other thread of the plant's
+    process take the interpreter, and the tick waited for it back (the driver's p50 was 64 µs
+    in a lab against 10 µs alone). The same symbol through ctypes.PyDLL keeps the GIL: the
+    tick owns the interpreter while it steps the model."""
+    cdll_fn = fmu._functions[name]
+    fn = getattr(ctypes.PyDLL(fmu.dll._name, handle=fmu.dll._handle), name)
+    fn.argtypes, fn.restype = cdll_fn.argtypes, ctypes.c_int
+
+    def call(*args: Any) -> int:
+        status = fn(*args)
+        if status > 1:  # fmi2Warning / fmi3Warning
+            raise RuntimeError(f"{name} returned status {status}")
+        return status
+
+    return call
 
 
 def _pythonfmu_preimport(unzipdir: Path) -> None:
