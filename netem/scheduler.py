@@ -304,7 +304,8 @@ class ReleaseQueue:
 
     def __init__(self) -> None:
         # (release_ns, arrival order, decision, frame): tuples compare in C, so popping a
-        # train of 100 frames costs ~20 µs where a dataclass's generated __lt__ cost ~100 µs
+        # train of 100 frames costs ~40 µs where a dataclass's generated __lt__ cost ~100 µs.
+        # One list for the queue's life (changed in place), so no caller holds a stale one.
         self._heap: list[tuple[int, int, Decision, bytes]] = []
         self._count = itertools.count()
         self._cond = threading.Condition(threading.Lock())
@@ -326,8 +327,9 @@ class ReleaseQueue:
 
     def pop_due(self, now_ns: int) -> list[tuple[Decision, bytes]]:
         out = []
-        heap, pop = self._heap, heapq.heappop
+        pop = heapq.heappop
         with self._cond:
+            heap = self._heap
             while heap and heap[0][0] <= now_ns:
                 _, _, decision, frame = pop(heap)
                 out.append((decision, frame))
@@ -337,7 +339,7 @@ class ReleaseQueue:
         """Remove every frame of one direction (its peer is gone)."""
         with self._cond:
             gone = [(i[2], i[3]) for i in self._heap if i[2].direction == direction]
-            self._heap = [i for i in self._heap if i[2].direction != direction]
+            self._heap[:] = [i for i in self._heap if i[2].direction != direction]
             heapq.heapify(self._heap)
         return gone
 
