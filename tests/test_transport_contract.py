@@ -159,11 +159,15 @@ def harness(request) -> Iterator[Harness]:
     h.close_all()
 
 
+def lossless_pair(harness: Harness) -> tuple[Link, Link]:
+    """A pair on the transport's lossless setting: zenoh's loop QoS drops under congestion by
+    design (a loaded CI box triggers it, last frame of a burst included), and a test of what
+    the receiver does with what arrived must know what was sent."""
+    return harness.pair(**({"congestion_control": "block"} if harness.name == "zenoh" else {}))
+
+
 def test_frames_arrive_intact_and_in_order(harness: Harness) -> None:
-    # zenoh's loop QoS drops under congestion by design (a loaded CI box can trigger it);
-    # integrity and order are checked with its lossless setting.
-    plant, controller = harness.pair(**({"congestion_control": "block"}
-                                        if harness.name == "zenoh" else {}))
+    plant, controller = lossless_pair(harness)
     states = [state(i) for i in range(1, 201)]
     commands = [command(i) for i in range(1, 201)]
     got_states, got_commands = [], []
@@ -182,7 +186,7 @@ def test_frames_arrive_intact_and_in_order(harness: Harness) -> None:
 
 
 def test_recv_latest_keeps_only_the_newest(harness: Harness) -> None:
-    plant, controller = harness.pair()
+    plant, controller = lossless_pair(harness)
     n = 50
     for i in range(1, n + 1):
         plant.send(state(i))
