@@ -5,7 +5,7 @@
 after the next deadline, or whole periods skipped). Each round runs, on the same CPU at the
 same SCHED_FIFO priority, each driven over TCP by a real `hil controller` on the other CPU:
 
-1. the empty `hil.rt.Ticker` loop (bench_nodes' baseline: nothing else in the process);
+1. the empty `hil.core.rt.Ticker` loop (bench_nodes' baseline: nothing else in the process);
 2. `hil plant` (recording, its link in its helper process);
 3. `example_plant` (no recording: a board's loop), sleeping to each deadline;
 4. `example_plant --spin-us 100`: sleeping to 100 µs before it and spinning the rest, as the
@@ -40,8 +40,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_nodes import baseline, pct  # noqa: E402
 
+from hil.link import free_tcp_port  # noqa: E402
 from hil.recording.read import read_tables  # noqa: E402
-from hil.transport import free_tcp_port  # noqa: E402
 
 PRIORITY = 50
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
@@ -60,7 +60,7 @@ def build(out: Path) -> Path:
 
 def controller(port: int, seconds: float, env: dict[str, str], cpu: int) -> subprocess.Popen:
     return subprocess.Popen(
-        ["taskset", "-c", str(cpu), sys.executable, "-m", "hil.cli", "controller",
+        ["taskset", "-c", str(cpu), sys.executable, "-m", "hil", "controller",
          "--transport", "tcp", "--connect", f"127.0.0.1:{port}", "--duration", str(seconds)],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
@@ -69,7 +69,7 @@ def python_plant(seconds: float, out: Path, env: dict[str, str], cpu: int, other
     port = free_tcp_port()
     rec = out / "plant.mcap"
     plant = subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", "plant", "--transport", "tcp", "--listen",
+        [sys.executable, "-m", "hil", "plant", "--transport", "tcp", "--listen",
          f"127.0.0.1:{port}", "--duration", str(seconds + 2), "--rt-priority", str(PRIORITY),
          "--cpu", str(cpu), "--record", str(rec)],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

@@ -3,7 +3,7 @@
 1. 10,000 runs x 10 s of the nonlinear loop at 2 kHz (the paper's controller and gamma round
    trip, order-keeping channel: `hil sim`'s defaults) as a campaign on this machine's cores,
    from the first chunk to the results file; beside it in the same run, today's vectorised
-   numpy path (`hil.sim.simulate`, what `hil sim --runs N` ran) on `--numpy-runs` runs of the
+   numpy path (`hil.sim.engine.simulate`, what `hil sim --runs N` ran) on `--numpy-runs` runs of the
    same length, compared per run (target: <= 60 s for the 10,000, ratio >= 5).
 2. The same campaign of `--dask-runs` runs on a Dask LocalCluster of 1 and of 2 workers:
    speed-up (target >= 1.7) and whether the two results files are the same to the bit.
@@ -45,8 +45,8 @@ def timed_campaign(runs: int, chunk: int, out: Path, scheduler: str) -> tuple[fl
 
 
 def numpy_path(runs: int) -> float:
-    from hil.law import ControllerConfig
-    from hil.sim import SimSettings, simulate
+    from hil.law.pid2dof import ControllerConfig
+    from hil.sim.engine import SimSettings, simulate
 
     t0 = time.perf_counter()
     simulate(ControllerConfig.load(None), SimSettings(runs=runs, duration_s=10.0, seed=1))
@@ -73,8 +73,8 @@ def main() -> int:
         per_np = t_np / args.numpy_runs
         print(f"compiled: {args.runs} runs x 10 s in {elapsed:.1f} s ({per_fast * 1e3:.2f} ms "
               f"a run, {args.runs / elapsed:,.0f} runs/s; target <= 60 s)")
-        print(f"numpy path (vectorised, `hil.sim.simulate`): {args.numpy_runs} runs x 10 s in "
-              f"{t_np:.1f} s ({per_np * 1e3:.2f} ms a run); ratio {per_np / per_fast:.1f}x "
+        print(f"numpy path (vectorised, `hil.sim.engine.simulate`): {args.numpy_runs} runs x "
+              f"10 s in {t_np:.1f} s ({per_np * 1e3:.2f} ms a run); ratio {per_np / per_fast:.1f}x "
               f"(target >= 5)")
         try:
             import dask.distributed  # noqa: F401
@@ -91,7 +91,7 @@ def main() -> int:
         tiny = tmp_p / "tiny.toml"
         tiny.write_text('[campaign]\nname = "tiny"\nruns = 1\nduration_s = 0.5\n')
         t0 = time.perf_counter()
-        run = subprocess.run([sys.executable, "-m", "hil.cli", "campaign", str(tiny), "--out",
+        run = subprocess.run([sys.executable, "-m", "hil", "campaign", str(tiny), "--out",
                               str(tmp_p / "tiny"), "--json"], capture_output=True, text=True,
                              check=True)
         wall = time.perf_counter() - t0

@@ -20,8 +20,8 @@ from hil.design.pid import design_pid
 from hil.design.plant import DelayedPlant
 from hil.design.rtt import default_model
 from hil.design.twodof import design_two_dof
-from hil.hydraulics.linearize import linearize
-from hil.hydraulics.params import HydraulicParams
+from hil.plant.linearize import linearize
+from hil.plant.params import HydraulicParams
 
 BUDGET_S = 30.0
 

@@ -54,8 +54,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hil import wire  # noqa: E402
+from hil.link import free_tcp_port, parse_host_port  # noqa: E402
 from hil.recording.read import read_tables  # noqa: E402
-from hil.transport import free_tcp_port, parse_host_port  # noqa: E402
 
 SCENARIOS = {  # name: (transport, intruder mode or None, intruders before the controller)
     "baseline": ("tcp", None, False),

@@ -3,7 +3,7 @@
 For each scheduling mode (SCHED_FIFO as `hil lab` asks for it, and SCHED_OTHER as a container
 without the capability gets it) and each transport:
 
-1. baseline: an empty 2 kHz `hil.rt.Ticker` loop (100 µs spin) in a process of its own, on the
+1. baseline: an empty 2 kHz `hil.core.rt.Ticker` loop (100 µs spin) in a process of its own, on the
    CPU `hil lab` gives the plant's tick, under the same priority, nothing else in the process;
    run before and after the session (its figures bracket the session's), and beside it the
    same loop in C (bench/empty_loop.c, when a C compiler exists): what the host gives any
@@ -37,8 +37,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hil.core.rt import plan_placement  # noqa: E402
 from hil.recording.read import check_finished, read_tables  # noqa: E402
-from hil.rt import plan_placement  # noqa: E402
 
 PERIOD_NS = 500_000
 PRIORITY = {"fifo": (50, 40), "other": (0, 0)}  # plant, netem
@@ -48,8 +48,8 @@ def empty_loop(seconds: float, cpu: int | None, priority: int, spin_us: float) -
     """In this process: the empty Ticker loop on `cpu` at `priority` (run as a child)."""
     import gc
 
-    from hil.clock import SystemClock
-    from hil.rt import Ticker, configure_realtime
+    from hil.core.clock import SystemClock
+    from hil.core.rt import Ticker, configure_realtime
 
     rt = configure_realtime(priority=priority, cpu=cpu)
     gc.collect()
@@ -107,7 +107,7 @@ def session(transport: str, seconds: float, out: Path, mode: str) -> dict[str, A
     plant_prio, netem_prio = PRIORITY[mode]
     env = dict(os.environ, HIL_PLANT_RT_PRIORITY=str(plant_prio),
                HIL_NETEM_RT_PRIORITY=str(netem_prio))
-    run = subprocess.run([sys.executable, "-m", "hil.cli", "lab", "--transport", transport,
+    run = subprocess.run([sys.executable, "-m", "hil", "lab", "--transport", transport,
                           "--duration", str(seconds), "--no-live", "--out", str(out)],
                          capture_output=True, text=True, env=env, timeout=seconds + 300)
     if run.returncode != 0:

@@ -31,10 +31,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.hydraulics.model import Cylinder  # noqa: E402
-from hil.hydraulics.params import HydraulicParams  # noqa: E402
-from hil.law import ControllerConfig  # noqa: E402
-from hil.sim import SimSettings, simulate  # noqa: E402
+from hil.law.pid2dof import ControllerConfig  # noqa: E402
+from hil.plant.model import Cylinder  # noqa: E402
+from hil.plant.params import HydraulicParams  # noqa: E402
+from hil.sim.engine import SimSettings, simulate  # noqa: E402
 
 PAPER = ControllerConfig(kp=12.7534, ki=31.1783, kd=0.1472, omega0=4.7, b=1.0, tau_sp=0.0)
 CANDIDATES = [("semi-implicit", 2), ("semi-implicit", 5), ("semi-implicit", 10),
@@ -111,7 +111,7 @@ def _template_fmu(d: Path) -> Path | None:
 
 
 def driver_costs(u: np.ndarray) -> None:
-    from hil.config import load_session
+    from hil.session.config import load_session
     from plant_node.driver import load_driver
 
     def session(**overrides: str) -> Any:
@@ -120,7 +120,7 @@ def driver_costs(u: np.ndarray) -> None:
     rows = [("sim (native, compiled kernel)",
              driver_cost_us(lambda: load_driver("sim")(session()), u))]
     try:
-        from hil.fmi.export import CYLINDER_MAP, export_cylinder
+        from hil.plant.fmi.export import CYLINDER_MAP, export_cylinder
     except ImportError:
         print("fmu driver: the fmi extra is not installed; skipped")
         return

@@ -1,4 +1,5 @@
-"""`hil replay` on a long session: `hil.replay.analyse` end to end against the official reader.
+"""`hil replay` on a long session: `hil.analysis.replay.analyse` end to end against the official
+reader.
 
 A synthetic 10-minute session at 2 kHz is written once, with the Recorder, into a temporary
 directory: /plant/state and /plant/timing every 0.5 ms tick (1.2 million messages each), and
@@ -31,9 +32,9 @@ import numpy as np
 from mcap.reader import make_reader
 from scipy.signal import lfilter
 
-from hil.clock import FakeClock
+from hil.analysis.replay import analyse
+from hil.core.clock import FakeClock
 from hil.recording.recorder import Recorder
-from hil.replay import analyse
 
 T0 = 1_800_000_000_000_000_000
 TICK_NS = 500_000

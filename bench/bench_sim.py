@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.law import ControllerConfig  # noqa: E402
-from hil.sim import SimSettings, simulate  # noqa: E402
+from hil.law.pid2dof import ControllerConfig  # noqa: E402
+from hil.sim.engine import SimSettings, simulate  # noqa: E402
 
 
 def main() -> int:

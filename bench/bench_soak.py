@@ -55,7 +55,7 @@ def children(parent: int) -> dict[str, int]:
                 for sub, sub_args in _children(pid):
                     if "hil.recording.service" in sub_args:
                         found[f"{name}-recorder"] = sub
-                    elif "hil.transport.process" in sub_args:
+                    elif "hil.link.process" in sub_args:
                         found[f"{name}-link"] = sub
     return found
 
@@ -67,7 +67,7 @@ def main() -> int:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "soak"
-        lab = subprocess.Popen([sys.executable, "-m", "hil.cli", "lab", "--transport",
+        lab = subprocess.Popen([sys.executable, "-m", "hil", "lab", "--transport",
                                 args.transport, "--duration", str(args.duration), "--no-live",
                                 "--out", str(out)], stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)

@@ -26,8 +26,8 @@ import sys
 import time
 import timeit
 
-from hil import wire
-from hil.transport import free_tcp_port, open_link
+from hil.link import free_tcp_port, open_link
+from hil.protocol import wire
 
 STATE_SIZE = wire.FRAME_SIZES[wire.FrameType.STATE]
 COMMAND_SIZE = wire.FRAME_SIZES[wire.FrameType.COMMAND]

@@ -1,9 +1,9 @@
 /* The empty 2 kHz loop in C: the host's floor beside bench_nodes' Python empty loop.
  *
- * The same schedule as hil.rt.Ticker: absolute deadlines every 0.5 ms, sleep (clock_nanosleep
+ * The same schedule as hil.core.rt.Ticker: absolute deadlines every 0.5 ms, sleep (clock_nanosleep
  * TIMER_ABSTIME) to SPIN_US before each, spin the rest; whole periods missed are skipped, on
  * the original grid. SCHED_FIFO PRIORITY (when > 0 and permitted), pinned to CPU (when >= 0),
- * memory locked, and what hil.rt.configure_realtime sets besides: a 1 ns timer slack and, with
+ * memory locked, and what hil.core.rt.configure_realtime sets besides: a 1 ns timer slack and, with
  * a priority, a zero wake-up latency target held on /dev/cpu_dma_latency (without it the CPU
  * idles in deep states between ticks and each wake-up pays their exit latency). Writes each tick's lateness (int64 ns, from the first deadline it missed, so a
  * skip counts as more than a period) to OUT and one line to stdout:

@@ -8,8 +8,12 @@ import logging
 import sys
 
 from controller_node.node import ControllerNode
-from hil.clock import SystemClock
-from hil.config import (
+from hil.core.clock import SystemClock
+from hil.core.rt import StopSignals
+from hil.law.pid2dof import ControllerConfig
+from hil.link import open_link
+from hil.recording.messages import CONTROLLER_COMMAND, CONTROLLER_REFERENCE, EVENTS
+from hil.session.config import (
     add_node_arguments,
     link_endpoints,
     link_options,
@@ -20,10 +24,6 @@ from hil.config import (
     setpoint_weight,
     status_sink,
 )
-from hil.law import ControllerConfig
-from hil.recording.messages import CONTROLLER_COMMAND, CONTROLLER_REFERENCE, EVENTS
-from hil.rt import StopSignals
-from hil.transport import open_link
 
 log = logging.getLogger("controller_node")
 
@@ -96,6 +96,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from hil.cli import main as hil_main
+    from hil.commands.main import main as hil_main
 
     return hil_main(["controller", *(sys.argv[1:] if argv is None else argv)])

@@ -5,8 +5,8 @@ the 2DOF law on it and send a command that echoes the sample. Every-sample mode:
 sample as it arrives (the law then runs at the plant's publish interval).
 
 No sample for `controller.stale_s` (plant gone, link partitioned; by default the watchdog time
-derived from the delay model, `hil.limits`): the integrator holds and no command is sent; the
-plant's watchdog then closes the valve. The first sample (and the first after a plant
+derived from the delay model, `hil.session.limits`): the integrator holds and no command is sent;
+the plant's watchdog then closes the valve. The first sample (and the first after a plant
 restart, seen as a new session id) starts the law bumplessly from the valve opening the plant
 reports, and so does every sample that shows the plant's watchdog holding the valve closed:
 the law tracks the closed valve, so the commands that reopen it start from there.
@@ -29,14 +29,15 @@ from typing import Any
 
 import numpy as np
 
-from hil import limits, wire
-from hil.clock import Clock
-from hil.config import SessionConfig
-from hil.errors import ConfigError, FrameVersionError
-from hil.law import ControllerConfig, TwoDofPid
-from hil.profiles import parse_profile
-from hil.rt import Histogram, Ticker
-from hil.transport import Link
+from hil.core.clock import Clock
+from hil.core.errors import ConfigError, FrameVersionError
+from hil.core.rt import Histogram, Ticker
+from hil.law.pid2dof import ControllerConfig, TwoDofPid
+from hil.law.profiles import parse_profile
+from hil.link import Link
+from hil.protocol import wire
+from hil.session import limits
+from hil.session.config import SessionConfig
 
 log = logging.getLogger("controller_node")
 

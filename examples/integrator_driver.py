@@ -14,7 +14,7 @@ or register it from your package's pyproject.toml and run `hil plant --driver in
 
 from __future__ import annotations
 
-from hil.config import SessionConfig
+from hil.session.config import SessionConfig
 from plant_node.driver import PlantDriver, Reading
 
 

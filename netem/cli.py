@@ -21,17 +21,17 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from hil.clock import SystemClock
-from hil.config import (
+from hil.channel.delay import netem_table, parse_delay
+from hil.core.clock import SystemClock
+from hil.core.errors import ConfigError
+from hil.core.rt import StopSignals, configure_realtime
+from hil.session.config import (
     add_node_arguments,
     load_session,
     node_key,
     run_duration,
     status_sink,
 )
-from hil.delay import netem_table, parse_delay
-from hil.errors import ConfigError
-from hil.rt import StopSignals, configure_realtime
 
 log = logging.getLogger("netem")
 
@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
-    from hil.delay import parse_split
+    from hil.channel.delay import parse_split
     from netem.core import NetemCore
     from netem.scheduler import Shaper
 
@@ -225,6 +225,6 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from hil.cli import main as hil_main
+    from hil.commands.main import main as hil_main
 
     return hil_main(["netem", *(sys.argv[1:] if argv is None else argv)])

@@ -16,8 +16,8 @@ import socketserver
 import threading
 from typing import Any
 
-from hil.errors import ConfigError, HilError, TransportError
-from hil.transport import parse_host_port
+from hil.core.errors import ConfigError, HilError, TransportError
+from hil.link import parse_host_port
 from netem.core import NetemCore
 
 log = logging.getLogger("netem")

@@ -18,10 +18,10 @@ from collections.abc import Callable
 from itertools import groupby
 from typing import Any
 
-from hil import wire
-from hil.clock import Clock, SystemClock
-from hil.errors import ConfigError
-from hil.rt import Histogram
+from hil.core.clock import Clock, SystemClock
+from hil.core.errors import ConfigError
+from hil.core.rt import Histogram
+from hil.protocol import wire
 from netem.scheduler import DIRECTIONS, Decision, ReleaseQueue, Shaper
 
 log = logging.getLogger("netem")

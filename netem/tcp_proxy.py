@@ -1,8 +1,8 @@
 """The TCP shim: a frame-aware proxy between one controller and the plant.
 
 It listens for the controller on ``--listen`` and connects to the plant at ``--connect``. The
-byte stream is cut into frames by their 6-byte prefix (`hil.wire.frame_length`), each frame is
-delayed on its own and leaves with one ``sendall`` (TCP_NODELAY on every socket), never
+byte stream is cut into frames by their 6-byte prefix (`hil.protocol.wire.frame_length`), each
+frame is delayed on its own and leaves with one ``sendall`` (TCP_NODELAY on every socket), never
 before the frame ahead of it in the same direction (TCP cannot reorder); frames due at the
 same time leave together in one ``sendall``, as a train. Bytes that do not
 start a frame are skipped up to the next magic and counted once per run (``rejected``); the
@@ -26,9 +26,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from hil import wire
-from hil.errors import FrameError, TransportError
-from hil.transport import parse_host_port
+from hil.core.errors import FrameError, TransportError
+from hil.link import parse_host_port
+from hil.protocol import wire
 from netem.core import NetemCore, wait_until_wall
 from netem.scheduler import DOWNLINK, UPLINK
 

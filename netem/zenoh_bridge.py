@@ -1,6 +1,6 @@
 """The zenoh shim: a bridge between the plant's and the controller's key prefixes.
 
-Two zenoh sessions, opened by `hil.transport.zenoh_link.ZenohLink` (peer mode, multicast
+Two zenoh sessions, opened by `hil.link.zenoh_link.ZenohLink` (peer mode, multicast
 scouting off, explicit endpoints, CongestionControl.DROP, express, priority REAL_TIME):
 
 - towards the plant, a "controller" link on ``plant_prefix`` that connects to the plant's
@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from hil.transport.zenoh_link import ZenohLink
+from hil.link.zenoh_link import ZenohLink
 from netem.core import NetemCore
 from netem.scheduler import DOWNLINK, UPLINK
 
@@ -50,7 +50,7 @@ class ZenohBridge:
 
     def __init__(self, core: NetemCore, listen: str | list[str], connect: str | list[str], *,
                  plant_prefix: str, controller_prefix: str, spin_ns: int = 200_000) -> None:
-        from hil.errors import ConfigError
+        from hil.core.errors import ConfigError
 
         if plant_prefix == controller_prefix:
             raise ConfigError(f"netem: the plant and controller prefixes must differ (both "

@@ -9,9 +9,13 @@ import os
 import sys
 from typing import Any
 
-from hil import limits
-from hil.clock import SystemClock
-from hil.config import (
+from hil.core.clock import SystemClock
+from hil.core.errors import ConfigError
+from hil.core.rt import StopSignals, configure_realtime, place_other_threads, plan_placement
+from hil.link import get_link_class, open_link
+from hil.recording.messages import EVENTS, LINK_RTT, PLANT_STATE, PLANT_TIMING
+from hil.session import limits
+from hil.session.config import (
     add_node_arguments,
     link_endpoints,
     link_options,
@@ -21,10 +25,6 @@ from hil.config import (
     run_duration,
     status_sink,
 )
-from hil.errors import ConfigError
-from hil.recording.messages import EVENTS, LINK_RTT, PLANT_STATE, PLANT_TIMING
-from hil.rt import StopSignals, configure_realtime, place_other_threads, plan_placement
-from hil.transport import get_link_class, open_link
 from plant_node.driver import load_driver
 from plant_node.node import PlantNode
 
@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", help="HydraulicParams TOML of the simulated cylinder")
     p.add_argument("--watchdog", help="seconds without an accepted command before the valve "
                                       "closes, or auto (default: derived from the delay "
-                                      "model, hil/limits.py)")
+                                      "model, hil/session/limits.py)")
     p.add_argument("--owner-lapse", help="seconds without an accepted command before the "
                                          "owner lapses, or auto (default: 5 watchdogs)")
     p.add_argument("--delay", help="the session's round-trip delay model spec, from which the "
@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _open(session: Any, endpoints: dict[str, str | None], others: Any) -> Any:
-    """The plant's link, in a helper process (`hil.transport.process`): the tick then makes
+    """The plant's link, in a helper process (`hil.link.process`): the tick then makes
     no call into a transport, whose work (a TCP stack over loopback, zenoh's threads) would
     be the tick's. `plant.link_process = no` opens it in the tick's own process."""
     name = session["link.transport"]
@@ -145,13 +145,13 @@ def _open(session: Any, endpoints: dict[str, str | None], others: Any) -> Any:
     if choice not in ("auto", "yes", "no"):
         raise ConfigError(f"plant.link_process must be auto, yes or no, got {choice!r}")
     if choice == "yes" or (choice == "auto" and get_link_class(name).crosses_processes):
-        from hil.transport.process import ProcessLink
+        from hil.link.process import ProcessLink
 
         return ProcessLink(name, "plant", cpus=others, **endpoints, **link_options(session))
     return open_link(name, "plant", **endpoints, **link_options(session))
 
 
 def main(argv: list[str] | None = None) -> int:
-    from hil.cli import main as hil_main
+    from hil.commands.main import main as hil_main
 
     return hil_main(["plant", *(sys.argv[1:] if argv is None else argv)])

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
-from hil.config import SessionConfig
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
+from hil.session.config import SessionConfig
 
 ENTRY_POINT_GROUP = "hil.plant_drivers"
 BUILTIN = {"sim": "plant_node.sim_driver:SimulatedCylinder",
@@ -33,7 +33,7 @@ class Reading:
     """One tick's measurement. Channels a target cannot measure stay None."""
 
     position_m: float
-    status: int = 0                     # hil.wire STATUS_* bits the driver knows of
+    status: int = 0                     # hil.protocol.wire STATUS_* bits the driver knows of
     velocity_m_s: float | None = None
     load_pressure_pa: float | None = None
     spool: float | None = None

@@ -1,4 +1,4 @@
-"""The `fmu` plant driver: a co-simulation FMU as the plant (`hil.fmi.plant.FmuPlant`).
+"""The `fmu` plant driver: a co-simulation FMU as the plant (`hil.plant.fmi.plant.FmuPlant`).
 
     hil plant --driver fmu --fmu model.fmu --fmu-map map.toml
 
@@ -13,10 +13,10 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from hil.config import SessionConfig
-from hil.errors import ConfigError
-from hil.fmi.plant import FmuPlant
-from hil.status import STATUS_DRIVER_FAULT
+from hil.core.errors import ConfigError
+from hil.plant.fmi.plant import FmuPlant
+from hil.protocol.status import STATUS_DRIVER_FAULT
+from hil.session.config import SessionConfig
 from plant_node.driver import PlantDriver, Reading
 
 log = logging.getLogger(__name__)

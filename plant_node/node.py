@@ -7,14 +7,14 @@ receive, driver, send, record); what is not time-critical (the live status, the 
 process's supervision, garbage collection) runs after the tick's work, in the time left
 before the next deadline.
 
-Which commands reach the valve is `hil.command_gate.CommandGate` (docs/protocol.md, P-14 to
-P-22): undecodable frames are rejected by `hil.wire` (framing, CRC, tag, session, values), then
-the echo, freshness, ownership and sequence rules. Each rejection is counted by reason and
+Which commands reach the valve is `hil.protocol.command_gate.CommandGate` (docs/protocol.md, P-14 to
+P-22): undecodable frames are rejected by `hil.protocol.wire` (framing, CRC, tag, session, values),
+then the echo, freshness, ownership and sequence rules. Each rejection is counted by reason and
 logged at its 1st, 2nd, 4th, ... occurrence. A genuine command gives an RTT, stamped when the
 frame was read: an accepted one, or one a newer command overtook (`CommandGate.measured`).
 The watchdog closes the valve when no command was accepted for `plant.watchdog_s` and the
 owner's next command opens it again; the owner lapses after
-`plant.owner_lapse_s` (both derived from the delay model by default, `hil.limits`).
+`plant.owner_lapse_s` (both derived from the delay model by default, `hil.session.limits`).
 
 Recording only writes ring slots (`hil.recording.process`): the file work happens in the
 recorder's own process.
@@ -32,13 +32,14 @@ from typing import Any
 
 import numpy as np
 
-from hil import limits, wire
-from hil.clock import Clock
-from hil.command_gate import CommandGate
-from hil.config import SessionConfig
-from hil.errors import FrameVersionError
-from hil.rt import Histogram, Ticker
-from hil.transport import Link
+from hil.core.clock import Clock
+from hil.core.errors import FrameVersionError
+from hil.core.rt import Histogram, Ticker
+from hil.link import Link
+from hil.protocol import wire
+from hil.protocol.command_gate import CommandGate
+from hil.session import limits
+from hil.session.config import SessionConfig
 from plant_node.driver import PlantDriver
 
 log = logging.getLogger("plant_node")

@@ -1,10 +1,10 @@
-"""The default plant driver: the simulated servo-valve cylinder (hil.hydraulics)."""
+"""The default plant driver: the simulated servo-valve cylinder (hil.plant)."""
 
 from __future__ import annotations
 
-from hil.config import SessionConfig
-from hil.hydraulics.model import Cylinder
-from hil.hydraulics.params import HydraulicParams
+from hil.plant.model import Cylinder
+from hil.plant.params import HydraulicParams
+from hil.session.config import SessionConfig
 from plant_node.driver import PlantDriver, Reading
 
 

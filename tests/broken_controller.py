@@ -22,8 +22,8 @@ from typing import Any
 
 from controller_node import cli
 from controller_node.node import ControllerNode
-from hil import wire
 from hil.conformance.frames import reseal
+from hil.protocol import wire
 
 BREAKS = ("no-hello", "echo-stamp", "changing-id", "u-range", "unverified", "no-standby",
           "no-hold")

@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 from helpers import Node
 
-from hil import wire
+from hil.link import free_tcp_port
+from hil.protocol import wire
 from hil.recording.read import read_tables
-from hil.transport import free_tcp_port
 
 KEY = "6b" * 32
 
@@ -72,13 +72,13 @@ def _listening(pid: int) -> list[ipaddress.IPv4Address | ipaddress.IPv6Address]:
     (["plant_node", "--transport", "zenoh"], True),
     (["netem", "--transport", "tcp"], True),
     (["netem", "--transport", "zenoh"], True),
-    (["hil.cli", "zenoh-router"], True),
+    (["hil", "zenoh-router"], True),
     # configured otherwise, and the check sees it
     (["plant_node", "--transport", "tcp", "--listen", "0.0.0.0:0"], False),
 ], ids=lambda a: "-".join(a) if isinstance(a, list) else str(a))
 def test_servers_listen_on_loopback_only_unless_configured(args: list[str],
                                                            loopback: bool) -> None:
-    duration = ["--duration", "20"] if args[0] != "hil.cli" else []
+    duration = ["--duration", "20"] if args[0] != "hil" else []
     proc = subprocess.Popen([sys.executable, "-m", *args, *duration],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, HIL_KEY=KEY))
@@ -143,7 +143,7 @@ def test_a_controller_without_the_key_cannot_move_the_cylinder(tmp_path: Path) -
 @pytest.mark.slow
 def test_a_zenoh_rogue_that_reads_the_states_but_signs_with_another_key_is_ignored(
         tmp_path: Path) -> None:
-    from hil.transport import open_link
+    from hil.link import open_link
 
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     plant = Node(["plant_node", "--transport", "zenoh", "--listen", ep, "--duration", "0",

@@ -1,8 +1,8 @@
 """The C reference target (targets/c/): an outside engineer's board built from the docs.
 
 Built with the strict C99 line of targets/c/README.md into pytest's tmp dir. The codec is
-compared with hil.wire in both directions and on corpora of bad frames (fixed and generated):
-same fields, same bytes, same rejection reason. The header's generated block must be
+compared with hil.protocol.wire in both directions and on corpora of bad frames (fixed and
+generated): same fields, same bytes, same rejection reason. The header's generated block must be
 `wire.c_declarations()`.
 """
 
@@ -30,16 +30,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil import wire
-from hil.errors import FrameError, FrameVersionError
+from hil.core.errors import FrameError, FrameVersionError
+from hil.link import free_tcp_port
+from hil.protocol import wire
 from hil.recording.read import read_tables
-from hil.transport import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 C_DIR = ROOT / "targets" / "c"
 CC = shutil.which("cc") or shutil.which("gcc")
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
-BEGIN = '/* BEGIN GENERATED: python -c "from hil import wire; print(wire.c_declarations())" */'
+BEGIN = ('/* BEGIN GENERATED: python -c "from hil.protocol import wire; '
+         'print(wire.c_declarations())" */')
 END = "/* END GENERATED */"
 
 KEY = bytes(range(32))
@@ -168,7 +169,7 @@ def record(frame: wire.Frame) -> str:
 
 def py_verdict(data: bytes, key: bytes | None, session: int | None = None,
                verify: bool | None = None) -> str:
-    """What hil.wire says, in the C filter's words (`ok` or `reject REASON ...`)."""
+    """What hil.protocol.wire says, in the C filter's words (`ok` or `reject REASON ...`)."""
     try:
         wire.decode(data, key, verify=verify, session=session)
     except FrameVersionError as e:
@@ -189,7 +190,7 @@ def test_header_block_is_the_generated_declarations() -> None:
     assert text.count(BEGIN) == 1 and text.count(END) == 1, "markers missing or repeated"
     block = text.split(BEGIN, 1)[1].split(END, 1)[0].strip("\n")
     assert block == wire.c_declarations(), \
-        'regenerate: python -c "from hil import wire; print(wire.c_declarations())"'
+        'regenerate: python -c "from hil.protocol import wire; print(wire.c_declarations())"'
 
 
 def test_readme_builds_with_the_flags_tested() -> None:
@@ -324,7 +325,8 @@ def _u32(x: int) -> bytes:
 
 
 def corpus() -> list[tuple[str, bytes, bytes | None, str]]:
-    """(name, frame, key, the reason hil.wire gives): every rejection reason at least once."""
+    """(name, frame, key, the reason hil.protocol.wire gives): every rejection reason at least
+    once."""
     S, C, H = wire.FrameType.STATE, wire.FrameType.COMMAND, wire.FrameType.HELLO
     cmd = wire.Command(seq=7, stamp_ns=10**18, u=0.5, echo_seq=3, echo_stamp_ns=10**18 - 5,
                        session=SESSION, controller_id=0xC0DE0042)
@@ -562,7 +564,8 @@ class Plant:
 
 
 class Peer:
-    """A raw TCP client of the plant, built on hil.wire alone: what a conformance kit is."""
+    """A raw TCP client of the plant, built on hil.protocol.wire alone: what a conformance kit
+    is."""
 
     def __init__(self, port: int, key: bytes | None = KEY) -> None:
         self.key = key
@@ -768,8 +771,8 @@ def test_killing_the_controller_closes_the_valve(plant_bin: Path) -> None:
 
 
 # --- each plant rule, and the --break switch that disables it --------------------------------
-# A probe drives the plant through a raw socket with hil.wire, as a conformance kit would, and
-# says whether the rule held. Run on the plant as it is, every rule must hold; with its
+# A probe drives the plant through a raw socket with hil.protocol.wire, as a conformance kit would,
+# and says whether the rule held. Run on the plant as it is, every rule must hold; with its
 # `--break` switch, the probe must see it broken: the switch disables exactly what it names
 # and the probe can tell.
 

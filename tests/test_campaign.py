@@ -12,7 +12,7 @@ import pytest
 
 from hil.campaign.run import ChunkCache, cells, chunks, execute, results_table, run_seeds
 from hil.campaign.spec import parse_spec
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 SMALL = {
     "campaign": {"name": "small", "runs": 3, "seed": 7, "duration_s": 4.0, "chunk_runs": 2,
@@ -115,7 +115,7 @@ chunk_runs = 1
 delay = {template = "const:{}", values = [0.05, 0.28]}
 ''')
     out = tmp_path / "out"
-    run = subprocess.run([sys.executable, "-m", "hil.cli", "campaign", str(spec), "--out",
+    run = subprocess.run([sys.executable, "-m", "hil", "campaign", str(spec), "--out",
                           str(out), "--json"], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     doc = json.loads(run.stdout)
@@ -134,7 +134,7 @@ delay = {template = "const:{}", values = [0.05, 0.28]}
 def test_a_bad_spec_fails_before_anything_runs(tmp_path: Path) -> None:
     spec = tmp_path / "bad.toml"
     spec.write_text('[campaign]\nruns = 2\nduration_s = 1\n[axes]\n"plant.nope" = [1, 2]\n')
-    run = subprocess.run([sys.executable, "-m", "hil.cli", "campaign", str(spec), "--out",
+    run = subprocess.run([sys.executable, "-m", "hil", "campaign", str(spec), "--out",
                           str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2
     assert "unknown plant parameter 'nope'" in run.stderr and "Traceback" not in run.stderr

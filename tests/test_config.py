@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from hil.clock import FakeClock
-from hil.config import DEFAULTS, link_options, load_session, session_key
-from hil.errors import ConfigError
-from hil.rt import Ticker
+from hil.core.clock import FakeClock
+from hil.core.errors import ConfigError
+from hil.core.rt import Ticker
+from hil.session.config import DEFAULTS, link_options, load_session, session_key
 
 
 def test_defaults_reproduce_the_paper() -> None:
@@ -120,7 +120,7 @@ def test_ticker_keeps_absolute_deadlines_and_skips_missed_ones() -> None:
 def test_histogram_percentiles_mean_and_max_in_fixed_memory() -> None:
     import numpy as np
 
-    from hil.rt import Histogram
+    from hil.core.rt import Histogram
 
     rng = np.random.default_rng(2)
     values = np.concatenate([rng.integers(0, 9_000_000, 20_000),     # below 10 ms: 1 µs bins

@@ -24,13 +24,13 @@ import pytest
 from helpers import Node
 from test_c_target import Plant, build
 
-from hil import limits
-from hil.config import load_session
 from hil.conformance.clauses import CLAUSES
 from hil.conformance.options import Options
 from hil.conformance.plant import run_plant
 from hil.conformance.report import Report
-from hil.transport import free_tcp_port
+from hil.link import free_tcp_port
+from hil.session import limits
+from hil.session.config import load_session
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = secrets.token_hex(32)
@@ -48,7 +48,7 @@ def flags(limits: dict[str, str], *only: str) -> list[str]:
 def kit(role: str, *args: str, timeout_s: float = 90.0) -> tuple[int, dict, str]:
     """`hil conformance ROLE ARGS --json FILE` as a process: exit code, report, table."""
     out = Path(os.environ.get("PYTEST_TMP", "/tmp")) / f"conf-{os.getpid()}-{time.time_ns()}"
-    run = subprocess.run([sys.executable, "-m", "hil.cli", "conformance", role, *args,
+    run = subprocess.run([sys.executable, "-m", "hil", "conformance", role, *args,
                           "--json", str(out)], capture_output=True, text=True, env=ENV,
                          timeout=timeout_s)
     try:
@@ -115,7 +115,7 @@ def test_plant_node_conforms_over_tcp_with_the_derived_limits() -> None:
 def test_plant_node_conforms_as_a_tcp_client() -> None:
     port = free_tcp_port()
     ep = f"127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "conformance", "plant",
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "conformance", "plant",
                              "--transport", "tcp", "--listen", ep, "--duration", "1.5",
                              "--json", "-", *flags(FAST, "watchdog", "owner-lapse")],
                             stdout=subprocess.PIPE,

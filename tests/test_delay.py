@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import special, stats
 
-from hil.delay import (
+from hil.channel.delay import (
     DEFAULT_DELAY_SPEC,
     NETEM_DIST_SCALE,
     AR1Process,
@@ -37,7 +37,7 @@ from hil.delay import (
     parse_loss,
     parse_process,
 )
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 # Kolmogorov distribution: P(sqrt(n) * KS > 1.95) ~ 0.001.
 KS_CRIT = 1.95
@@ -377,11 +377,11 @@ def test_trace_resample_and_empirical_distribution(trace_file: Path) -> None:
 @pytest.mark.parametrize(
     ("content", "match"),
     [
-        ("", "holds no delays"),
-        ("rtt\n", "holds no delays"),
-        ("0.01\nabc\n", "line 2: 'abc' is not a number"),
-        ("0.01\n-0.02\n", "line 2: delay '-0.02' must be finite and >= 0"),
-        ("0.01,0.02\n", "line 1: expected one column"),
+        ("", "holds no rows"),
+        ("rtt\n", "holds no rows"),
+        ("0.01\nabc\n", "line 2: not numbers: 'abc'"),
+        ("0.01\n-0.02\n", r"delay -0.02 \(row 2\) must be >= 0"),
+        ("0.01,0.02\n", r"line 1: expected 1 column\(s\) \(delay_s\)"),
     ],
 )
 def test_bad_trace_files(tmp_path: Path, content: str, match: str) -> None:

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hil.core.errors import DesignError
 from hil.design import run_design
 from hil.design.freq import unstable_closed_loop_poles
 from hil.design.loop import Loop, noise_filter
@@ -22,7 +23,6 @@ from hil.design.robust import (
     uncertainty_bound,
 )
 from hil.design.twodof import default_omega0, setpoint_response, simulate_step
-from hil.errors import DesignError
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from hil.cli import main
+from hil.commands.main import main
 
 ISSUE_KEYS = """plant.b0 plant.a1 plant.a0 plant.dev_k plant.dev_wn plant.dev_zeta delay.shape
 delay.scale delay.loc delay.tau_nom delay.tau_max pid.kp pid.ki pid.kd pid.ms pid.tangency_rad_s
@@ -155,7 +155,7 @@ def test_papers_case_is_unchanged_by_the_filter_option(default_run):
 
 @pytest.mark.slow
 def test_first_order_plus_dead_time_gets_a_filtered_pid(tmp_path):
-    from hil.law import ControllerConfig
+    from hil.law.pid2dof import ControllerConfig
 
     ctl = tmp_path / "ctl.toml"
     code, out, err = _run(["design", "--num", "1", "--den", "2", "1", "--delay", "0.5",
@@ -178,7 +178,7 @@ def test_first_order_plus_dead_time_gets_a_filtered_pid(tmp_path):
     assert data["discrete"]["ms"] == pytest.approx(data["filter"]["ms_with_filter"], rel=0.05)
     assert math.isfinite(data["margins"]["delay_margin_s"])
     # The summary table reports the filter and its cost.
-    from hil.design.cli import _summary
+    from hil.commands.design import _summary
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
@@ -204,7 +204,7 @@ def test_filter_asked_for_on_a_plant_that_does_not_need_it(tmp_path):
 
 def test_a_filter_flag_replaces_the_files(tmp_path, monkeypatch):
     import hil.design.run
-    from hil.errors import DesignError
+    from hil.core.errors import DesignError
 
     seen = {}
 

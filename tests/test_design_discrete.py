@@ -7,9 +7,9 @@ import pytest
 from hil.design.discrete import discrete_loop_ms
 from hil.design.loop import Loop
 from hil.design.plant import DelayedPlant
-from hil.hydraulics.linearize import linearize
-from hil.hydraulics.params import HydraulicParams
-from hil.law import ControllerConfig
+from hil.law.pid2dof import ControllerConfig
+from hil.plant.linearize import linearize
+from hil.plant.params import HydraulicParams
 
 LIN = linearize(HydraulicParams.default())
 PLANT = DelayedPlant(tuple(LIN.num), tuple(LIN.den), 0.03)

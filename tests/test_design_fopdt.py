@@ -13,11 +13,11 @@ import control
 import numpy as np
 import pytest
 
+from hil.core.errors import DesignError
 from hil.design.controller import DEFAULT_N, IDEAL, PidForm
 from hil.design.freq import frequency_grid
 from hil.design.pid import _roots, design_pid, ki_max
 from hil.design.plant import DelayedPlant
-from hil.errors import DesignError
 
 
 def fopdt(delay: float, k: float = 1.0, t: float = 1.0) -> DelayedPlant:

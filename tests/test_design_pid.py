@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from hil.core.errors import DesignError, InfeasibleDesignError
 from hil.design.pid import design_pid
 from hil.design.plant import DelayedPlant
-from hil.errors import DesignError, InfeasibleDesignError
 
 PAPER = DelayedPlant((8.255e5,), (1.0, 948.0, 2.219e6, 0.0), 0.03)
 

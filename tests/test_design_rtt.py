@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.delay import DEFAULT_DELAY_SPEC, PAPER_TAU_MAX_QUANTILE, PAPER_TAU_MAX_S, parse_delay
+from hil.channel.delay import (
+    DEFAULT_DELAY_SPEC,
+    PAPER_TAU_MAX_QUANTILE,
+    PAPER_TAU_MAX_S,
+    parse_delay,
+)
+from hil.core.errors import ConfigError, DesignError
 from hil.design.rtt import (
     GammaFit,
     default_model,
@@ -14,7 +20,6 @@ from hil.design.rtt import (
     model_of_spec,
     shape_for,
 )
-from hil.errors import ConfigError, DesignError
 
 
 def _draws(shape, scale, loc, n, seed):

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from helpers import Node
 
+from hil.link import free_tcp_port
 from hil.recording.read import read_tables
-from hil.transport import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from helpers import Node
 
+from hil.link import free_tcp_port
 from hil.recording.read import read_tables
-from hil.transport import free_tcp_port
 
 
 def run_pair(tmp: Path, transport: str, extra_plant: list[str] | None = None,
@@ -83,7 +83,7 @@ def test_bus_recorder_records_the_frames_of_the_peers_it_joins(tmp_path: Path) -
     ep = f"tcp/127.0.0.1:{port}"
     plant = Node(["plant_node", "--listen", ep, "--duration", "0", "--prefix", f"bus{port}/p",
                   "--rt-priority", "0"]).ready()
-    bus = subprocess.Popen([sys.executable, "-m", "hil.cli", "record-bus", "--connect", ep,
+    bus = subprocess.Popen([sys.executable, "-m", "hil", "record-bus", "--connect", ep,
                             "--prefix", f"bus{port}", "--duration", "3",
                             "--record", str(tmp_path / "bus.mcap")],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

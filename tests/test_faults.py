@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 from helpers import Node
 
-from hil import limits
-from hil.config import load_session
+from hil.analysis.replay import watchdog_episodes
+from hil.link import free_tcp_port
 from hil.recording.read import read_tables
-from hil.replay import watchdog_episodes
-from hil.transport import free_tcp_port
+from hil.session import limits
+from hil.session.config import load_session
 
 pytestmark = pytest.mark.slow
 
@@ -57,7 +57,7 @@ def kill(node: Node) -> int:
 
 class Outcome:
     """The plant's recording around one fault that began at `t_fault` (wall ns): the first
-    watchdog episode after it (`hil.replay.watchdog_episodes`)."""
+    watchdog episode after it (`hil.analysis.replay.watchdog_episodes`)."""
 
     def __init__(self, record: Path, t_fault: int) -> None:
         tables = read_tables(record)

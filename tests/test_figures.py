@@ -1,7 +1,7 @@
 """Every figure, rendered from real runs: a 6 s `hil lab` session (three processes over real
 sockets), `hil sim` and `hil design`. What can be checked is: every axis says what it shows
 and in which unit, the legends sit inside the figure and clear of the data, and the artists a
-reader looks for (the ±2 % band, rise and settling where `hil.metrics` measured them, the RTT's
+reader looks for (the ±2 % band, rise and settling where `hil.sim.metrics` measured them, the RTT's
 mean and p99, the KS gap, the tick period) are there, at the numbers the analysis reports."""
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from matplotlib.lines import Line2D
 from matplotlib.text import Text
 from matplotlib.transforms import Bbox
 
-from hil.cli import build_parser, main
-from hil.plots import U_LABEL
+from hil.analysis.plots import U_LABEL
+from hil.commands.main import build_parser, main
 
 UNIT = re.compile(r"\([^()]+\)\s*$")  # "position (m)", "magnitude (-)": a unit at the end
 
@@ -34,7 +34,7 @@ UNIT = re.compile(r"\([^()]+\)\s*$")  # "position (m)", "magnitude (-)": a unit 
 @pytest.fixture(scope="module")
 def lab_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("figures") / "lab"
-    p = subprocess.run([sys.executable, "-m", "hil.cli", "lab", "--duration", "6", "--no-live",
+    p = subprocess.run([sys.executable, "-m", "hil", "lab", "--duration", "6", "--no-live",
                         "--out", str(out), "--seed", "3"],
                        capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
@@ -43,7 +43,7 @@ def lab_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def lab(lab_dir: Path) -> Iterator[tuple[Any, dict[str, Figure]]]:
-    from hil.replay import analyse, figures
+    from hil.analysis.replay import analyse, figures
 
     report = analyse(lab_dir)
     figs = figures(report)
@@ -53,8 +53,8 @@ def lab(lab_dir: Path) -> Iterator[tuple[Any, dict[str, Figure]]]:
 
 
 def _sim(scenario: str, duration: float = 7.0) -> tuple[Any, dict[str, Any], Figure]:
-    from hil.sim import simulate
-    from hil.sim_cli import response_figure, settings_from_args
+    from hil.commands.sim import response_figure, settings_from_args
+    from hil.sim.engine import simulate
 
     args = build_parser().parse_args(["sim", "--scenario", scenario, "--duration",
                                       str(duration), "--seed", "1"])
@@ -187,7 +187,7 @@ def check_response(fig: Figure, steps: list[dict[str, Any]], *, fsp: bool, delay
     assert steps and steps[0]["start_s"] == pytest.approx(0.0, abs=0.02)
     x0, x1 = main_ax.get_xlim()
     assert -1.0 < x0 <= 0.0 < x1
-    # the ±2 % band of every step, its rise and settling where hil.metrics put them
+    # the ±2 % band of every step, its rise and settling where hil.sim.metrics put them
     bands = _gid(main_ax, "band-2pct")
     assert len(bands) == len(steps)
     for band, st in zip(bands, steps, strict=True):

@@ -3,7 +3,7 @@ the fmu driver, a foreign FMI 3.0 FMU compiled here from FMPy's C template, bad 
 maps refused at load, failed steps survived, and a real `hil lab` session over TCP.
 
 The round trip's bound. The exported FMU runs the built-in model's own code
-(`hil.hydraulics.model.Cylinder`, same integrator, same 10 substeps per 0.5 ms tick), and FMI
+(`hil.plant.model.Cylinder`, same integrator, same 10 substeps per 0.5 ms tick), and FMI
 passes the valve command and the outputs as float64, so in exact terms the FMU reproduces the
 built-in driver's trajectory with zero error; the only allowance is one LSB of the position
 sensor (`sensor.resolution_m`, 1 µm), the granularity at which the two could differ at all.
@@ -29,19 +29,19 @@ import pytest
 pytest.importorskip("fmpy", reason="the fmi extra (pip install 'hydraulic-hil[fmi]')")
 pytest.importorskip("pythonfmu", reason="the fmi extra (pip install 'hydraulic-hil[fmi]')")
 
-from hil.config import load_session  # noqa: E402
-from hil.errors import ConfigError  # noqa: E402
-from hil.fmi.export import CYLINDER_MAP, export_cylinder  # noqa: E402
-from hil.fmi.fmu_map import FmuMap  # noqa: E402
-from hil.fmi.plant import FmuPlant  # noqa: E402
-from hil.hydraulics.params import HydraulicParams  # noqa: E402
-from hil.law import ControllerConfig  # noqa: E402
+from hil.core.errors import ConfigError  # noqa: E402
+from hil.law.pid2dof import ControllerConfig  # noqa: E402
+from hil.plant.fmi.export import CYLINDER_MAP, export_cylinder  # noqa: E402
+from hil.plant.fmi.fmu_map import FmuMap  # noqa: E402
+from hil.plant.fmi.plant import FmuPlant  # noqa: E402
+from hil.plant.params import HydraulicParams  # noqa: E402
+from hil.protocol.status import STATUS_DRIVER_FAULT  # noqa: E402
 from hil.recording.read import read_tables  # noqa: E402
-from hil.sim import SimSettings, simulate  # noqa: E402
-from hil.status import STATUS_DRIVER_FAULT  # noqa: E402
+from hil.session.config import load_session  # noqa: E402
+from hil.sim.engine import SimSettings, simulate  # noqa: E402
 
 TICK = 5e-4
-CLI = [sys.executable, "-m", "hil.cli"]
+CLI = [sys.executable, "-m", "hil"]
 
 
 @pytest.fixture(scope="module")
@@ -101,13 +101,13 @@ def test_loading_stepping_and_freeing_the_exported_fmu_leaves_a_sound_heap(
         tmp_path: Path, cylinder: tuple[Path, Path]) -> None:
     """Two instances loaded, stepped and closed in one interpreter, which then exits cleanly
     under Python's debug allocator. It aborted ("corrupted double-linked list", exit code 134)
-    before `hil.fmi.plant` imported a pythonfmu FMU's slave module itself (the numba kernel was
-    first loaded from inside the FMU library's call), and in 2 of 8 runs while `close` still
+    before `hil.plant.fmi.plant` imported a pythonfmu FMU's slave module itself (the numba kernel
+    was first loaded from inside the FMU library's call), and in 2 of 8 runs while `close` still
     freed a pythonfmu instance (it no longer does)."""
     fmu, fmu_map = cylinder
     code = (
         "import sys\n"
-        "from hil.fmi.plant import FmuPlant\n"
+        "from hil.plant.fmi.plant import FmuPlant\n"
         "for _ in range(2):\n"
         f"    p = FmuPlant({str(fmu)!r}, {str(fmu_map)!r}, tick_s={TICK!r})\n"
         "    for _ in range(2000):\n"
@@ -346,8 +346,8 @@ def test_a_failed_dostep_closes_the_valve_is_counted_and_the_node_keeps_its_sche
     node, runs every tick, publishes the held position with the driver-fault bit, and never
     lets the controller's command reach the FMU's valve."""
     from controller_node.node import ControllerNode
-    from hil.clock import FakeClock
-    from hil.transport import open_link
+    from hil.core.clock import FakeClock
+    from hil.link import open_link
     from plant_node.driver import load_driver
     from plant_node.node import PlantNode
 
@@ -394,7 +394,7 @@ def test_a_lab_session_runs_the_fmu_plant_and_its_recording_replays(
     replays with `hil replay` like any other, and re-running the built-in model on the valve
     commands the plant recorded gives the positions it recorded, tick by tick, to one sensor
     LSB: in the real node the FMU is the built-in cylinder."""
-    from hil.hydraulics.model import Cylinder
+    from hil.plant.model import Cylinder
 
     fmu, fmu_map = cylinder
     out = tmp_path / "lab"

@@ -17,7 +17,7 @@ from hil.recording.read import recording_info
 def test_lab_session_writes_recordings_summary_and_plots(tmp_path: Path,
                                                          transport: str) -> None:
     out = tmp_path / "lab"
-    p = subprocess.run([sys.executable, "-m", "hil.cli", "lab", "--transport", transport,
+    p = subprocess.run([sys.executable, "-m", "hil", "lab", "--transport", transport,
                         "--duration", "8", "--no-live", "--out", str(out), "--seed", "5",
                         "--delay", "gamma:shape=2,scale=0.01,loc=0.01"],
                        capture_output=True, text=True, timeout=180)
@@ -47,7 +47,7 @@ def test_lab_session_writes_recordings_summary_and_plots(tmp_path: Path,
 def test_bad_input_is_one_error_before_anything_starts(tmp_path: Path, argv: list[str],
                                                        message: str) -> None:
     out = tmp_path / "lab"
-    p = subprocess.run([sys.executable, "-m", "hil.cli", "lab", "--no-live", "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "hil", "lab", "--no-live", "--out", str(out),
                         *argv], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2
     assert message in p.stderr, p.stderr

@@ -7,15 +7,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.errors import ConfigError
-from hil.law import ControllerConfig, TwoDofPid, continuous_frequency_response, deadzone_inverse
+from hil.core.errors import ConfigError
+from hil.law.pid2dof import (
+    ControllerConfig,
+    TwoDofPid,
+    continuous_frequency_response,
+    deadzone_inverse,
+)
 
 CFG = ControllerConfig(kp=12.7534, ki=31.1783, kd=0.1472, omega0=4.7, b=0.6, tau_sp=0.25)
 
 
 @pytest.mark.parametrize("period", [0.01, 0.002, 0.0005])
 def test_discrete_controller_matches_the_continuous_one_up_to_half_nyquist(period: float) -> None:
-    # Documented bound (hil/law.py): Tustin throughout. Below a fifth
+    # Documented bound (hil/law/pid2dof.py): Tustin throughout. Below a fifth
     # of the Nyquist frequency both paths are within 5 %, up to half of it within 25 %
     # (Tustin's warping tan(ωT/2)/(ωT/2) reaches 1.27 there).
     cfg = CFG.with_(period_s=period)

@@ -52,7 +52,7 @@ def test_controller_process_never_loads_the_plant_model() -> None:
         "for m in pkgutil.walk_packages(controller_node.__path__, 'controller_node.'):\n"
         "    if not m.name.endswith('__main__'):  # that one runs the node\n"
         "        importlib.import_module(m.name)\n"
-        "bad = sorted(n for n in sys.modules if n.startswith('hil.hydraulics'))\n"
+        "bad = sorted(n for n in sys.modules if n.startswith('hil.plant'))\n"
         "print(','.join(bad))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.integrate import dblquad
 
-from hil.errors import ConfigError
-from hil.hydraulics.linearize import (
+from hil.core.errors import ConfigError
+from hil.plant.linearize import (
     flow_gain,
     flow_pressure_coefficient,
     linearize,
@@ -18,8 +18,8 @@ from hil.hydraulics.linearize import (
     orifice_flow,
     pole_pair,
 )
-from hil.hydraulics.model import Cylinder
-from hil.hydraulics.params import HydraulicParams
+from hil.plant.model import Cylinder
+from hil.plant.params import HydraulicParams
 
 P = HydraulicParams.default()
 PS = P.supply_pressure

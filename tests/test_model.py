@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from hil.errors import ConfigError
-from hil.hydraulics.model import (
+from hil.core.errors import ConfigError
+from hil.plant.model import (
     STATUS_END_STOP_HIGH,
     STATUS_END_STOP_LOW,
     STATUS_PRESSURE_LIMIT,
     Cylinder,
 )
-from hil.hydraulics.params import HydraulicParams
+from hil.plant.params import HydraulicParams
 
 P = HydraulicParams.default()
 
@@ -135,9 +135,9 @@ def test_bad_construction_is_a_clear_error() -> None:
 
 
 def test_the_compiled_tick_is_the_interpreted_tick() -> None:
-    """hil.hydraulics.kernel does the same arithmetic as the reference: equal to the bit over
+    """hil.plant.kernel does the same arithmetic as the reference: equal to the bit over
     a run that crosses the dead-zone, sticks, and hits both end stops."""
-    from hil.hydraulics import kernel
+    from hil.plant import kernel
 
     if not kernel.available():
         pytest.skip("numba is not installed: the model runs interpreted")

@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hil import wire
-from hil.clock import FakeClock
-from hil.delay import DEFAULT_DELAY_SPEC, netem_table, parse_delay, parse_split
-from hil.errors import ConfigError
+from hil.channel.delay import DEFAULT_DELAY_SPEC, netem_table, parse_delay, parse_split
+from hil.core.clock import FakeClock
+from hil.core.errors import ConfigError
+from hil.link import free_tcp_port, open_link
+from hil.protocol import wire
 from hil.recording import Recorder
 from hil.recording.read import read_tables
-from hil.transport import free_tcp_port, open_link
 from netem.control import ControlServer, send_control
 from netem.core import NetemCore
 from netem.scheduler import DOWNLINK, UPLINK, Shaper

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from controller_node.node import ControllerNode
-from hil import wire
-from hil.clock import FakeClock
-from hil.config import load_session
-from hil.errors import ConfigError
-from hil.law import ControllerConfig
-from hil.transport import open_link
+from hil.core.clock import FakeClock
+from hil.core.errors import ConfigError
+from hil.law.pid2dof import ControllerConfig
+from hil.link import open_link
+from hil.protocol import wire
+from hil.session.config import load_session
 from plant_node.driver import PlantDriver, Reading, load_driver
 from plant_node.node import PlantNode
 from plant_node.sim_driver import SimulatedCylinder
@@ -266,7 +266,7 @@ def test_driver_loading_by_name_and_path_and_clear_errors() -> None:
     with pytest.raises(ConfigError, match="cannot load"):
         load_driver("no.such.module:Driver")
     with pytest.raises(ConfigError, match="not a PlantDriver"):
-        load_driver("hil.law:TwoDofPid")
+        load_driver("hil.law.pid2dof:TwoDofPid")
 
 
 class _Integrator(PlantDriver):
@@ -323,7 +323,7 @@ def test_session_start_hello_and_version_mismatch() -> None:
 
 
 def test_the_controller_says_hello_on_every_connection_over_tcp() -> None:
-    from hil.clock import SystemClock
+    from hil.core.clock import SystemClock
 
     session = load_session(None, env={}, overrides={"link.transport": "tcp"})
     plant_link = open_link("tcp", "plant", listen="127.0.0.1:0")

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.errors import ConfigError, HilError
-from hil.hydraulics.params import HydraulicParams
+from hil.core.errors import ConfigError, HilError
+from hil.plant.params import HydraulicParams
 
 
 def test_default_set_matches_plant_parameters_md() -> None:

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.errors import ConfigError
-from hil.profiles import (
+from hil.core.errors import ConfigError
+from hil.law.profiles import (
     DEFAULT_PROFILE_SPEC,
     CsvProfile,
     SquareProfile,
@@ -158,7 +158,7 @@ def test_csv_interpolates_and_holds_the_ends(tmp_path: Path) -> None:
     [
         ("", "holds no rows"),
         ("t_s,position_m\n", "holds no rows"),
-        ("0,0.05\n1\n", "line 2: expected 2 columns"),
+        ("0,0.05\n1\n", "line 2: expected 2 column"),
         ("0,0.05\n1,abc\n", "line 2: not numbers"),
         ("0,0.05\n1,inf\n", "line 2: values must be finite"),
         ("0,0.05\n1,0.06\n1,0.07\n", "times must increase strictly.*t=1.0 follows t=1.0"),
@@ -190,7 +190,7 @@ def test_bad_csv_files(tmp_path: Path, content: str, match: str) -> None:
         ("step:0.1", "key=value parameters"),
         ("const:", "missing parameter.*value"),
         ("csv:", "needs a file"),
-        ("csv:/nonexistent/ref.csv", "cannot read '/nonexistent/ref.csv'"),
+        ("csv:/nonexistent/ref.csv", "cannot read profile file '/nonexistent/ref.csv'"),
     ],
 )
 def test_bad_specs(spec: str, match: str) -> None:

@@ -11,8 +11,8 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from hil.clock import FakeClock
-from hil.errors import ConfigError, RecordingError
+from hil.core.clock import FakeClock
+from hil.core.errors import ConfigError, RecordingError
 from hil.recording import Recorder, iter_messages, read_metadata
 from hil.recording.read import check_finished, recording_info
 from hil.recording.recorder import encode_metadata

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.errors import RecordingError
+from hil.core.errors import RecordingError
 from hil.recording import iter_messages, recover
 from hil.recording.read import check_finished
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from hil.clock import FakeClock
-from hil.errors import ConfigError, RecordingError
+from hil.commands import recover as recover_cli
+from hil.core.clock import FakeClock
+from hil.core.errors import ConfigError, RecordingError
 from hil.recording import Recorder, iter_messages, read_metadata, recover
-from hil.recording import cli as recover_cli
 from hil.recording.read import check_finished, recording_info
 from hil.recording.topics import TOPICS, example_message
 
@@ -205,7 +205,7 @@ def test_cli_recover_reports_kept_and_lost(tmp_path: Path, capsys) -> None:
 
 def test_recover_is_registered_as_a_hil_command() -> None:
     eps = {ep.name: ep.value for ep in entry_points(group="hil.commands")}
-    assert eps.get("recover") == "hil.recording.cli:register"
+    assert eps.get("recover") == "hil.commands.recover:register"
 
 
 def test_random_corruption_never_crashes_recover(tmp_path: Path) -> None:

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from hil.cli import main
-from hil.clock import FakeClock
-from hil.metrics import METRIC_NAMES
+from hil.analysis.replay import HeldProfile, analyse, load_recordings, resimulate
+from hil.commands.main import main
+from hil.core.clock import FakeClock
 from hil.recording.recorder import Recorder
-from hil.replay import HeldProfile, analyse, load_recordings, resimulate
+from hil.sim.metrics import METRIC_NAMES
 
 T0 = 1_800_000_000_000_000_000  # wall-clock ns of the synthetic sessions
 TICK_NS = 500_000
@@ -258,7 +258,7 @@ def test_refit_design_prints_both_designs(sim_gamma: tuple[Path, dict[str, Any]]
         assert refit[side]["margins"]["delay_margin_s"] > refit["tau_nom_s"]
         assert refit[side]["ms"] == pytest.approx(1.1, abs=0.05)
     # The table prints the two side by side.
-    from hil.replay_cli import _print_report
+    from hil.commands.replay import _print_report
 
     text = io.StringIO()
     with contextlib.redirect_stdout(text):
@@ -303,11 +303,11 @@ def test_node_files_merged_from_a_directory(node_session: tuple[Path, dict[str, 
 
 def test_reader_processes_give_the_same_report(node_session: tuple[Path, dict[str, Any]],
                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    import hil.replay
+    import hil.analysis.replay
 
     one = analyse(node_session[0], workers=1).to_dict()
-    monkeypatch.setattr(hil.replay, "PARALLEL_MIN_MESSAGES", 0)  # split even small files
-    tasks, _ = hil.replay._read_tasks(sorted(node_session[0].glob("*.mcap")), 2)
+    monkeypatch.setattr(hil.analysis.replay, "PARALLEL_MIN_MESSAGES", 0)  # split even small files
+    tasks, _ = hil.analysis.replay._read_tasks(sorted(node_session[0].glob("*.mcap")), 2)
     assert len(tasks) == 4  # each file's topics in two groups
     assert analyse(node_session[0], workers=2).to_dict() == one
 

@@ -9,11 +9,11 @@ import json
 
 import pytest
 
-from hil.cli import main
-from hil.config import load_session, setpoint_weight
-from hil.delay import parse_delay
-from hil.errors import ConfigError
-from hil.scenarios import SCENARIOS
+from hil.channel.delay import parse_delay
+from hil.commands.main import main
+from hil.core.errors import ConfigError
+from hil.session.config import load_session, setpoint_weight
+from hil.session.scenarios import SCENARIOS
 
 
 def test_every_scenario_sets_the_delay_fsp_b_and_profile_with_a_source() -> None:

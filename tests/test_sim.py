@@ -12,10 +12,10 @@ import control
 import numpy as np
 import pytest
 
-from hil.hydraulics.linearize import linearize
-from hil.hydraulics.params import HydraulicParams
-from hil.law import ControllerConfig
-from hil.sim import SimSettings, latest_available, simulate
+from hil.law.pid2dof import ControllerConfig
+from hil.plant.linearize import linearize
+from hil.plant.params import HydraulicParams
+from hil.sim.engine import SimSettings, latest_available, simulate
 
 PARAMS = HydraulicParams.default()
 DESIGN = ControllerConfig.load(None)  # the shipped design of the paper's case
@@ -120,7 +120,7 @@ def test_delay_far_past_the_margin_goes_unstable() -> None:
 
 
 def test_cli_json_has_the_issue_keys() -> None:
-    out = subprocess.run([sys.executable, "-m", "hil.cli", "sim", "--duration", "2",
+    out = subprocess.run([sys.executable, "-m", "hil", "sim", "--duration", "2",
                           "--json", "--delay", "const:0.03"], capture_output=True, text=True,
                          check=True).stdout
     m = json.loads(out)
@@ -131,7 +131,7 @@ def test_cli_json_has_the_issue_keys() -> None:
 
 
 def test_cli_bad_delay_spec_is_a_clean_error() -> None:
-    p = subprocess.run([sys.executable, "-m", "hil.cli", "sim", "--delay", "warp:9"],
+    p = subprocess.run([sys.executable, "-m", "hil", "sim", "--delay", "warp:9"],
                        capture_output=True, text=True)
     assert p.returncode == 2
     assert "warp" in p.stderr and "Traceback" not in p.stderr

@@ -1,4 +1,4 @@
-"""The compiled closed loop (hil.sim_kernel) against the vectorised numpy path (hil.sim)."""
+"""The compiled closed loop (hil.sim.kernel) against the vectorised numpy path (hil.sim.engine)."""
 
 from __future__ import annotations
 
@@ -6,13 +6,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hil import sim_kernel
-from hil.delay import parse_delay
-from hil.hydraulics.linearize import linearize
-from hil.hydraulics.params import HydraulicParams
-from hil.law import ControllerConfig, TwoDofPid
-from hil.metrics import find_steps
-from hil.sim import (
+from hil.channel.delay import parse_delay
+from hil.law.pid2dof import ControllerConfig, TwoDofPid
+from hil.plant.linearize import linearize
+from hil.plant.params import HydraulicParams
+from hil.sim import kernel as sim_kernel
+from hil.sim.engine import (
     SimSettings,
     _setup,
     channel_tables,
@@ -21,6 +20,7 @@ from hil.sim import (
     simulate_metrics,
     simulate_seeded,
 )
+from hil.sim.metrics import find_steps
 
 pytestmark = [pytest.mark.skipif(not sim_kernel.available(), reason="numba is not installed"),
               pytest.mark.slow]
@@ -35,12 +35,12 @@ def _compiled_trajectories(settings: SimSettings, channel: tuple, linear_tf=None
     linear = settings.plant == "linear"
     controller = CONTROLLER.with_(overlap=0.0) if linear else CONTROLLER
     if linear:
-        from hil.hydraulics.linear import LinearCylinder
+        from hil.plant.linear import LinearCylinder
 
         lin = LinearCylinder(*linear_tf, tick_s=g.dt, initial_position=g.x0)
         lin_a, lin_b, lin_c, pp = lin.ad, lin.bd, lin.cd, np.zeros(14)
     else:
-        from hil.hydraulics.model import Cylinder
+        from hil.plant.model import Cylinder
 
         pp = Cylinder(params, tick_s=g.dt, substeps=settings.substeps, compiled=False) \
             .kernel_params()

@@ -17,7 +17,7 @@ ENV = dict(os.environ, COLUMNS="80", LINES="50")
 
 
 def hil(*args: str, cwd: Path) -> str:
-    run = subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True,
+    run = subprocess.run([sys.executable, "-m", "hil", *args], capture_output=True,
                          text=True, env=ENV, cwd=cwd, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     return run.stdout

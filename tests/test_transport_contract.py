@@ -17,9 +17,9 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from hil import wire
-from hil.errors import FrameError, TransportError
-from hil.transport import BUILTIN, Link, free_tcp_port, open_link
+from hil.core.errors import FrameError, TransportError
+from hil.link import BUILTIN, Link, free_tcp_port, open_link
+from hil.protocol import wire
 
 _channel = itertools.count()
 

@@ -8,10 +8,10 @@ import sys
 
 import pytest
 
-from hil.errors import ConfigError, TransportError
-from hil.transport import available, base, get_link_class, open_link, parse_host_port
-from hil.transport.loopback import LoopbackLink
-from hil.transport.tcp import TcpLink
+from hil.core.errors import ConfigError, TransportError
+from hil.link import available, base, get_link_class, open_link, parse_host_port
+from hil.link.loopback import LoopbackLink
+from hil.link.tcp import TcpLink
 
 
 class FakeEntryPoint:
@@ -60,7 +60,7 @@ def test_plugin_through_entry_point(plugins) -> None:
 
 
 def test_tcp_does_not_import_zenoh() -> None:
-    code = ("import sys\nfrom hil.transport import open_link\n"
+    code = ("import sys\nfrom hil.link import open_link\n"
             "with open_link('tcp', 'plant', listen='127.0.0.1:0'): pass\n"
             "print('zenoh' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -8,8 +8,8 @@ import socket
 import pytest
 from test_transport_contract import command, state, wait_until
 
-from hil.transport import free_tcp_port as free_port
-from hil.transport import open_link
+from hil.link import free_tcp_port as free_port
+from hil.link import open_link
 
 
 @pytest.fixture
@@ -120,7 +120,7 @@ def test_a_client_the_node_vouches_for_keeps_the_slot() -> None:
 
 
 def test_a_peer_that_stops_reading_is_dropped_without_a_cut_frame() -> None:
-    from hil import wire
+    from hil.protocol import wire
 
     plant = open_link("tcp", "plant", listen="127.0.0.1:0", send_timeout_s=0.2)
     host, port = plant.local_endpoint.rsplit(":", 1)
@@ -155,7 +155,7 @@ def test_a_flood_of_connections_is_refused_in_bounded_log_lines(plant, caplog) -
     try:
         assert wait_until(lambda: plant.connected and controller.connected, plant, controller)
         host, port = plant.local_endpoint.rsplit(":", 1)
-        with caplog.at_level("WARNING", logger="hil.transport.tcp"):
+        with caplog.at_level("WARNING", logger="hil.link.tcp"):
             for i in range(1, 41):
                 with socket.create_connection((host, int(port))):
                     pass

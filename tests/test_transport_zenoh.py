@@ -9,9 +9,9 @@ import threading
 import pytest
 from test_transport_contract import ZenohHarness, state, wait_until
 
-from hil import wire
-from hil.transport import free_tcp_port as free_port
-from hil.transport import open_link
+from hil.link import free_tcp_port as free_port
+from hil.link import open_link
+from hil.protocol import wire
 
 
 @pytest.fixture
@@ -88,7 +88,7 @@ def test_peers_find_each_other_without_scouting_in_either_order() -> None:
 
 def test_a_link_left_open_does_not_hang_interpreter_exit() -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
-    code = ("from hil.transport import open_link\n"
+    code = ("from hil.link import open_link\n"
             f"p = open_link('zenoh', 'plant', listen='{ep}')\n"
             f"c = open_link('zenoh', 'controller', connect='{ep}')\n"
             "print('open')\n")
@@ -98,7 +98,7 @@ def test_a_link_left_open_does_not_hang_interpreter_exit() -> None:
 
 
 def test_listen_endpoint_in_use_is_a_transport_error(harness) -> None:
-    from hil.errors import TransportError
+    from hil.core.errors import TransportError
 
     plant = harness.open("plant")
     with pytest.raises(TransportError, match="could not open"):

@@ -11,8 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil import wire
-from hil.errors import (
+from hil.core.errors import (
     ConfigError,
     FrameAuthError,
     FrameChecksumError,
@@ -25,7 +24,8 @@ from hil.errors import (
     FrameValueError,
     FrameVersionError,
 )
-from hil.hydraulics import model
+from hil.plant import model
+from hil.protocol import wire
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
@@ -385,9 +385,9 @@ def test_wire_and_transports_do_not_load_the_plant_model() -> None:
     import subprocess
     import sys
 
-    code = ("import sys, hil.wire, hil.transport, hil.transport.tcp, hil.transport.zenoh_link, "
-            "hil.transport.loopback\n"
-            "print(sorted(m for m in sys.modules if m.startswith('hil.hydraulics')))\n")
+    code = ("import sys, hil.protocol.wire, hil.link, hil.link.tcp, hil.link.zenoh_link, "
+            "hil.link.loopback\n"
+            "print(sorted(m for m in sys.modules if m.startswith('hil.plant')))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60).stdout.strip()
     assert out == "[]"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from hil import wire
+from hil.protocol import wire
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 KEY = bytes(range(32))  # the doc's example key: 00 01 02 ... 1f

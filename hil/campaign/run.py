@@ -5,7 +5,7 @@
 - Chunks: a cell's runs in groups of `chunk_runs`. Each run's seed derives from the campaign's
   seed, the cell and the chunk (`numpy.random.SeedSequence` with that spawn key), never from
   where or when it runs, and a run's result depends on its seed alone
-  (`hil.sim.simulate_seeded`): the results are the same to the bit on one process or on a
+  (`hil.sim.engine.simulate_seeded`): the results are the same to the bit on one process or on a
   Dask cluster of any size.
 - Cache: each finished chunk is written to `OUT/chunks/` (keyed by the specification's digest),
   so an interrupted campaign resumes where it stopped.
@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from hil.campaign.spec import Axis, CampaignSpec
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 COLUMNS_METRICS = ("overshoot", "rise_time_s", "settling_time_2_s", "settling_time_5_s",
                    "steady_state_error_m", "iae", "u_peak", "u_rms", "unstable", "undamped",
@@ -94,7 +94,7 @@ def _designed(ms: float) -> Any:
     import tomllib
 
     from hil.design.run import run_design
-    from hil.law import ControllerConfig
+    from hil.law.pid2dof import ControllerConfig
 
     result = run_design(ms=ms)
     return ControllerConfig.from_toml_dict(tomllib.loads(result.controller_config()),
@@ -103,7 +103,7 @@ def _designed(ms: float) -> Any:
 
 @functools.lru_cache(maxsize=8)
 def _default_controller() -> Any:
-    from hil.law import ControllerConfig
+    from hil.law.pid2dof import ControllerConfig
 
     return ControllerConfig.load(None)
 
@@ -111,9 +111,9 @@ def _default_controller() -> Any:
 def cell_setup(spec: CampaignSpec, cell: Cell) -> tuple[Any, Any, Any, Any, Any]:
     """(controller, sim settings, plant parameters, linear tf or None, design of the cell's
     gains) for one cell."""
-    from hil.hydraulics.linearize import linearize
-    from hil.hydraulics.params import HydraulicParams
-    from hil.sim import SimSettings
+    from hil.plant.linearize import linearize
+    from hil.plant.params import HydraulicParams
+    from hil.sim.engine import SimSettings
 
     by = {a.name: a for a in spec.axes}
     params = HydraulicParams.default()
@@ -159,7 +159,7 @@ def run_chunk(spec_dict: dict[str, Any], cell_index: int, chunk_index: int,
               n: int, threads: int | None = None) -> dict[str, np.ndarray]:
     """One chunk's runs (what a worker executes): the metrics of each, and its seed."""
     from hil.campaign.spec import parse_spec_dict
-    from hil.sim import simulate_seeded
+    from hil.sim.engine import simulate_seeded
 
     if threads is not None:
         import numba

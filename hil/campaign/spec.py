@@ -46,7 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
+from hil.core.spec import fmt_number
 
 CAMPAIGN_KEYS = {
     "name": str, "runs": int, "seed": int, "duration_s": float, "sample": str, "cells": int,
@@ -195,7 +196,7 @@ def _values(where: str, raw: Any, kind: type, sample: str) -> tuple[tuple[Any, .
 
 
 def _axis(name: str, raw: Any, sample: str, plant: str) -> Axis:
-    from hil.hydraulics.params import HydraulicParams
+    from hil.plant.params import HydraulicParams
 
     where = f"axes.{name}"
     kind, _, key = name.partition(".")
@@ -208,7 +209,7 @@ def _axis(name: str, raw: Any, sample: str, plant: str) -> Axis:
             rest = {k: v for k, v in raw.items() if k != "template"}
             nums = _range(where, rest) if "from" in rest else \
                 _values(where, rest.get("values"), float, "grid")[0]
-            specs = tuple(template.format(_fmt(x)) for x in nums)
+            specs = tuple(template.format(fmt_number(x)) for x in nums)
             _check_delays(where, specs)
             return Axis(name, "delay", "", specs, numeric=nums)
         if isinstance(raw, dict) and "spec" in raw:
@@ -219,14 +220,14 @@ def _axis(name: str, raw: Any, sample: str, plant: str) -> Axis:
                                   "or a list")
             nums = _range(f"{where}.factor", factor) if isinstance(factor, dict) else \
                 _values(f"{where}.factor", factor, float, "grid")[0]
-            specs = tuple(f"{base},factor={_fmt(x)}" for x in nums)
+            specs = tuple(f"{base},factor={fmt_number(x)}" for x in nums)
             _check_delays(where, specs)
             return Axis(name, "delay", "", specs, numeric=nums)
         values, dist = _values(where, raw, str, "grid")
         _check_delays(where, values)
         return Axis(name, "delay", "", values)
     if name == "profile":
-        from hil.profiles import parse_profile
+        from hil.law.profiles import parse_profile
 
         values, _ = _values(where, raw, str, "grid")
         for v in values:
@@ -260,12 +261,8 @@ def _axis(name: str, raw: Any, sample: str, plant: str) -> Axis:
                       "controller.<setting> or profile")
 
 
-def _fmt(x: float) -> str:
-    return repr(float(x)).removesuffix(".0") if float(x).is_integer() else repr(float(x))
-
-
 def _check_delays(where: str, specs: tuple[Any, ...]) -> None:
-    from hil.delay import parse_delay
+    from hil.channel.delay import parse_delay
 
     for s in specs:
         try:
@@ -325,7 +322,7 @@ def parse_spec(source: str | Path | dict[str, Any]) -> CampaignSpec:
     if "delay" in values:
         _check_delays("campaign.delay", (values["delay"],))
     if "profile" in values:
-        from hil.profiles import parse_profile
+        from hil.law.profiles import parse_profile
 
         try:
             parse_profile(values["profile"])

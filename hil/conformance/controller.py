@@ -1,7 +1,7 @@
 """`hil conformance controller`: the kit plays the plant against a target controller.
 
-The kit's plant is real: a simulated cylinder (`hil.hydraulics.model.Cylinder`) ticking at
-2 kHz behind the plant's own command rules (`hil.command_gate.CommandGate`). Phases, each
+The kit's plant is real: a simulated cylinder (`hil.plant.model.Cylinder`) ticking at
+2 kHz behind the plant's own command rules (`hil.protocol.command_gate.CommandGate`). Phases, each
 bounded: another controller (a virtual one inside the kit) owns the plant at first, so the
 target must stand by, tracking the valve, and claim it after the lapse (P-31); the kit then
 loses the target's commands for longer than its watchdog, so the target must track the closed
@@ -25,8 +25,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil import wire
-from hil.command_gate import CommandGate
 from hil.conformance.frames import (
     Incoming,
     d,
@@ -42,8 +40,10 @@ from hil.conformance.frames import (
 from hil.conformance.links import Arrival, KitError, Squatter, TcpRaw
 from hil.conformance.options import Options, open_raw
 from hil.conformance.report import Report
-from hil.hydraulics.model import Cylinder
-from hil.hydraulics.params import HydraulicParams
+from hil.plant.model import Cylinder
+from hil.plant.params import HydraulicParams
+from hil.protocol import wire
+from hil.protocol.command_gate import CommandGate
 
 TICK_S = 0.0005
 OTHER_U = -0.6        # the virtual owner's valve opening: beyond any overlap, away from a PID

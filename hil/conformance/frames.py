@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil import wire
 from hil.conformance.links import Arrival
 from hil.conformance.report import Report
-from hil.errors import FrameError, FrameFlagsError
+from hil.core.errors import FrameError, FrameFlagsError
+from hil.protocol import wire
 
 RING = 1 << 14  # the plant's echo ring (P-17): an echo off by this lands in the same slot
 

@@ -1,10 +1,10 @@
 """Raw frame links for the kit: bytes in and out exactly as given, with arrival times.
 
-The nodes' links (`hil.transport`) refuse to send what is not one well-framed frame and hide
+The nodes' links (`hil.link`) refuse to send what is not one well-framed frame and hide
 what the stream reader skipped; the kit must send truncated frames, garbage and squatting
 connections, and see every byte the target sends. So it keeps its own: a TCP client or server
 (one data connection at a time, replaced by a new one) and a zenoh session with the same keys
-and QoS as `hil.transport.zenoh_link`.
+and QoS as `hil.link.zenoh_link`.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ import time
 from collections import deque
 from typing import NamedTuple
 
-from hil import wire
-from hil.errors import ConfigError, FrameError
-from hil.transport import DEFAULT_PREFIX, parse_host_port
+from hil.core.errors import ConfigError, FrameError
+from hil.link import DEFAULT_PREFIX, parse_host_port
+from hil.protocol import wire
 
 
 class KitError(Exception):

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil import wire
 from hil.conformance.frames import (
     RING,
     Incoming,
@@ -37,6 +36,7 @@ from hil.conformance.frames import (
 from hil.conformance.links import Arrival, KitError, Squatter, TcpRaw
 from hil.conformance.options import Options, open_raw
 from hil.conformance.report import Report
+from hil.protocol import wire
 
 CMD_PERIOD_S = 0.01   # the kit's command period (the paper's controller)
 WINDOW_S = 0.3        # how long after a bad frame the valve is watched

@@ -4,11 +4,11 @@
 - `hil.design.pid`: ki maximisation under the Ms constraint (`design_pid`).
 - `hil.design.margins`, `hil.design.robust`, `hil.design.twodof`: analysis and the 2DOF parts.
 - `hil.design.run`: `run_design(...) -> DesignResult` (`hil.design.result`).
-- `hil.design.config`, `hil.design.cli`: the session TOML and `hil design`.
+- `hil.design.config`, `hil.commands.design`: the session TOML and `hil design`.
 
 `run_design` and `DesignResult` are imported lazily, so `import hil.design.rtt` (used on
 recorded RTTs by processes that must not load the plant model) does not pull in
-`hil.hydraulics`.
+`hil.plant`.
 """
 
 from __future__ import annotations

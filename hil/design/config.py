@@ -32,9 +32,9 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from hil.core.errors import ConfigError
 from hil.design.rtt import load_rtt_samples
-from hil.errors import ConfigError
-from hil.hydraulics.params import HydraulicParams
+from hil.plant.params import HydraulicParams
 
 _DESIGN_KEYS: dict[str, tuple[type, ...]] = {
     "ms": (int, float), "pi": (bool,), "kd_max": (int, float), "rtt_samples": (str,),

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.errors import DesignError
+from hil.core.errors import DesignError
 
 #: N of T_f = T_d/N when a filter is applied without an explicit N or T_f.
 DEFAULT_N = 10.0

@@ -3,7 +3,7 @@ valve command held between periods (ZOH), the plant sampled, and the delay.
 
     L_d(e^{iωT}) = C_d(e^{iωT}) F_n,d(e^{iωT}) · P_zoh(e^{iωT}) · e^{−iωτ}
 
-C_d F_n,d is the frequency response of `hil.law.TwoDofPid` (Tustin); P_zoh is the plant's
+C_d F_n,d is the frequency response of `hil.law.pid2dof.TwoDofPid` (Tustin); P_zoh is the plant's
 ZOH-equivalent at T (python-control `c2d`); the delay is exact, e^{−iωτ} (a whole number of
 periods is z^−N, the rest is the sub-period part, evaluated as the continuous factor it is).
 Ms_d = max over 0 < ω < π/T of |1/(1 + L_d)|, to compare with the continuous design's Ms.
@@ -17,7 +17,7 @@ import control
 import numpy as np
 
 from hil.design.plant import DelayedPlant
-from hil.law import ControllerConfig, TwoDofPid
+from hil.law.pid2dof import ControllerConfig, TwoDofPid
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,8 @@ from collections.abc import Callable
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from hil.core.errors import DesignError
 from hil.design.plant import DelayedPlant
-from hil.errors import DesignError
 
 
 def frequency_grid(plant: DelayedPlant, per_decade: int = 1000, extra: float | None = None,

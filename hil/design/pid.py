@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
+from hil.core.errors import DesignError, InfeasibleDesignError
 from hil.design.controller import IDEAL, PidForm
 from hil.design.freq import (
     frequency_grid,
@@ -47,7 +48,6 @@ from hil.design.freq import (
     winding_counts,
 )
 from hil.design.plant import DelayedPlant
-from hil.errors import DesignError, InfeasibleDesignError
 
 #: Points per decade of the grids of the coarse search, the local search and the final check.
 COARSE_PER_DECADE = 150

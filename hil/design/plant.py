@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import control
 import numpy as np
 
-from hil.errors import DesignError
+from hil.core.errors import DesignError
 
 # Poles closer than this (relative to the plant's frequency scale) to the imaginary axis count
 # as on it: exactly at the origin they are integrators, elsewhere they are rejected.

@@ -1,4 +1,5 @@
-"""The figures of a design, as PNG files (matplotlib, Agg backend, the style of `hil.plots`).
+"""The figures of a design, as PNG files (matplotlib, Agg backend, the style of
+`hil.analysis.plots`).
 
 `figures(result)` builds them (tests inspect their artists), `write_plots` saves them.
 """
@@ -14,13 +15,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from hil.analysis.plots import COLOR, bin_edges, place_legend, save, styled  # noqa: E402
+from hil.core.errors import ConfigError  # noqa: E402
 from hil.design.loop import Loop  # noqa: E402
 from hil.design.plant import DelayedPlant  # noqa: E402
 from hil.design.result import DesignResult  # noqa: E402
 from hil.design.robust import theta_range, uncertainty_bound  # noqa: E402
 from hil.design.twodof import MAX_OVERSHOOT  # noqa: E402
-from hil.errors import ConfigError  # noqa: E402
-from hil.plots import COLOR, bin_edges, place_legend, save, styled  # noqa: E402
 
 
 def _loop(result: DesignResult) -> Loop:

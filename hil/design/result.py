@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 
 from hil import __version__
+from hil.core.errors import ConfigError
+from hil.core.jsonsafe import json_safe
 from hil.design.controller import IDEAL, PidForm
 from hil.design.discrete import DiscreteLoop
 from hil.design.margins import Margins
@@ -16,9 +18,7 @@ from hil.design.pid import PidDesign
 from hil.design.robust import RobustCheck
 from hil.design.rtt import GammaFit
 from hil.design.twodof import StepResponse, TwoDof
-from hil.errors import ConfigError
-from hil.hydraulics.linearize import Linearisation
-from hil.jsonsafe import json_safe
+from hil.plant.linearize import Linearisation
 
 
 @dataclass(frozen=True)

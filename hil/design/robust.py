@@ -28,8 +28,8 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import least_squares
 
+from hil.core.errors import DesignError
 from hil.design.loop import Loop
-from hil.errors import DesignError
 
 UncertaintyDelay = Literal["excess", "total"]
 UNCERTAINTY_DELAYS: tuple[str, ...] = ("excess", "total")

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from scipy import optimize, special, stats
 
-from hil.delay import (
+from hil.channel.delay import (
     DEFAULT_DELAY_SPEC,
     PAPER_TAU_MAX_QUANTILE,
     PAPER_TAU_MAX_S,
@@ -34,7 +34,7 @@ from hil.delay import (
     GammaDelay,
     parse_delay,
 )
-from hil.errors import ConfigError, DesignError
+from hil.core.errors import ConfigError, DesignError
 
 #: The paper's RTT quantisation (the controller's communication period), s.
 QUANTUM = 0.01
@@ -98,7 +98,7 @@ class GammaFit:
 
 def default_model() -> GammaFit:
     """The model used without samples: the session's default delay model
-    (`hil.delay.DEFAULT_DELAY_SPEC`, the one every command shares)."""
+    (`hil.channel.delay.DEFAULT_DELAY_SPEC`, the one every command shares)."""
     return model_of_spec(DEFAULT_DELAY_SPEC)
 
 
@@ -276,7 +276,7 @@ def load_rtt_samples(path: str | Path) -> RttSamples:
 
 
 def _from_recordings(paths: list[Path], where: str) -> RttSamples:
-    from hil.errors import RecordingError
+    from hil.core.errors import RecordingError
     from hil.recording.read import read_tables
 
     parts = []

@@ -8,7 +8,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hil.delay import PAPER_TAU_MAX_S
+from hil.channel.delay import PAPER_TAU_MAX_S
+from hil.core.errors import DesignError
 from hil.design.controller import DEFAULT_N, IDEAL, PidForm
 from hil.design.discrete import discrete_loop_ms
 from hil.design.loop import Loop
@@ -30,10 +31,9 @@ from hil.design.robust import (
 )
 from hil.design.rtt import DEFAULT_QUANTILE, QUANTUM, GammaFit, default_model, fit_shifted_gamma
 from hil.design.twodof import FILTER_N, design_two_dof
-from hil.errors import DesignError
-from hil.hydraulics.linearize import linearize
-from hil.hydraulics.params import HydraulicParams
-from hil.law import ControllerConfig
+from hil.law.pid2dof import ControllerConfig
+from hil.plant.linearize import linearize
+from hil.plant.params import HydraulicParams
 
 #: The paper's claim to check: robust stability up to τ_max = 0.11 s.
 PAPER_TAU_MAX = PAPER_TAU_MAX_S

@@ -34,9 +34,9 @@ from dataclasses import asdict, dataclass
 import control
 import numpy as np
 
+from hil.core.errors import DesignError
 from hil.design.loop import Loop, noise_filter
 from hil.design.plant import DelayedPlant
-from hil.errors import DesignError
 
 FILTER_N = 5
 MAX_OVERSHOOT = 0.005

@@ -29,7 +29,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 
 SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 

@@ -30,7 +30,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from hil.errors import RecordingError
+from hil.core.errors import RecordingError
 from hil.recording.messages import Message
 from hil.recording.ring import RingWriter, TopicWriter
 

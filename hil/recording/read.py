@@ -24,7 +24,7 @@ from mcap.reader import FOOTER_SIZE, McapReader, make_reader
 from mcap.records import Chunk
 from mcap.writer import MCAP0_MAGIC
 
-from hil.errors import RecordingError
+from hil.core.errors import RecordingError
 
 
 class RecordedMessage(NamedTuple):

@@ -41,8 +41,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from hil import __version__
-from hil.clock import Clock, SystemClock
-from hil.errors import ConfigError, RecordingError
+from hil.core.clock import Clock, SystemClock
+from hil.core.errors import ConfigError, RecordingError
 from hil.recording import topics as _topics
 from hil.recording.messages import MESSAGES, Message
 

@@ -36,7 +36,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC, Writer
 
-from hil.errors import ConfigError, RecordingError
+from hil.core.errors import ConfigError, RecordingError
 from hil.recording.recorder import COMPRESSIONS, encode_metadata
 from hil.recording.topics import METADATA_RECOVERY
 

@@ -16,7 +16,7 @@ Two users:
   takes the slots with numpy (`RingReader`) and does the JSON, compression and file work in
   its own interpreter. Metadata records (the session, the design) travel through a ring of
   their own, `METADATA_TOPIC`, of a few large slots;
-- a link whose back-end runs in a helper process (`hil.transport.process`): frames, one per
+- a link whose back-end runs in a helper process (`hil.link.process`): frames, one per
   slot, length first (`FrameWriter`, `FrameReader`).
 
 Layout (little-endian):
@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.errors import ConfigError, RecordingError
+from hil.core.errors import ConfigError, RecordingError
 from hil.recording.messages import MESSAGES, Message
 
 MAGIC = b"HILRING2"

@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from hil.errors import HilError
+from hil.core.errors import HilError
 
 log = logging.getLogger("hil.recording.service")
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import jsonschema
 
-from hil.errors import ConfigError
+from hil.core.errors import ConfigError
 from hil.recording.messages import MESSAGES, SCHEMA_DIALECT  # noqa: F401 - re-exported
 
 #: The fixed topic set: every recorder registers these channels. The schemas derive from the

@@ -76,7 +76,7 @@ static const char *const break_names[] = {
     "size", "flags"};
 #define N_BREAKS ((int)(sizeof break_names / sizeof break_names[0]))
 
-/* --- rejection reasons: hil.wire's, then the plant's ------------------------------------- */
+/* --- rejection reasons: hil.protocol.wire's, then the plant's ------------------------------------- */
 
 enum {
     R_STALE = HIL_ERR_CONFIG + 1, R_NOT_OWNER, R_EARLY_CLAIM, R_OUT_OF_ORDER, R_GARBAGE,
@@ -124,7 +124,7 @@ typedef struct {
 
 /* --- statistics --------------------------------------------------------------------------- */
 
-/* hil.rt.Histogram: 1 us bins below 10 ms, 1 ms bins below 10 s, one overflow bin. */
+/* hil.core.rt.Histogram: 1 us bins below 10 ms, 1 ms bins below 10 s, one overflow bin. */
 #define H_FINE 10000
 #define H_COARSE 10000
 typedef struct {
@@ -145,7 +145,7 @@ static void hist_add(histogram_t *h, int64_t ns)
         h->max_ns = ns;
 }
 
-/* The q-th percentile in us: the upper edge of its bin (hil.rt.Histogram.percentile_us). */
+/* The q-th percentile in us: the upper edge of its bin (hil.core.rt.Histogram.percentile_us). */
 static double hist_percentile_us(const histogram_t *h, double q)
 {
     double rank = q / 100.0 * (double)h->count;
@@ -1147,7 +1147,7 @@ static void json_stats(const plant_t *p, char *buf, size_t size)
             hist_percentile_us(&s->lateness, 99.9), hist_percentile_us(&s->lateness, 100));
     else
         PUT("\"lateness_us\": {\"p50\": null, \"p99\": null, \"p99.9\": null, \"max\": null}, ");
-    /* lateness_us is from the deadline a late tick skipped to (hil.rt.Ticker's); this is
+    /* lateness_us is from the deadline a late tick skipped to (hil.core.rt.Ticker's); this is
      * from the one it missed */
     PUT("\"worst_late_us\": %.1f, ", (double)s->worst_late_ns / 1e3);
     PUT("\"commands\": %llu, \"accepted\": %llu, \"rejected\": {",

@@ -1,7 +1,7 @@
 /* hil_wire.c: CRC-32, SHA-256, HMAC-SHA256 and the frame codec of docs/protocol.md, C99 with
  * libc only. Every field is written and read little-endian at its offset with explicit byte
  * shifts, never by casting a buffer, so it is correct on any host and any alignment. The
- * decoder makes the checks of hil.wire.decode in the same order and gives the same reasons
+ * decoder makes the checks of hil.protocol.wire.decode in the same order and gives the same reasons
  * (tests/test_c_target.py compares the two on generated corpora). */
 #include "hil_wire.h"
 
@@ -342,7 +342,7 @@ static void seal(uint8_t *out, size_t n, const uint8_t *key, size_t key_len)
     put_u32(out + n - 4, hil_crc32(out, n - 4));
 }
 
-/* --- value checks, shared by encode and decode (hil.wire's order) ------------------------ */
+/* --- value checks, shared by encode and decode (hil.protocol.wire's order) ------------------------ */
 
 static int is_finite(double x) { return isfinite(x) != 0; }
 static int unit(double x) { return x >= -1.0 && x <= 1.0; }  /* false for NaN */

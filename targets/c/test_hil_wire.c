@@ -1,5 +1,5 @@
 /* test_hil_wire.c: self-test of hil_wire.c, and a filter that lets tests/test_c_target.py
- * compare the C codec with hil.wire on any corpus.
+ * compare the C codec with hil.protocol.wire on any corpus.
  *
  *   test_hil_wire                          known answers (RFC 4231 HMAC-SHA256 cases 1-7,
  *                                          SHA-256, CRC-32, the doc's signed COMMAND);
@@ -7,8 +7,8 @@
  *   test_hil_wire decode KEYHEX|- [--session N] [--no-verify]
  *       stdin: one frame a line, hex. stdout, one line each:
  *         ok TYPE name=value ...            every field in layout order
- *         reject REASON [peer_version=N]    REASON as hil.wire's FrameError.reason
- *       With a key the decoder verifies tags unless --no-verify (hil.wire's default).
+ *         reject REASON [peer_version=N]    REASON as hil.protocol.wire's FrameError.reason
+ *       With a key the decoder verifies tags unless --no-verify (hil.protocol.wire's default).
  *   test_hil_wire encode KEYHEX|-
  *       stdin: TYPE name=value ... (fields not named are 0); stdout: ok HEX or reject REASON
  *

@@ -1,0 +1,2 @@
+"""What a recorded session says: loading, analysis sections, refit, resimulation, tables and
+figures (`hil replay`, docs/replay.md)."""

@@ -1,0 +1,135 @@
+"""zenoh infrastructure for a lab: a router, and a bus recorder (compose profiles).
+
+- `hil zenoh-router`: a zenoh router (this process, in router mode), for nodes or tools that
+  run as zenoh clients, or to join networks; it can also connect to peers (`--connect`).
+- `hil record-bus`: subscribes to every key under a prefix and records each wire frame it
+  sees (decoded, tag not verified) to MCAP: /bus/state and /bus/command, with the zenoh key.
+  It is passive: it never publishes. zenoh peers do not relay for each other, so it sees what
+  the sessions it connects to publish: connected to the plant and to netem's controller-side
+  endpoint (compose), the STATE stream on both sides of netem; the commands travel on
+  sessions it cannot reach (they are in the controller's and netem's own recordings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from typing import Any
+
+from hil.core.rt import StopSignals
+from hil.protocol import wire
+from hil.session.config import add_node_arguments, load_session, node_overrides, run_duration
+
+log = logging.getLogger("hil.commands.zenoh_tools")
+
+_FIELDS = {"key": {"type": "string"}, "seq": {"type": "integer"},
+           "stamp_ns": {"type": "integer"}, "session": {"type": "integer"}}
+BUS_STATE = {"title": "hil bus STATE frame", "type": "object", "properties": {
+    **_FIELDS, "position_m": {"type": "number"}, "status": {"type": "integer"},
+    "applied_seq": {"type": "integer"}}}
+BUS_COMMAND = {"title": "hil bus COMMAND frame", "type": "object", "properties": {
+    **_FIELDS, "u": {"type": "number"}, "echo_seq": {"type": "integer"},
+    "echo_stamp_ns": {"type": "integer"}}}
+
+
+def _open(mode: str, listen: list[str], connect: list[str]) -> Any:
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    return zenoh.open(conf)
+
+
+def _endpoints(value: str | None) -> list[str]:
+    return [v.strip() for v in (value or "").split(",") if v.strip()]
+
+
+def run_router(args: argparse.Namespace) -> int:
+    stop = StopSignals()
+    session = load_session(args.config, overrides={"session.duration_s": args.duration})
+    z = _open("router", _endpoints(args.listen) or ["tcp/127.0.0.1:7447"],
+              _endpoints(args.connect))
+    halt = {"now": False}
+    stop.attach(lambda: halt.update(now=True))
+    log.warning("zenoh router on %s", args.listen)
+    duration = run_duration(session, args)
+    end = time.monotonic() + duration if duration else None
+    try:
+        while not halt["now"] and (end is None or time.monotonic() < end):
+            time.sleep(0.1)
+    finally:
+        z.close()
+    return 0
+
+
+def run_record_bus(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from hil.recording.recorder import Recorder
+
+    stop = StopSignals()
+    session = load_session(args.config, overrides=node_overrides(
+        args, "plant"))
+    if not args.record:
+        from hil.core.errors import ConfigError
+
+        raise ConfigError("hil record-bus needs --record FILE")
+    rec = Recorder(args.record, node="bus").start()
+    rec.register_topic("/bus/state", BUS_STATE)
+    rec.register_topic("/bus/command", BUS_COMMAND)
+    rec.add_metadata("session", session.to_dict())
+    z = _open(session["link.zenoh_mode"], _endpoints(args.listen), _endpoints(args.connect))
+    sub = z.declare_subscriber(f"{session['link.prefix']}/**", zenoh.handlers.RingChannel(65536))
+    halt = {"now": False}
+    stop.attach(lambda: halt.update(now=True))
+    decoder = wire.Decoder(verify=False)
+    duration = run_duration(session, args)
+    end = time.monotonic() + duration if duration else None
+    seen = 0
+    try:
+        while not halt["now"] and (end is None or time.monotonic() < end):
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.001)
+                continue
+            frame = decoder.try_decode(bytes(sample.payload.to_bytes()))
+            key = str(sample.key_expr)
+            base = {"key": key, "seq": getattr(frame, "seq", 0),
+                    "stamp_ns": getattr(frame, "stamp_ns", 0),
+                    "session": getattr(frame, "session", 0)}
+            if isinstance(frame, wire.State):
+                rec.write("/bus/state", base | {"position_m": frame.position_m,
+                                                "status": frame.status,
+                                                "applied_seq": frame.applied_seq},
+                          publish_time_ns=frame.stamp_ns, sequence=frame.seq)
+            elif isinstance(frame, wire.Command):
+                rec.write("/bus/command", base | {"u": frame.u, "echo_seq": frame.echo_seq,
+                                                  "echo_stamp_ns": frame.echo_stamp_ns},
+                          publish_time_ns=frame.stamp_ns, sequence=frame.seq)
+            seen += 1
+    finally:
+        sub.undeclare()
+        z.close()
+        rec.close()
+    print(json.dumps({"node": "bus", "final": {"frames": seen,
+                                              "rejected": decoder.rejected_total}}))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    r = sub.add_parser("zenoh-router", help="run a zenoh router (compose profile 'router')")
+    r.add_argument("--config")
+    r.add_argument("--listen", help="endpoints, comma-separated (default tcp/127.0.0.1:7447)")
+    r.add_argument("--connect", help="peers to join, comma-separated")
+    r.add_argument("--duration", type=float)
+    r.add_argument("--linger", type=float, default=0.0)
+    r.set_defaults(func=run_router)
+    b = sub.add_parser("record-bus", help="record every frame on the zenoh bus (compose "
+                                          "profile 'recorder')")
+    add_node_arguments(b)
+    b.set_defaults(func=run_record_bus)
