@@ -53,9 +53,9 @@ def children(parent: int) -> dict[str, int]:
             if f"-m {module}" in args:
                 found[name] = pid
                 for sub, sub_args in _children(pid):
-                    if "hil.recording.service" in sub_args:
+                    if "hil.commands.record_ring" in sub_args:
                         found[f"{name}-recorder"] = sub
-                    elif "hil.link.process" in sub_args:
+                    elif "hil.commands.link_process" in sub_args:
                         found[f"{name}-link"] = sub
     return found
 

@@ -13,17 +13,9 @@ from hil.core.rt import StopSignals
 from hil.law.pid2dof import ControllerConfig
 from hil.link import open_link
 from hil.recording.messages import CONTROLLER_COMMAND, CONTROLLER_REFERENCE, EVENTS
-from hil.session.config import (
-    add_node_arguments,
-    link_endpoints,
-    link_options,
-    load_session,
-    node_key,
-    node_overrides,
-    run_duration,
-    setpoint_weight,
-    status_sink,
-)
+from hil.session.config import link_endpoints, link_options, load_session, setpoint_weight
+from hil.session.flags import add_node_arguments, node_overrides, run_duration, status_sink
+from hil.session.keys import node_key
 
 log = logging.getLogger("controller_node")
 

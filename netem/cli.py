@@ -25,13 +25,9 @@ from hil.channel.delay import netem_table, parse_delay
 from hil.core.clock import SystemClock
 from hil.core.errors import ConfigError
 from hil.core.rt import StopSignals, configure_realtime
-from hil.session.config import (
-    add_node_arguments,
-    load_session,
-    node_key,
-    run_duration,
-    status_sink,
-)
+from hil.session.config import load_session
+from hil.session.flags import add_node_arguments, run_duration, status_sink
+from hil.session.keys import node_key
 
 log = logging.getLogger("netem")
 

@@ -15,16 +15,9 @@ from hil.core.rt import StopSignals, configure_realtime, place_other_threads, pl
 from hil.link import get_link_class, open_link
 from hil.recording.messages import EVENTS, LINK_RTT, PLANT_STATE, PLANT_TIMING
 from hil.session import limits
-from hil.session.config import (
-    add_node_arguments,
-    link_endpoints,
-    link_options,
-    load_session,
-    node_key,
-    node_overrides,
-    run_duration,
-    status_sink,
-)
+from hil.session.config import link_endpoints, link_options, load_session
+from hil.session.flags import add_node_arguments, node_overrides, run_duration, status_sink
+from hil.session.keys import node_key
 from plant_node.driver import load_driver
 from plant_node.node import PlantNode
 

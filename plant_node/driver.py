@@ -14,13 +14,11 @@ driver, loaded by name from the entry-point group ``hil.plant_drivers`` or as
 
 from __future__ import annotations
 
-import importlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
-from hil.core.errors import ConfigError
+from hil.core import plugins
 from hil.session.config import SessionConfig
 
 ENTRY_POINT_GROUP = "hil.plant_drivers"
@@ -73,29 +71,7 @@ class PlantDriver(ABC):
 
 def load_driver(name: str) -> type[PlantDriver]:
     """A driver class by built-in name, entry-point name, or ``module:Class``."""
-    target: Any
-    if name in BUILTIN:
-        target = BUILTIN[name]
-    else:
-        plugins = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
-        if name in plugins:
-            try:
-                target = plugins[name].load()
-            except Exception as exc:  # a broken plug-in must be reported, not crash the node
-                raise ConfigError(f"plant driver {name!r} failed to load: {exc}") from exc
-        elif ":" in name:
-            target = name
-        else:
-            known = sorted(set(BUILTIN) | set(plugins))
-            raise ConfigError(f"unknown plant driver {name!r}; known: {', '.join(known)} "
-                              f"(or give module:Class)")
-    if isinstance(target, str):
-        module, _, attr = target.partition(":")
-        try:
-            target = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError) as exc:
-            raise ConfigError(f"plant driver {name!r}: cannot load {module}:{attr}: {exc}") \
-                from exc
-    if not (isinstance(target, type) and issubclass(target, PlantDriver)):
-        raise ConfigError(f"plant driver {name!r} is {target!r}, not a PlantDriver subclass")
-    return target
+    cls: type[PlantDriver] = plugins.load_named(name, ENTRY_POINT_GROUP, BUILTIN,
+                                                kind="plant driver", base=PlantDriver,
+                                                paths=True)
+    return cls

@@ -10,7 +10,8 @@ import pytest
 from hil.core.clock import FakeClock
 from hil.core.errors import ConfigError
 from hil.core.rt import Ticker
-from hil.session.config import DEFAULTS, link_options, load_session, session_key
+from hil.session.config import DEFAULTS, link_options, load_session
+from hil.session.keys import session_key
 
 
 def test_defaults_reproduce_the_paper() -> None:

@@ -8,8 +8,9 @@ import sys
 
 import pytest
 
+from hil.core import plugins as plugin_loader
 from hil.core.errors import ConfigError, TransportError
-from hil.link import available, base, get_link_class, open_link, parse_host_port
+from hil.link import available, get_link_class, open_link, parse_host_port
 from hil.link.loopback import LoopbackLink
 from hil.link.tcp import TcpLink
 
@@ -32,8 +33,8 @@ class PluginLink(LoopbackLink):
 def plugins(monkeypatch):
     eps = [FakeEntryPoint("plugin", PluginLink), FakeEntryPoint("broken", ImportError("nope")),
            FakeEntryPoint("notalink", dict)]
-    monkeypatch.setattr(base, "entry_points", lambda group: eps if group == "hil.transports"
-                        else [])
+    monkeypatch.setattr(plugin_loader, "entry_points",
+                        lambda group: eps if group == "hil.transports" else [])
     return eps
 
 

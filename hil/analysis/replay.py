@@ -1030,7 +1030,7 @@ def figures(report: ReplayReport) -> dict[str, Any]:
 
 def write_plots(report: ReplayReport, directory: str | Path) -> list[Path]:
     """Write `figures(report)` into the directory as PNG; returns the files written."""
-    from hil.analysis.plots import save
+    from hil.core.figures import save
 
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)

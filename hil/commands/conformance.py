@@ -11,7 +11,8 @@ from hil.conformance.links import KitError
 from hil.conformance.options import Options
 from hil.core.errors import ConfigError, HilError
 from hil.session import limits
-from hil.session.config import load_session, parse_key
+from hil.session.config import load_session
+from hil.session.keys import parse_key
 
 
 def _key(args: argparse.Namespace) -> bytes | None:

@@ -30,7 +30,8 @@ from hil.core.rt import Placement, plan_placement
 from hil.link import free_tcp_port
 from hil.protocol.command_gate import split_rejections
 from hil.session import limits
-from hil.session.config import load_session, session_key, setpoint_weight
+from hil.session.config import load_session, setpoint_weight
+from hil.session.keys import session_key
 
 NODES = ("plant", "netem", "controller")
 

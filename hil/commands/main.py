@@ -11,9 +11,9 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from importlib.metadata import entry_points
 
 from hil import __version__
+from hil.core import plugins
 from hil.core.errors import HilError
 
 ENTRY_POINT_GROUP = "hil.commands"
@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+    for ep in sorted(plugins.installed(ENTRY_POINT_GROUP).values(), key=lambda e: e.name):
         try:
             ep.load()(sub)
         except Exception as exc:  # a broken plug-in must not take every other command down

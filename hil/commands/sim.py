@@ -183,7 +183,7 @@ def response_figure(result: SimResult, metrics: dict[str, Any] | None = None,
 
 def _plot(result: SimResult, path: str, metrics: dict[str, Any],
           scenario: str | None = None) -> None:
-    from hil.analysis.plots import save
+    from hil.core.figures import save
 
     save(response_figure(result, metrics, scenario), path)
 

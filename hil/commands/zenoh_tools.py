@@ -20,7 +20,8 @@ from typing import Any
 
 from hil.core.rt import StopSignals
 from hil.protocol import wire
-from hil.session.config import add_node_arguments, load_session, node_overrides, run_duration
+from hil.session.config import load_session
+from hil.session.flags import add_node_arguments, node_overrides, run_duration
 
 log = logging.getLogger("hil.commands.zenoh_tools")
 

@@ -15,8 +15,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from hil.analysis.plots import COLOR, bin_edges, place_legend, save, styled  # noqa: E402
 from hil.core.errors import ConfigError  # noqa: E402
+from hil.core.figures import COLOR, bin_edges, place_legend, save, styled  # noqa: E402
 from hil.design.loop import Loop  # noqa: E402
 from hil.design.plant import DelayedPlant  # noqa: E402
 from hil.design.result import DesignResult  # noqa: E402

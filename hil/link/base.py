@@ -18,14 +18,13 @@ A link is used from one thread (the node's loop). Peer loss never raises from `s
 
 from __future__ import annotations
 
-import importlib
 import threading
 from abc import ABC, abstractmethod
 from collections import deque
 from dataclasses import asdict, dataclass
-from importlib.metadata import entry_points
 from typing import Any, ClassVar, Literal
 
+from hil.core import plugins
 from hil.core.errors import ConfigError, FrameError, TransportError
 from hil.protocol import wire
 
@@ -92,6 +91,12 @@ class Link(ABC):
     #: False for a back-end whose peer lives in the caller's process (the loopback twin): it
     #: cannot run in a helper process (`hil.link.process`)
     crosses_processes: ClassVar[bool] = True
+
+    @classmethod
+    def session_options(cls, link: dict[str, Any]) -> dict[str, Any]:
+        """The keyword options of this back-end that a session's [link] table sets (its own
+        keys, e.g. zenoh's `zenoh_mode`); none by default."""
+        return {}
 
     def __init__(self, role: str):
         if role not in ROLES:
@@ -253,40 +258,24 @@ class Inbox:
 
 # --- registry -------------------------------------------------------------------------------
 
-# name -> (module, class); imported on first use, so `tcp` never loads zenoh.
-BUILTIN: dict[str, tuple[str, str]] = {
-    "loopback": ("hil.link.loopback", "LoopbackLink"),
-    "tcp": ("hil.link.tcp", "TcpLink"),
-    "zenoh": ("hil.link.zenoh_link", "ZenohLink"),
+# name -> module:class; imported on first use, so `tcp` never loads zenoh.
+BUILTIN: dict[str, str] = {
+    "loopback": "hil.link.loopback:LoopbackLink",
+    "tcp": "hil.link.tcp:TcpLink",
+    "zenoh": "hil.link.zenoh_link:ZenohLink",
 }
-
-
-def _plugins() -> dict[str, Any]:
-    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
 
 
 def available() -> list[str]:
     """Names of every transport: built-in ones and those installed through entry points."""
-    return sorted(set(BUILTIN) | set(_plugins()))
+    return plugins.names(ENTRY_POINT_GROUP, BUILTIN)
 
 
 def get_link_class(name: str) -> type[Link]:
     """The `Link` subclass registered under `name` (imported now)."""
-    if name in BUILTIN:
-        module, cls = BUILTIN[name]
-        obj = getattr(importlib.import_module(module), cls)
-    else:
-        plugin = _plugins().get(name)
-        if plugin is None:
-            raise ConfigError(f"unknown transport {name!r}; available: {', '.join(available())}")
-        try:
-            obj = plugin.load()
-        except Exception as e:  # a broken plug-in must not look like a crash of ours
-            raise ConfigError(f"transport plug-in {name!r} ({plugin.value}) failed to load: "
-                              f"{e}") from e
-    if not (isinstance(obj, type) and issubclass(obj, Link)):
-        raise ConfigError(f"transport {name!r} resolves to {obj!r}, which is not a Link")
-    return obj
+    cls: type[Link] = plugins.load_named(name, ENTRY_POINT_GROUP, BUILTIN, kind="transport",
+                                         base=Link)
+    return cls
 
 
 def open_link(name: str, role: str, *, listen: str | list[str] | None = None,

@@ -30,7 +30,6 @@ ends when the caller closes the link or dies.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -97,7 +96,7 @@ class ProcessLink(Link):
         self._going = False
         control_r, self._control = os.pipe()
         os.set_inheritable(control_r, True)
-        argv = [sys.executable, "-m", "hil.link.process", str(self._file.path),
+        argv = [sys.executable, "-m", "hil.commands.link_process", str(self._file.path),
                 str(control_r), spec]
         # SCHED_OTHER from the first instruction, whatever the calling thread runs under, and
         # in a session of its own: a terminal's Ctrl-C goes to the caller, which then closes
@@ -330,21 +329,3 @@ def _alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hil.link.process")
-    p.add_argument("ring")
-    p.add_argument("control_fd", type=int)
-    p.add_argument("spec")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-    try:
-        return serve(args.ring, args.control_fd, json.loads(args.spec))
-    except Exception as exc:  # reported on stderr: the caller's start-up fails with it
-        print(f"hil process link: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -147,6 +147,12 @@ class ZenohLink(Link):
 
     name: ClassVar[str] = "zenoh"
 
+    @classmethod
+    def session_options(cls, link: dict[str, Any]) -> dict[str, Any]:
+        return {"prefix": link["prefix"], "mode": link["zenoh_mode"],
+                "congestion_control": link["zenoh_congestion"],
+                "config": link["zenoh_config"] or None}
+
     def __init__(self, role: str, *, listen: str | list[str] | None = None,
                  connect: str | list[str] | None = None, mode: str = "peer",
                  prefix: str = DEFAULT_PREFIX, newest_only: bool = False,

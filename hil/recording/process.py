@@ -112,7 +112,7 @@ class RecorderProcess:
         return self
 
     def _spawn(self, resume: Path | None) -> None:
-        argv = [sys.executable, "-m", "hil.recording.service", str(self.ring.path),
+        argv = [sys.executable, "-m", "hil.commands.record_ring", str(self.ring.path),
                 str(self.file), "--node", self.node,
                 "--flush-interval", repr(self.flush_interval_s)]
         if resume is not None:

@@ -1,4 +1,4 @@
-"""The recorder process behind a node's ring: ``python -m hil.recording.service``.
+"""The recorder process behind a node's ring: ``python -m hil.commands.record_ring``.
 
 It maps the node's ring file (`hil.recording.ring`), takes the slots every `poll_s`, turns
 them into JSON messages and writes them with a `McapSink`: the same topics, fields, schemas,
@@ -19,11 +19,9 @@ writes to the continuation file it is given.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import signal
-import sys
 import time
 from pathlib import Path
 
@@ -119,27 +117,3 @@ def _rebuild(path: Path) -> None:
     fixed.replace(path)
     log.warning("recorder: rebuilt %s after its recorder process died (%d messages kept)",
                 path, report.messages_kept)
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m hil.recording.service", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("ring", help="the node's ring file")
-    p.add_argument("out", help="the MCAP file to write")
-    p.add_argument("--node", required=True)
-    p.add_argument("--flush-interval", type=float, default=0.25)
-    p.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
-    p.add_argument("--resume", metavar="FILE",
-                   help="first rebuild FILE, left unfinished by a recorder process that died")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-    try:
-        return serve(args.ring, args.out, node=args.node, compression=args.compression,
-                     flush_interval_s=args.flush_interval, resume=args.resume)
-    except HilError as exc:
-        print(f"hil recorder: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -10,7 +10,6 @@ the environment are parsed as TOML values when they look like numbers or boolean
 from __future__ import annotations
 
 import copy
-import ipaddress
 import logging
 import math
 import os
@@ -254,9 +253,12 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
     if data["session"]["duration_s"] < 0:
         raise ConfigError(f"{describe_source('session.duration_s', sources['session.duration_s'])}"
                           f" must be >= 0 s, got {data['session']['duration_s']:g}")
-    if data["link"]["transport"] not in {"tcp", "zenoh", "loopback"}:
-        raise ConfigError(f"link.transport must be tcp or zenoh, got "
-                          f"{data['link']['transport']!r}")
+    from hil.link import available
+
+    if data["link"]["transport"] not in available():
+        raise ConfigError(f"{describe_source('link.transport', sources['link.transport'])}: "
+                          f"unknown transport {data['link']['transport']!r} (available: "
+                          f"{', '.join(available())})")
     if data["link"]["zenoh_mode"] not in {"peer", "client"}:
         raise ConfigError(f"link.zenoh_mode must be 'peer' or 'client', got "
                           f"{data['link']['zenoh_mode']!r}")
@@ -267,44 +269,6 @@ def load_session(path: str | Path | None = None, *, env: Mapping[str, str] | Non
         raise ConfigError(f"controller.mode must be 'periodic' or 'every-sample', got "
                           f"{data['controller']['mode']!r}")
     return SessionConfig(data, sources)
-
-
-# -- flags shared by every node (`hil plant`, `hil controller`, `hil netem`) ------------------
-
-def add_node_arguments(parser: Any) -> None:
-    """The flags every node takes; `node_overrides` maps them onto configuration keys."""
-    parser.add_argument("--config", help="session TOML")
-    parser.add_argument("--transport", choices=["tcp", "zenoh"],
-                        help="link transport (default zenoh; $HIL_TRANSPORT)")
-    parser.add_argument("--listen", help="endpoint to listen on (tcp HOST:PORT, zenoh "
-                                         "tcp/HOST:PORT)")
-    parser.add_argument("--connect", help="endpoint to connect to")
-    parser.add_argument("--duration", type=float, help="seconds to run; 0 = until stopped")
-    parser.add_argument("--record", help="MCAP file to record to")
-    parser.add_argument("--prefix", help="zenoh key prefix of the session")
-    parser.add_argument("--zenoh-mode", choices=["peer", "client"],
-                        help="zenoh session mode (client: to a router at --connect)")
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--scenario", help="one of the paper's experiments: paper-ethernet, "
-                                           "paper-wifi, paper-wifi-fsp (docs/scenarios.md)")
-    parser.add_argument("--status", action="store_true",
-                        help="print a JSON status line to stdout every 0.25 s (`hil lab`)")
-    parser.add_argument("--health-file", help="touch this file with every status (for "
-                                              "container healthchecks)")
-    parser.add_argument("--linger", type=float, default=0.0, metavar="S",
-                        help="run S seconds longer than the session duration (when that is "
-                             "> 0): compose starts the nodes one after another and lets the "
-                             "plant and netem outlast the controller")
-
-
-def node_overrides(args: Any, role: str) -> dict[str, Any]:
-    """The shared flags of a node of `role` ("plant" or "controller") as configuration keys:
-    its `--listen` and `--connect` set `link.{role}_listen` and `link.{role}_connect`."""
-    return {"link.transport": args.transport, f"link.{role}_listen": args.listen,
-            f"link.{role}_connect": args.connect, "session.duration_s": args.duration,
-            "link.prefix": args.prefix, "session.seed": args.seed,
-            "session.scenario": getattr(args, "scenario", None),
-            "link.zenoh_mode": getattr(args, "zenoh_mode", None)}
 
 
 def setpoint_weight(session: SessionConfig) -> float | None:
@@ -329,94 +293,8 @@ def link_endpoints(session: SessionConfig, role: str) -> dict[str, str | None]:
 
 
 def link_options(session: SessionConfig) -> dict[str, Any]:
-    """Back-end options of `hil.link.open_link` that come from the session."""
-    if session["link.transport"] != "zenoh":
-        return {}
-    return {"prefix": session["link.prefix"], "mode": session["link.zenoh_mode"],
-            "congestion_control": session["link.zenoh_congestion"],
-            "config": session["link.zenoh_config"] or None}
+    """Back-end options of `hil.link.open_link` that come from the session: each transport
+    reads its own keys of [link] (`Link.session_options`)."""
+    from hil.link import get_link_class
 
-
-def session_key(session: SessionConfig) -> bytes | None:
-    """The pre-shared session key (hex in `session.key` or in the file `session.key_file`),
-    None when authentication is off (docs/protocol.md, "Authentication")."""
-    text, where = session["session.key"].strip(), "session.key"
-    path = session["session.key_file"].strip()
-    if text and path:
-        raise ConfigError("give session.key or session.key_file, not both")
-    if path:
-        where = f"session.key_file {path}"
-        try:
-            text = Path(path).read_text().strip()
-        except OSError as e:
-            raise ConfigError(f"cannot read {where}: {e.strerror}") from None
-        if not text:
-            raise ConfigError(f"{where} is empty")
-    return parse_key(text, where)
-
-
-def parse_key(text: str, where: str) -> bytes | None:
-    """A session key from its hex text (None for none); `where` names its source in errors."""
-    if not text:
-        return None
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise ConfigError(f"{where} must be hex (e.g. `openssl rand -hex 32`)") from None
-    if len(key) < 16:
-        raise ConfigError(f"{where} must be at least 16 bytes, got {len(key)}")
-    return key
-
-
-def node_key(session: SessionConfig, node: str, endpoint: str | None) -> bytes | None:
-    """A node's session key, checked and announced: no key on an endpoint beyond localhost
-    is refused (a hydraulic cylinder must not obey anybody on the network) unless
-    `session.insecure` says so, and the log says whether frames are authenticated."""
-    key = session_key(session)
-    if key is None:
-        _exposure(session, endpoint)
-        log.warning("%s: no session key, frames are not authenticated (docs/protocol.md, "
-                    "Authentication)", node)
-    else:
-        log.info("%s: frames signed and verified with the session key", node)
-    return key
-
-
-def _exposure(session: SessionConfig, endpoint: str | None) -> None:
-    if session["session.insecure"] or not endpoint:
-        return
-    for ep in str(endpoint).split(","):
-        host = ep.strip().removeprefix("tcp/").rpartition(":")[0].strip("[]")
-        try:
-            local = host == "localhost" or ipaddress.ip_address(host).is_loopback
-        except ValueError:
-            local = False  # a host name: assume it is reachable from elsewhere
-        if not local:
-            raise ConfigError(f"{ep.strip()} is reachable beyond this machine and no session "
-                              f"key is set: set HIL_KEY (`openssl rand -hex 32`, the same on "
-                              f"both nodes) or HIL_KEY_FILE, or HIL_INSECURE=1 to run "
-                              f"unauthenticated anyway")
-
-
-def status_sink(args: Any) -> Any:
-    """The node's `on_status` callback from `--status` / `--health-file`, or None."""
-    import json
-    from pathlib import Path
-
-    if not (args.status or args.health_file):
-        return None
-    health = Path(args.health_file) if args.health_file else None
-
-    def sink(status: dict[str, Any]) -> None:
-        if args.status:
-            print(json.dumps(status), flush=True)
-        if health is not None:
-            health.write_text(json.dumps(status))
-
-    return sink
-
-
-def run_duration(session: SessionConfig, args: Any) -> float:
-    """How long this node runs: the session duration plus `--linger` (0 stays 0: forever)."""
-    duration = session["session.duration_s"]
-    return duration + max(0.0, getattr(args, "linger", 0.0) or 0.0) if duration > 0 else 0.0
+    return get_link_class(session["link.transport"]).session_options(session.section("link"))

@@ -1,4 +1,5 @@
-"""`hil export-fmu`: the project's cylinder as an FMI 2.0 co-simulation FMU (pythonfmu).
+"""The project's cylinder as an FMI 2.0 co-simulation FMU (pythonfmu): `export_cylinder`,
+what `hil export-fmu` runs.
 
     hil export-fmu cylinder.fmu                          # the shipped parameter set
     hil export-fmu rig.fmu --params my_rig.toml --tick 0.001
@@ -11,7 +12,6 @@ DefaultExperiment stepSize.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import shutil
@@ -74,30 +74,3 @@ def export_cylinder(dest: str | Path, *, params: str | Path | None = None,
         dest.parent.mkdir(parents=True, exist_ok=True)
         out = FmuBuilder.build_FMU(script, dest=dest, project_files=[params_file, solver])
     return Path(out)
-
-
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("export-fmu", help="export the hydraulic cylinder as an FMI 2.0 "
-                                          "co-simulation FMU (pythonfmu)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("fmu", help="the .fmu file to write")
-    p.add_argument("--params", help="HydraulicParams TOML (default: the shipped set)")
-    p.add_argument("--tick", type=float, default=5e-4,
-                   help="the model's fixed step and the FMU's stepSize (s, default 0.0005)")
-    p.add_argument("--substeps", type=int, default=10,
-                   help="integration steps per model step (default 10)")
-    p.add_argument("--initial-position", type=float, default=0.05,
-                   help="start position (m, default 0.05)")
-    p.add_argument("--map", metavar="TOML",
-                   help="also write the FMU map for `hil plant --driver fmu --fmu-map`")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    out = export_cylinder(args.fmu, params=args.params, tick_s=args.tick,
-                          substeps=args.substeps, initial_position_m=args.initial_position)
-    if args.map:
-        Path(args.map).write_text(CYLINDER_MAP)
-    print(json.dumps({"fmu": str(out), "map": args.map, "fmi_version": "2.0",
-                      "step_s": args.tick}))
-    return 0
