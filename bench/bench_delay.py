@@ -23,7 +23,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy import stats
 
-from hil.channel.delay import (
+from hil.channel import (
     DEFAULT_DELAY_SPEC,
     DelayModel,
     make_process,

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from hil.channel.delay import DEFAULT_DELAY_SPEC, parse_delay
+from hil.channel import DEFAULT_DELAY_SPEC, parse_delay
 from hil.link import free_tcp_port
 from hil.recording.read import read_tables
 
@@ -193,7 +193,7 @@ def ideal_ks(model, n: int, anchors_s: np.ndarray, *, ordered: bool,
     path fed the run's own anchor times (what netem would give with perfect timing); and of
     the same draws as the plant would measure them with perfect timing, released half a tick
     early (netem's lead) and noticed at the plant's next tick."""
-    from hil.channel.delay import make_process
+    from hil.channel import make_process
 
     times = np.maximum.accumulate(anchors_s[:n])  # a late anchor leaves with the latest
     raw, ticked = [], []

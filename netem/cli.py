@@ -21,7 +21,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from hil.channel.delay import netem_table, parse_delay
+from hil.channel import netem_table, parse_delay
 from hil.core.clock import SystemClock
 from hil.core.errors import ConfigError
 from hil.core.rt import StopSignals, configure_realtime
@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
-    from hil.channel.delay import parse_split
+    from hil.channel import parse_split
     from netem.core import NetemCore
     from netem.scheduler import Shaper
 

@@ -19,7 +19,7 @@ partition) or released at a scheduled wall-clock time. Two ways to apply the rou
 - a fraction ``f`` in [0, 1]: `DelayModel.split(f)` gives an uplink and a downlink model
   (gamma shapes that add up), each direction drawn on its own from its arrival time.
 
-Order (`order`): a process spec of `hil.channel.delay.parse_process` (``independent``,
+Order (`order`): a process spec of `hil.channel.parse_process` (``independent``,
 ``ar1:tau=S``, ``hold:tau=S``, ``fifo``) or ``auto``: ``fifo`` on a link that keeps order
 (TCP), ``independent`` on one that may reorder (zenoh). Every process is fed the real anchor
 times (in "rtt" mode the echo stamp of each COMMAND, else the arrival), so ``fifo``'s
@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.channel.delay import (
+from hil.channel import (
     DEFAULT_DELAY_SPEC,
     DelayModel,
     DelayProcess,

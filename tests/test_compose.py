@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hil.channel.delay import parse_delay
+from hil.channel import parse_delay
 from hil.recording.read import read_metadata, read_tables
 
 ROOT = Path(__file__).resolve().parents[1]

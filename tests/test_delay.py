@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import special, stats
 
-from hil.channel.delay import (
+from hil.channel import (
     DEFAULT_DELAY_SPEC,
     NETEM_DIST_SCALE,
     AR1Process,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.channel.delay import (
+from hil.channel import (
     DEFAULT_DELAY_SPEC,
     PAPER_TAU_MAX_QUANTILE,
     PAPER_TAU_MAX_S,

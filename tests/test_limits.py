@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.channel.delay import parse_delay
+from hil.channel import parse_delay
 from hil.core.errors import ConfigError
 from hil.session import limits
 from hil.session.config import load_session
@@ -33,7 +33,7 @@ def test_the_default_watchdog_is_derived_from_the_papers_link() -> None:
 def test_no_two_arrivals_of_a_simulated_session_are_a_watchdog_apart() -> None:
     """The paper's link, in order (as netem on TCP keeps it): 10^6 commands at 100/s, the
     arrival of each its sample's stamp plus its round trip."""
-    from hil.channel.delay import make_process
+    from hil.channel import make_process
 
     s = load_session(env={})
     w = limits.watchdog_s(s)
@@ -49,7 +49,7 @@ def test_loss_lengthens_the_watchdog_by_the_loss_runs_it_must_ride_through() -> 
     base = limits.watchdog_s(load_session(env={}))
     lossy = limits.watchdog_s(load_session(env={"HIL_NETEM_LOSS": "bernoulli:p=0.05"}))
     # 0.05^4 = 6.25e-6 > 1e-6 > 0.05^5: runs of 4 losses are to be ridden through
-    assert limits.loss_run(__import__("hil.channel.delay", fromlist=["x"]).parse_loss(
+    assert limits.loss_run(__import__("hil.channel", fromlist=["x"]).parse_loss(
         "bernoulli:p=0.05"), limits.TAIL_P) == 4
     assert lossy == pytest.approx(base + 4 * 0.01, abs=1.5e-3)
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hil.channel.delay import DEFAULT_DELAY_SPEC, netem_table, parse_delay, parse_split
+from hil.channel import DEFAULT_DELAY_SPEC, netem_table, parse_delay, parse_split
 from hil.core.clock import FakeClock
 from hil.core.errors import ConfigError
 from hil.link import free_tcp_port, open_link

@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from hil.channel.delay import parse_delay
+from hil.channel import parse_delay
 from hil.commands.main import main
 from hil.core.errors import ConfigError
 from hil.session.config import load_session, setpoint_weight

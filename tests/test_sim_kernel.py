@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hil.channel.delay import parse_delay
+from hil.channel import parse_delay
 from hil.law.pid2dof import ControllerConfig, TwoDofPid
 from hil.plant.linearize import linearize
 from hil.plant.params import HydraulicParams

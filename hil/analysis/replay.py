@@ -963,7 +963,7 @@ def figures(report: ReplayReport) -> dict[str, Any]:
     (the plant's tick lateness against its period, `hil.analysis.plots.lateness_figure`), with
     /plant/timing. Every time is in seconds from the first reference step (`t0_ns`)."""
     from hil.analysis.plots import controller_line, lateness_figure, response_figure, rtt_figure
-    from hil.channel.delay import PAPER_TAU_MAX_S
+    from hil.channel import PAPER_TAU_MAX_S
 
     s = report.session
     assert s is not None, "figures need the report of analyse()"

@@ -262,7 +262,7 @@ def _axis(name: str, raw: Any, sample: str, plant: str) -> Axis:
 
 
 def _check_delays(where: str, specs: tuple[Any, ...]) -> None:
-    from hil.channel.delay import parse_delay
+    from hil.channel import parse_delay
 
     for s in specs:
         try:

@@ -89,7 +89,7 @@ def check_session(session: Any) -> Placement:
     """Parse everything the three nodes will parse, before any of them starts or a folder is
     made: a bad value is one error naming its flag (or its key and where it was set). Returns
     the placement."""
-    from hil.channel.delay import parse_delay, parse_loss, parse_process, parse_split, resolve_order
+    from hil.channel import parse_delay, parse_loss, parse_process, parse_split, resolve_order
     from hil.law.pid2dof import ControllerConfig
     from hil.law.profiles import parse_profile
     from hil.plant.params import HydraulicParams

@@ -158,7 +158,7 @@ def response_figure(result: SimResult, metrics: dict[str, Any] | None = None,
 
     from hil.analysis.plots import controller_line
     from hil.analysis.plots import response_figure as figure
-    from hil.channel.delay import PAPER_TAU_MAX_S
+    from hil.channel import PAPER_TAU_MAX_S
 
     metrics = result.metrics() if metrics is None else metrics
     t0 = result.t0_s

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from scipy import optimize, special, stats
 
-from hil.channel.delay import (
+from hil.channel import (
     DEFAULT_DELAY_SPEC,
     PAPER_TAU_MAX_QUANTILE,
     PAPER_TAU_MAX_S,
@@ -98,7 +98,7 @@ class GammaFit:
 
 def default_model() -> GammaFit:
     """The model used without samples: the session's default delay model
-    (`hil.channel.delay.DEFAULT_DELAY_SPEC`, the one every command shares)."""
+    (`hil.channel.DEFAULT_DELAY_SPEC`, the one every command shares)."""
     return model_of_spec(DEFAULT_DELAY_SPEC)
 
 

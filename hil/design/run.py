@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hil.channel.delay import PAPER_TAU_MAX_S
+from hil.channel import PAPER_TAU_MAX_S
 from hil.core.errors import DesignError
 from hil.design.controller import DEFAULT_N, IDEAL, PidForm
 from hil.design.discrete import discrete_loop_ms

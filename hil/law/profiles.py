@@ -3,7 +3,7 @@
 Positions are in metres measured from the retracted end stop (the cylinder's stroke is 0.2 m);
 times in seconds from the start of the session. A spec is ``NAME:ARG,ARG,...`` with
 ``key=value`` arguments (``const`` and ``csv`` take their value or file as a bare first
-argument), the same grammar as the delay specs of `hil.channel.delay`.
+argument), the same grammar as the delay specs of `hil.channel`.
 
 ``square:amplitude=A,offset=O,start=T0,width=W[,period=P]``
     ``O`` until ``T0``; then ``O + A`` for ``W`` seconds and ``O`` for the rest of each period

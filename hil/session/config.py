@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from hil.channel.delay import DEFAULT_DELAY_SPEC
+from hil.channel import DEFAULT_DELAY_SPEC
 from hil.core.errors import ConfigError
 from hil.law.profiles import DEFAULT_PROFILE_SPEC
 

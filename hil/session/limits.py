@@ -65,7 +65,7 @@ def command_period_s(session: Any) -> float:
 def loss_run(loss: Any, p: float) -> int:
     """The longest run of consecutive losses that starts at a given message with probability
     at least `p` (0 without loss)."""
-    from hil.channel.delay import BernoulliLoss, GilbertLoss
+    from hil.channel import BernoulliLoss, GilbertLoss
 
     if isinstance(loss, BernoulliLoss):
         drop = np.array([loss.p])
@@ -88,7 +88,7 @@ def loss_run(loss: Any, p: float) -> int:
 
 
 def _delay(session: Any) -> Any:
-    from hil.channel.delay import parse_delay, parse_loss
+    from hil.channel import parse_delay, parse_loss
 
     return parse_delay(session["netem.delay"]), parse_loss(session["netem.loss"])
 

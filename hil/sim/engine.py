@@ -11,7 +11,7 @@ Timing, as the real nodes will run:
   the round-trip delay model split over the two directions (`DelayModel.split`); by default
   each direction keeps message order, as the paper's TCP link does (`order="fifo"`: the
   delays of an order-keeping queue whose output has the model's distribution,
-  `hil.channel.delay.FifoProcess`), or messages overtake each other (`order="independent"`, zenoh);
+  `hil.channel.FifoProcess`), or messages overtake each other (`order="independent"`, zenoh);
 - the plant measures the RTT of every command it receives as (tick at which it sees the
   command) − (stamp of the echoed sample), exactly as plant_node does. It therefore includes the
   controller's wait for its next period and the plant's tick quantisation on top of the network
@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil.channel.delay import DEFAULT_DELAY_SPEC, make_process, parse_delay
+from hil.channel import DEFAULT_DELAY_SPEC, make_process, parse_delay
 from hil.core.errors import ConfigError
 from hil.law.pid2dof import ControllerConfig, TwoDofPid
 from hil.law.profiles import DEFAULT_PROFILE_SPEC, Profile, parse_profile
@@ -361,7 +361,7 @@ def channel_tables(settings: SimSettings, period_s: float) -> tuple[tuple, tuple
     """The inverse-CDF tables (uplink, downlink) a seeded run draws its channel from, for
     `simulate_seeded`: the settings' round-trip model split over the two directions, each
     direction order-keeping (`order="fifo"`) or not."""
-    from hil.channel.delay import TraceDelay
+    from hil.channel import TraceDelay
     from hil.sim import kernel as sim_kernel
 
     up_model, down_model = parse_delay(settings.delay).scaled(settings.delay_scale).split(

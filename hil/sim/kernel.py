@@ -280,7 +280,7 @@ def _path(n: int, gap: float, fifo: bool, step: bool, g_x: np.ndarray, g_u: np.n
           g_x_tail: np.ndarray, f_x: np.ndarray, f_u: np.ndarray, f_x_tail: np.ndarray
           ) -> np.ndarray:
     """One run's delays of n messages `gap` apart: independent draws from G, or the
-    order-keeping link's e_k = max(e_{k-1} - gap, M_k), M_k ~ G(x)/G(x + gap) (hil.channel.delay's
+    order-keeping link's e_k = max(e_{k-1} - gap, M_k), M_k ~ G(x)/G(x + gap) (hil.channel's
     FifoProcess on a regular grid), e_0 ~ G."""
     out = np.empty(n)
     e = 0.0
@@ -335,7 +335,7 @@ def delay_tables(model: object, gap: float, fifo: bool) -> tuple[np.ndarray, ...
     rises on the scale of the gap) joined with G's quantiles, then inverted onto the same
     probabilities. Linear interpolation between the points moves a drawn delay's CDF by far
     less than a Monte Carlo run resolves."""
-    from hil.channel.delay import ConstDelay
+    from hil.channel import ConstDelay
 
     u = np.linspace(0.0, 1.0, TABLE_STEPS + 1)
     tail_u = 1.0 - np.logspace(math.log10(1.0 / TABLE_STEPS), -12, TAIL_POINTS)
