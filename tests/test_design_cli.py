@@ -98,7 +98,7 @@ def test_session_config_with_samples(tmp_path):
     assert code == 0, err
     data = json.loads(out)
     assert data["pid"]["ms_target"] == 1.2 and data["pid"]["kd"] == 0.0
-    assert data["delay"]["n_samples"] == 3000
+    assert data["delay"]["n"] == 3000
     assert data["delay"]["shape"] == pytest.approx(2.0, rel=0.15)
     assert data["robust"]["uncertainty_delay"] == "total"
     # A flag overrides the file.

@@ -172,10 +172,10 @@ def test_json_has_the_required_keys(sim_gamma: tuple[Path, dict[str, Any]]) -> N
     d = json.loads(out)
     for key in ("tracking.overshoot", "tracking.settling_time_5_s", "tracking.iae", "rtt.n",
                 "rtt.mean_s", "rtt.p50_s", "rtt.p99_s", "rtt.fit.shape", "rtt.fit.scale",
-                "rtt.fit.loc", "rtt.fit.ks", "netem.n"):
+                "rtt.fit.loc", "rtt.fit.ks_statistic", "netem.n"):
         value = _get(d, key)
         assert isinstance(value, int | float) and np.isfinite(value), key
-    assert 0 <= d["rtt"]["fit"]["ks"] < 0.1
+    assert 0 <= d["rtt"]["fit"]["ks_statistic"] < 0.1
     assert d["rtt"]["p50_s"] <= d["rtt"]["p99_s"]
     # every sample goes up, every command down
     assert d["netem"]["n"] == d["topics"]["/plant/state"] + d["topics"]["/controller/command"]
@@ -321,7 +321,7 @@ def test_gamma_fit_recovers_the_generating_model(
     assert fit["shape"] == pytest.approx(SHAPE, rel=0.1)
     assert fit["scale"] == pytest.approx(SCALE, rel=0.1)
     assert fit["loc"] == pytest.approx(LOC, abs=1e-3)
-    assert fit["ks"] < 0.03 and fit["ks_pvalue"] > 0.01
+    assert fit["ks_statistic"] < 0.03 and fit["ks_pvalue"] > 0.01
     # only the plant file: no reference, so no tracking, and the warning says so
     assert d["tracking"] is None and any("reference" in w for w in d["warnings"])
 
@@ -364,7 +364,7 @@ def test_replay_csv_feeds_the_design(node_session: tuple[Path, dict[str, Any]],
         code, out = _run(["design", "--rtt-samples", str(source), "--json"])
         assert code == 0, source
         d = json.loads(out)["delay"]
-        assert d["n_samples"] == 3000 and d["quantum"] == 0.0  # exact: the plant's clock
+        assert d["n"] == 3000 and d["quantum"] == 0.0  # exact: the plant's clock
         fits.append((d["shape"], d["scale"], d["loc"]))
     assert all(f == pytest.approx(fits[0], rel=1e-9) for f in fits)
     assert fits[0] == pytest.approx((SHAPE, SCALE, LOC), rel=0.1)

@@ -384,9 +384,7 @@ def _rtt(s: RecordedSession, warnings: list[str], quantum: float) -> tuple[Any, 
         fit = fit_shifted_gamma(x, quantum)
     except DesignError as exc:
         warnings.append(f"no shifted-gamma fit of the RTT: {exc}")
-    out["fit"] = None if fit is None else {
-        "shape": fit.shape, "scale": fit.scale, "loc": fit.loc, "ks": fit.ks_statistic,
-        "ks_pvalue": fit.ks_pvalue, "mean_s": fit.mean, "quantum_s": fit.quantum, "n": fit.n}
+    out["fit"] = None if fit is None else fit.to_dict()
     return out, fit
 
 
@@ -574,12 +572,6 @@ def _controller_config(design: dict[str, Any]) -> Any:
     return ControllerConfig(**{k: v for k, v in design.items() if k in known})
 
 
-def _margins_dict(m: Any) -> dict[str, Any]:
-    return {"gain": m.gain, "phase_deg": m.phase_deg, "crossover_rad_s": m.crossover_rad_s,
-            "delay_margin_s": m.delay_margin_s,
-            "delay_margin_worst_gain_s": m.delay_margin_worst_gain_s, "worst_gain": m.worst_gain}
-
-
 def refit_design(fit: Any, design: dict[str, Any] | None, params: Any = None) -> dict[str, Any]:
     """Run the design method on the fitted RTT model (τ_nom its mean, τ_max its quantile) and
     set the redesigned gains and margins beside the session's, both on the same delayed plant.
@@ -603,7 +595,7 @@ def refit_design(fit: Any, design: dict[str, Any] | None, params: Any = None) ->
     redesigned = {"kp": result.pid.kp, "ki": result.pid.ki, "kd": result.pid.kd,
                   "derivative_tf": result.pid.tf, "b": tw.b,
                   "tau_sp": tw.tau_sp, "omega0": tw.omega0, "ms": result.pid.ms_achieved,
-                  "margins": _margins_dict(result.margins),
+                  "margins": result.margins.to_dict(),
                   "robust_to_tau_max": result.robust.exact_holds,
                   "worst_delay_margin_s": result.robust.exact_worst_delay_margin_s}
     session = None
@@ -616,7 +608,7 @@ def refit_design(fit: Any, design: dict[str, Any] | None, params: Any = None) ->
         holds, worst, _ = exact_robust_stability(loop, result.tau_max, gain_range)
         session = {"kp": kp, "ki": ki, "kd": kd,
                    **{k: design.get(k) for k in ("b", "tau_sp", "omega0")}, "ms": ms,
-                   "margins": _margins_dict(compute_margins(loop, gain_range)),
+                   "margins": compute_margins(loop, gain_range).to_dict(),
                    "robust_to_tau_max": holds, "worst_delay_margin_s": worst}
     return {"tau_nom_s": result.tau_nom, "tau_max_s": result.tau_max,
             "tau_max_quantile": result.tau_max_quantile, "gain_range": list(gain_range),

@@ -317,7 +317,7 @@ def _print_summary(report: dict[str, Any], out: Path) -> None:
           f"{f(get('tracking', 'iae'), 1, ' m s')}")
     print(f"RTT: n {get('rtt', 'n')}, mean {f(get('rtt', 'mean_s'), 1e3, ' ms')}, p99 "
           f"{f(get('rtt', 'p99_s'), 1e3, ' ms')}; gamma fit shape "
-          f"{f(get('rtt', 'fit', 'shape'))}, KS {f(get('rtt', 'fit', 'ks'))}")
+          f"{f(get('rtt', 'fit', 'shape'))}, KS {f(get('rtt', 'fit', 'ks_statistic'))}")
     print(f"plant: {get('timing', 'ticks')} ticks, lateness p99 "
           f"{f(get('timing', 'lateness_p99_us'), 1, ' µs')}, overruns "
           f"{get('timing', 'overruns')}, watchdog trips {get('watchdog', 'trips')}; "

@@ -93,7 +93,7 @@ def _print_report(d: dict[str, Any]) -> None:
             f"{_fmt(rtt['p50_s'], 1e3)} ms, p99 {_fmt(rtt['p99_s'], 1e3)} ms, max "
             f"{_fmt(rtt['max_s'], 1e3)} ms"
             + (f"; shifted gamma shape {_fmt(fit['shape'])}, scale {_fmt(fit['scale'], 1e3)} "
-               f"ms, loc {_fmt(fit['loc'], 1e3)} ms, KS {_fmt(fit['ks'], 1, 3)} "
+               f"ms, loc {_fmt(fit['loc'], 1e3)} ms, KS {_fmt(fit['ks_statistic'], 1, 3)} "
                f"(p {_fmt(fit['ks_pvalue'], 1, 3)})" if fit else ""))
     ne = d["netem"]
     if ne:
