@@ -31,12 +31,16 @@ def test_latest_available_picks_the_newest_arrived_message() -> None:
 
 
 def test_constant_delay_rtt_is_measured_exactly() -> None:
-    r = simulate(DESIGN, SimSettings(duration_s=1.0, delay="const:0.03"))
+    r = simulate(DESIGN, SimSettings(duration_s=1.0, delay="const:0.03", split=0.5))
     rtt = r.rtt_s[0][np.isfinite(r.rtt_s[0])]
     np.testing.assert_allclose(rtt, 0.03, atol=1e-12)
     # each command echoes the newest sample that had arrived: 15 ms old at send time
     c = 50
     assert r.echo[0, c] == round((c * DESIGN.period_s - 0.015) / 5e-4)
+    # netem's split (the default): no uplink delay, the whole round trip on the command
+    r = simulate(DESIGN, SimSettings(duration_s=1.0, delay="const:0.03"))
+    np.testing.assert_allclose(r.rtt_s[0][np.isfinite(r.rtt_s[0])], 0.03, atol=1e-12)
+    assert r.echo[0, c] == round(c * DESIGN.period_s / 5e-4)
 
 
 @pytest.mark.parametrize("plant", ["nonlinear", "linear"])
@@ -80,7 +84,7 @@ def test_linear_loop_matches_an_independent_python_control_simulation() -> None:
     dt, n_up, n_dn, amp = 5e-4, 20, 40, 0.002
     cfg = DESIGN.with_(period_s=dt)
     settings = SimSettings(duration_s=2.0, delay=f"const:{(n_up + n_dn) * dt}",
-                           uplink_fraction=n_up / (n_up + n_dn), plant="linear",
+                           split=n_up / (n_up + n_dn), plant="linear",
                            profile=f"step:amplitude={amp},offset=0.05,start=0.1")
     r = simulate(cfg, settings, linear_tf=TF)
     s = control.tf("s")

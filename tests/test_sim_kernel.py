@@ -111,7 +111,7 @@ def test_seeded_runs_draw_the_channel_the_numpy_reference_draws(order: str) -> N
 @pytest.mark.parametrize("order", ["fifo", "independent"])
 def test_the_drawn_channel_has_the_models_law(order: str) -> None:
     """Each direction's delays, across runs at one message index, against the split model."""
-    settings = SimSettings(delay="gamma:mean=0.03,min=0.01,shape=2", order=order)
+    settings = SimSettings(delay="gamma:mean=0.03,min=0.01,shape=2", order=order, split=0.5)
     tables = channel_tables(settings, CONTROLLER.period_s)
     seeds = np.arange(4000)
     d_up, d_dn = draw_channel(tables, seeds, 400, 40, settings.tick_s, CONTROLLER.period_s)

@@ -138,7 +138,7 @@ def cell_setup(spec: CampaignSpec, cell: Cell) -> tuple[Any, Any, Any, Any, Any]
     profile = cell.values.get("profile", spec.profile)
     settings = SimSettings(duration_s=spec.duration_s, tick_s=spec.tick_s,
                            substeps=spec.substeps, order=spec.order,
-                           uplink_fraction=spec.uplink_fraction, plant=spec.plant,
+                           split=spec.split, plant=spec.plant,
                            **({"delay": delay} if delay else {}),
                            **({"profile": profile} if profile else {}))
     linear_tf = None

@@ -7,7 +7,7 @@ runs = 20                 # seeded delay realisations per cell
 seed = 1
 duration_s = 10.0
 sample = "grid"           # every combination of the axes' values; or "random" with `cells`
-# optional: profile, tick_s, substeps, order ("fifo" | "independent"), uplink_fraction,
+# optional: profile, tick_s, substeps, order ("fifo" | "independent"), split ("rtt" | 0..1),
 #           delay (the default delay model), plant ("nonlinear" | "linear"), chunk_runs
 
 [axes]
@@ -51,7 +51,7 @@ from hil.core.spec import fmt_number
 
 CAMPAIGN_KEYS = {
     "name": str, "runs": int, "seed": int, "duration_s": float, "sample": str, "cells": int,
-    "profile": str, "tick_s": float, "substeps": int, "order": str, "uplink_fraction": float,
+    "profile": str, "tick_s": float, "substeps": int, "order": str, "split": (str, float),
     "delay": str, "plant": str, "chunk_runs": int,
 }
 SAMPLES = ("grid", "random")
@@ -93,7 +93,7 @@ class CampaignSpec:
     tick_s: float = 5e-4
     substeps: int = 10
     order: str = "fifo"
-    uplink_fraction: float = 0.5
+    split: str | float = "rtt"
     delay: str | None = None
     plant: str = "nonlinear"
     chunk_runs: int = 64
@@ -301,6 +301,10 @@ def parse_spec(source: str | Path | dict[str, Any]) -> CampaignSpec:
             value = _number(f"campaign.{key}", value)
         elif want is int and (isinstance(value, bool) or not isinstance(value, int)):
             raise ConfigError(f"{where}: campaign.{key} must be an integer, got {value!r}")
+        elif want == (str, float):
+            from hil.channel import parse_split
+
+            value = parse_split(value)
         elif want is str and not isinstance(value, str):
             raise ConfigError(f"{where}: campaign.{key} must be a string, got {value!r}")
         values[key] = value

@@ -25,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--duration", type=float, help="simulated seconds (default 6)")
     p.add_argument("--delay", help="round-trip delay model spec (docs/delay-models.md)")
     p.add_argument("--delay-scale", type=float, default=1.0, help="multiply every delay")
-    p.add_argument("--uplink-fraction", type=float, help="share of the RTT on the uplink")
+    p.add_argument("--split", help="how the RTT is shared: rtt (all on the command, as netem "
+                                   "does; the default) or the uplink's share in [0, 1]")
     p.add_argument("--seed", type=int)
     p.add_argument("--period", type=float, help="controller period (s)")
     p.add_argument("--scenario", help="one of the paper's experiments: paper-ethernet, "
@@ -58,7 +59,7 @@ def settings_from_args(args: argparse.Namespace) -> tuple[ControllerConfig, SimS
                                                           HydraulicParams]:
     session = load_session(args.config, overrides={
         "session.seed": args.seed, "netem.delay": args.delay,
-        "netem.uplink_fraction": args.uplink_fraction, "controller.period_s": args.period,
+        "netem.split": args.split, "controller.period_s": args.period,
         "controller.profile": args.profile, "controller.design": args.design,
         "plant.params": args.params, "session.scenario": args.scenario,
         "plant.driver": getattr(args, "driver", None), "plant.fmu": getattr(args, "fmu", None),
@@ -75,7 +76,7 @@ def settings_from_args(args: argparse.Namespace) -> tuple[ControllerConfig, SimS
         session["session.duration_s"] if args.config else 6.0)
     settings = SimSettings(
         duration_s=duration, tick_s=session["plant.tick_s"], delay=session["netem.delay"],
-        delay_scale=args.delay_scale, uplink_fraction=session["netem.uplink_fraction"],
+        delay_scale=args.delay_scale, split=session["netem.split"],
         seed=session["session.seed"], runs=args.runs, profile=session["controller.profile"],
         plant=args.plant, order=args.order, integrator=session["plant.integrator"],
         substeps=session["plant.substeps"])

@@ -86,10 +86,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     },
     "netem": {
         "delay": DEFAULT_DELAY_SPEC,  # round-trip delay model (docs/delay-models.md)
-        "uplink_fraction": 0.5,
         "loss": "none",
-        "split": "rtt",         # netem: "rtt" (round trip on the downlink, against the echo
-                                # stamp) or an uplink fraction in [0, 1] (docs/netem.md)
+        "split": "rtt",         # "rtt" (round trip on the downlink, against the echo stamp)
+                                # or an uplink fraction in [0, 1]; netem and `hil sim` alike
         "order": "auto",        # netem: fifo on TCP, independent on zenoh, or a process spec
         "rt_priority": 40,      # SCHED_FIFO priority of its forwarding thread (0: do not ask)
         "listen": "",

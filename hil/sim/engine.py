@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil.channel import DEFAULT_DELAY_SPEC, make_process, parse_delay
+from hil.channel import DEFAULT_DELAY_SPEC, make_process, parse_delay, parse_split
 from hil.core.errors import ConfigError
 from hil.law.pid2dof import ControllerConfig, TwoDofPid
 from hil.law.profiles import DEFAULT_PROFILE_SPEC, Profile, parse_profile
@@ -50,7 +50,10 @@ class SimSettings:
     tick_s: float = 5e-4
     delay: str = DEFAULT_DELAY_SPEC
     delay_scale: float = 1.0
-    uplink_fraction: float = 0.5
+    #: how the RTT is shared between the directions, netem's `netem.split`: "rtt" puts it all on
+    #: the command (netem's default: each command released at the echoed sample's stamp plus
+    #: one draw), a number in [0, 1] is the uplink's share (`DelayModel.split`)
+    split: str | float = "rtt"
     seed: int = 0
     runs: int = 1
     profile: str = DEFAULT_PROFILE_SPEC
@@ -60,13 +63,17 @@ class SimSettings:
     order: str = "fifo"  # "fifo": each direction keeps message order (TCP, the paper's link);
     #                      "independent": one draw per message, messages overtake (zenoh)
 
+    @property
+    def uplink_fraction(self) -> float:
+        """The uplink's share of the RTT: 0 for "rtt", the whole round trip on the command."""
+        return 0.0 if self.split == "rtt" else float(self.split)
+
     def __post_init__(self) -> None:
         if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
             raise ConfigError(f"duration must be > 0 s, got {self.duration_s!r}")
         if self.runs < 1:
             raise ConfigError(f"runs must be >= 1, got {self.runs!r}")
-        if not 0 <= self.uplink_fraction <= 1:
-            raise ConfigError(f"uplink fraction must be in [0, 1], got {self.uplink_fraction!r}")
+        object.__setattr__(self, "split", parse_split(self.split))
         if not self.delay_scale >= 0:
             raise ConfigError(f"delay scale must be >= 0, got {self.delay_scale!r}")
         if self.order not in ("fifo", "independent"):
