@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         "session.seed": args.seed, "link.prefix": args.prefix, "netem.delay": args.delay,
         "netem.loss": args.loss, "netem.order": args.order, "netem.split": args.split,
         "netem.listen": args.listen, "netem.connect": args.connect,
-        "netem.rt_priority": args.rt_priority})
+        "netem.rt_priority": args.rt_priority, "link.zenoh_mode": args.zenoh_mode})
     if args.export_tc:
         return export_tc(session["netem.delay"], args.export_tc)
     return serve(session, args, stop)
@@ -192,7 +192,8 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
             prefix = session["link.prefix"]
             shim = ZenohBridge(core, listen, connect, spin_ns=spin,
                                plant_prefix=args.plant_prefix or prefix,
-                               controller_prefix=args.controller_prefix or f"{prefix}/netem")
+                               controller_prefix=args.controller_prefix or f"{prefix}/netem",
+                               mode=session["link.zenoh_mode"])
         if args.control:
             from netem.control import ControlServer
 

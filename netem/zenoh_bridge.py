@@ -11,7 +11,9 @@ scouting off, explicit endpoints, CongestionControl.DROP, express, priority REAL
   ``{controller_prefix}/command``.
 
 The two sessions are not connected to each other, so nothing reaches the other side except
-through the shim. Arrivals are handed to the core on zenoh's own thread (`ZenohLink(on_frame=...)`),
+through the shim. In zenoh client mode (``mode="client"``) both sessions are clients of the
+router(s) at ``--connect`` instead, and ``--listen`` is not used: the plant and the controller
+are clients of the same router, and only their prefixes, which differ, keep them apart. Arrivals are handed to the core on zenoh's own thread (`ZenohLink(on_frame=...)`),
 which sends a frame that is due already at once; one release thread sends the others at their
 time (zenoh samples may overtake each other: with independent draws they do, as on a real
 reordering network).
@@ -46,10 +48,13 @@ class ZenohBridge:
         Key prefixes of the plant and of the controller; they must differ.
     spin_ns : int
         Spin this long before a release instead of sleeping.
+    mode : {"peer", "client"}
+        zenoh session mode: "client" opens both sessions as clients of the router at `connect`.
     """
 
     def __init__(self, core: NetemCore, listen: str | list[str], connect: str | list[str], *,
-                 plant_prefix: str, controller_prefix: str, spin_ns: int = 200_000) -> None:
+                 plant_prefix: str, controller_prefix: str, spin_ns: int = 200_000,
+                 mode: str = "peer") -> None:
         from hil.errors import ConfigError
 
         if plant_prefix == controller_prefix:
@@ -62,10 +67,11 @@ class ZenohBridge:
         # The plant side delivers samples as soon as it exists, before the controller side
         # does: until then they are undeliverable, not an error.
         self._ctrl: ZenohLink | None = None
-        self._plant = ZenohLink("controller", connect=connect, prefix=plant_prefix,
+        self._plant = ZenohLink("controller", connect=connect, prefix=plant_prefix, mode=mode,
                                 on_frame=lambda f: self._arrived(UPLINK, f))
+        ctrl_side = {"connect": connect} if mode == "client" else {"listen": listen}
         try:
-            self._ctrl = ZenohLink("plant", listen=listen, prefix=controller_prefix,
+            self._ctrl = ZenohLink("plant", **ctrl_side, prefix=controller_prefix, mode=mode,
                                    on_frame=lambda f: self._arrived(DOWNLINK, f))
         except Exception:
             self._plant.close()
