@@ -13,7 +13,8 @@ scouting off, explicit endpoints, CongestionControl.DROP, express, priority REAL
 The two sessions are not connected to each other, so nothing reaches the other side except
 through the shim. In zenoh client mode (``mode="client"``) both sessions are clients of the
 router(s) at ``--connect`` instead, and ``--listen`` is not used: the plant and the controller
-are clients of the same router, and only their prefixes, which differ, keep them apart. Arrivals are handed to the core on zenoh's own thread (`ZenohLink(on_frame=...)`),
+are clients of the same router, and only their prefixes, which differ, keep them apart.
+Arrivals are handed to the core on zenoh's own thread (`ZenohLink(on_frame=...)`),
 which sends a frame that is due already at once; one release thread sends the others at their
 time (zenoh samples may overtake each other: with independent draws they do, as on a real
 reordering network).
