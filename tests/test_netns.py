@@ -91,17 +91,18 @@ def _reaches(topo: Topology, src: str, addr: str, port: int) -> bool:
     return topo.run(src, [sys.executable, "-c", code]).returncode == 0
 
 
-def _assert_isolated(topo: Topology) -> None:
-    """A TCP listener on ops: net reaches it, rig does not (the route is there, via net, but
-    net does not forward)."""
-    server = topo.start("ops", [sys.executable, "-c",
-                                "import socket, time; s = socket.create_server(('0.0.0.0', 9))"
-                                "; time.sleep(60)"])
-    topo.wait_listening("ops", 9, server)
-    assert _reaches(topo, "net", "198.51.100.20", 9)
-    assert not _reaches(topo, "rig", "198.51.100.20", 9)
-    assert not _reaches(topo, "ops", "192.0.2.10", 9)  # nor the other way
-    topo.stop(server, signal.SIGKILL)
+def _assert_isolated(topo: Topology, both_ways: bool = False) -> None:
+    """A TCP listener on ops (and rig): net reaches it, rig (ops) does not. The route is
+    there, via net, but net does not forward."""
+    pairs = [("ops", "198.51.100.20", "rig")] + ([("rig", "192.0.2.10", "ops")] if both_ways
+                                                 else [])
+    for host, addr, other in pairs:
+        server = topo.start(host, [sys.executable, "-c", "import socket, time; s = socket."
+                                   "create_server(('0.0.0.0', 9)); time.sleep(60)"])
+        topo.wait_listening(host, 9, server)
+        assert _reaches(topo, "net", addr, 9)
+        assert not _reaches(topo, other, addr, 9)
+        topo.stop(server, signal.SIGKILL)
 
 
 @pytest.mark.slow
@@ -112,7 +113,7 @@ def test_topology_separates_rig_from_ops(topology: Topology) -> None:
     assert "192.0.2.10/24" in addrs["rig"] and "198.51.100.20/24" in addrs["ops"]
     assert "192.0.2.1/24" in addrs["net"] and "198.51.100.1/24" in addrs["net"]
     assert all(" lo " in a for a in addrs.values())  # lo is up (it has its address)
-    _assert_isolated(topo)
+    _assert_isolated(topo, both_ways=True)
 
 
 def _run_session(topo: Topology, mode: str, work: Path) -> dict[str, Path]:
@@ -144,6 +145,7 @@ def _run_session(topo: Topology, mode: str, work: Path) -> dict[str, Path]:
         return "\n".join(f"--- {lg}\n{lg.read_text()[-2500:]}" for _, _, lg, _ in logs)
 
     _, _, _, controller = logs[-1]
+    _assert_isolated(topo)  # while the session runs: rig still cannot reach ops
     try:
         controller.wait(60)
     except subprocess.TimeoutExpired:
@@ -176,15 +178,20 @@ def _check_recordings(dirs: dict[str, Path]) -> None:
     shim = netem["/netem/delay"]
     down = shim["direction"] == "downlink"
     assert down.sum() > 300 and (~down).sum() > 1000  # commands down, states up
-    drawn = dict(zip(shim["frame_seq"][down], shim["drawn_s"][down], strict=True))
-    excess = np.array([r - drawn[c] for r, c in zip(rtt["rtt_s"], rtt["command_seq"],
-                                                     strict=True) if c in drawn])
-    assert len(excess) > 0.9 * len(rtt)
-    # netem releases each command early by its measured release-to-plant latency (--lead
-    # auto); through a router that latency varies by about a millisecond (early by up to
-    # 1.4 ms seen), over peers by less. A shim that released on arrival, or a path that
+    # netem aims each command at the echoed sample's stamp + its draw, and releases it early
+    # by its measured release-to-plant latency (the lead: --lead auto, a few ms through a
+    # loaded router): measured minus drawn, plus that lead, is the path from netem's release
+    # to the plant's tick, never negative. A shim that released on arrival, or a path that
     # bypassed it, would put most commands 10-40 ms early.
-    assert np.mean(excess < -2e-3) < 0.02, "commands reached the plant before their RTT"
+    seq = shim["frame_seq"][down]
+    drawn = dict(zip(seq, shim["drawn_s"][down], strict=True))
+    lead = dict(zip(seq, (shim["anchor_ns"][down] - shim["scheduled_ns"][down]) * 1e-9
+                    + shim["drawn_s"][down], strict=True))
+    pairs = [(r - drawn[c], lead[c]) for r, c in zip(rtt["rtt_s"], rtt["command_seq"],
+                                                     strict=True) if c in drawn]
+    assert len(pairs) > 0.9 * len(rtt)
+    excess, leads = np.array(pairs).T
+    assert np.mean(excess + leads < -1e-3) < 0.02, "commands reached the plant before their RTT"
     assert np.median(excess) < 0.010  # within one controller period of the draw
     # tracking: the reference's first pulse (0.05 -> 0.15 m) is followed, loosely
     ref = ctrl["/controller/reference"]
@@ -204,7 +211,6 @@ def _check_recordings(dirs: dict[str, Path]) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["tcp", "peers", "router"])
 def test_readme_lab_across_machines(topology: Topology, tmp_path: Path, mode: str) -> None:
-    _assert_isolated(topology)
     dirs = _run_session(topology, mode, tmp_path)
     _check_recordings(dirs)
 
