@@ -18,14 +18,18 @@
 # (/dev/cpu_dma_latency). Without them the plant runs under SCHED_OTHER and says so in the log.
 x-node: &node
   image: hydraulic-hil:latest    # built once, by keygen (the first service to start)
-  # Each node runs in the session's folder, /recordings/NAME, NAME from keygen (below).
-  entrypoint: [sh, -c, 'd="/recordings/$$(cat /keys/session.name)" && mkdir -p "$$d" && cd "$$d" && exec hil "$$@"', hil]
+  # Each node runs in the session's folder, /recordings/NAME, NAME from keygen (below). With
+  # HIL_ZENOH_ROUTER (e.g. tcp/router:7447, the router profile) every node is a zenoh client of
+  # that router and nothing else: it waits until the router answers, then runs with
+  # `--zenoh-mode client --connect $$HIL_ZENOH_ROUTER --listen=` after its own flags.
+  entrypoint: [sh, -c, 'd="/recordings/$$(cat /keys/session.name)" && mkdir -p "$$d" && cd "$$d" && if [ -n "$$HIL_ZENOH_ROUTER" ]; then set -- "$$@" --zenoh-mode client --connect "$$HIL_ZENOH_ROUTER" --listen=; a="$${HIL_ZENOH_ROUTER#tcp/}"; until python -c "import socket, sys; socket.create_connection((sys.argv[1], int(sys.argv[2])), 1)" "$${a%:*}" "$${a##*:}" 2>/dev/null; do sleep 0.2; done; fi; exec hil "$$@"', hil]
   environment:
     HIL_TRANSPORT: ${HIL_TRANSPORT:-zenoh}
     HIL_DURATION: ${HIL_DURATION:-30}
     HIL_DELAY: ${HIL_DELAY:-}  # empty: the session default, the paper's RTT
     HIL_SEED: ${HIL_SEED:-0}
     HIL_SCENARIO: ${HIL_SCENARIO:-}
+    HIL_ZENOH_ROUTER: ${HIL_ZENOH_ROUTER:-}
   volumes:
     - ${HIL_RECORDINGS:-./recordings}:/recordings
     - keys:/keys:ro
@@ -58,6 +62,7 @@ services:
       HIL_DELAY: ${HIL_DELAY:-}  # empty: the session default, the paper's RTT
       HIL_SEED: ${HIL_SEED:-0}
       HIL_SCENARIO: ${HIL_SCENARIO:-}
+      HIL_ZENOH_ROUTER: ${HIL_ZENOH_ROUTER:-}
       HIL_KEY_FILE: /keys/session.key
     volumes:
       - ${HIL_RECORDINGS:-./recordings}:/recordings
@@ -124,14 +129,24 @@ services:
       retries: 30
       start_period: 60s
 
-  # Optional, zenoh only: `docker-compose --profile router --profile recorder up`.
+  # Optional, zenoh only: `docker-compose --profile router --profile recorder up`. Alone, the
+  # router joins the peers (it connects to the plant and to netem's controller side). With
+  # HIL_ZENOH_ROUTER=tcp/router:7447 every node is its client instead (the router connects to
+  # nobody), and the bus recorder, a client too, sees the commands as well as the states:
+  #   HIL_ZENOH_ROUTER=tcp/router:7447 docker-compose --profile router up --build
   router:
     <<: *node
     profiles: [router]
+    # no session folder (it records nothing); in client mode the nodes connect to it
+    entrypoint: [sh, -c, 'exec hil "$$@" $${HIL_ZENOH_ROUTER:+--connect=}', hil]
     command: [zenoh-router, --listen, "tcp/0.0.0.0:7447",
-              --connect, "tcp/plant:7400,tcp/netem:7401", --linger, "30"]
+              --connect, "tcp/plant:7400,tcp/netem:7401", --linger, "45"]
     networks: [plantnet, ctrlnet]
-    depends_on: [plant, netem]
+    # started with the nodes (it retries the peers it joins; client nodes wait for it), and
+    # lingering past the plant (30 s), the last of its clients
+    depends_on:
+      keygen:
+        condition: service_completed_successfully
 
   bus-recorder:
     <<: *node

@@ -4,6 +4,7 @@ brings one up where it exists (CI); elsewhere without Docker the test is skipped
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -123,3 +124,69 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
         assert realtime["scheduler"] == "SCHED_FIFO 50", realtime
         assert realtime["affinity"] == "CPU 1", realtime
         assert realtime["latency_target"].startswith("0 us"), realtime
+
+
+@pytest.mark.docker
+@pytest.mark.slow
+def test_compose_router_clients(tmp_path: Path) -> None:
+    """`--profile router` with HIL_ZENOH_ROUTER: the plant, netem, the controller and the bus
+    recorder are zenoh clients of `hil zenoh-router` and of nothing else, so every frame goes
+    through the router (and through netem: the two prefixes meet nowhere else)."""
+    compose = _compose()
+    project = f"hiltest{uuid.uuid4().hex[:8]}"
+    env = dict(os.environ, HIL_TRANSPORT="zenoh", HIL_DURATION="8", HIL_SEED="5",
+               HIL_SESSION="r", HIL_RECORDINGS=str(tmp_path),
+               HIL_ZENOH_ROUTER="tcp/router:7447")
+    base = [*compose, "-p", project, "-f", str(ROOT / "docker-compose.yml"),
+            "--profile", "router", "--profile", "recorder"]
+    try:
+        up = subprocess.run([*base, "up", "--build"], env=env, capture_output=True, text=True,
+                            timeout=1200)
+        assert up.returncode == 0, up.stdout[-3000:] + up.stderr[-3000:]
+        ids = subprocess.run([*base, "ps", "-q"], env=env, capture_output=True, text=True,
+                             check=True).stdout.split()
+        assert len(ids) == 6  # keygen, plant, netem, controller, router, bus-recorder
+        assert up.stdout.count("frames signed and verified with the session key") == 3
+        codes = subprocess.run(["docker", "inspect", "--format", "{{.State.ExitCode}}", *ids],
+                               capture_output=True, text=True, check=True).stdout.split()
+        assert set(codes) == {"0"}, up.stdout[-3000:]
+    finally:
+        subprocess.run([*base, "down", "--volumes", "--remove-orphans"], env=env,
+                       capture_output=True, timeout=300)
+    out = tmp_path / "r"
+    for node in ("plant", "netem", "controller"):  # each a client of the router only
+        link = json.loads(read_metadata(out / f"{node}.mcap")["session"]["link"])
+        assert link["zenoh_mode"] == "client", (node, link)
+    plant_link = json.loads(read_metadata(out / "plant.mcap")["session"]["link"])
+    assert plant_link["plant_connect"] == "tcp/router:7447" and not plant_link["plant_listen"]
+    plant = read_tables(out / "plant.mcap")
+    ctrl = read_tables(out / "controller.mcap")
+    netem = read_tables(out / "netem.mcap")
+    assert len(ctrl["/controller/command"]) > 300
+    rtt = plant["/link/rtt"]
+    assert len(rtt) > 200
+    shim = netem["/netem/delay"]
+    down = shim["direction"] == "downlink"
+    # each round trip went through netem's draw, and never ahead of it: measured minus drawn,
+    # plus netem's lead (it releases a command early by the release-to-plant latency it
+    # measures, a few ms through a loaded router), is netem's release to the plant's tick.
+    # How late it came on top depends on the host: netem, the controller and the bus recorder
+    # (which decodes and records every frame of both directions) share one CPU, the router
+    # gets what the plant's tick leaves of the other, none with real-time priority: a median
+    # 17-76 ms and a p90 of 0.24 s late were seen on a loaded host (peers, above: < 10 ms).
+    seq = shim["frame_seq"][down]
+    drawn = dict(zip(seq, shim["drawn_s"][down], strict=True))
+    lead = dict(zip(seq, (shim["anchor_ns"][down] - shim["scheduled_ns"][down]) * 1e-9
+                    + shim["drawn_s"][down], strict=True))
+    pairs = [(r - drawn[c], lead[c]) for r, c in zip(rtt["rtt_s"], rtt["command_seq"],
+                                                     strict=True) if c in drawn]
+    assert len(pairs) > 0.9 * len(rtt)
+    excess, leads = np.array(pairs).T
+    assert np.mean(excess + leads < -1e-3) < 0.02, "commands reached the plant before their RTT"
+    x = plant["/plant/state"]["position_m"]
+    assert x.max() > 0.14 and np.isfinite(x).all()
+    # a client of the router sees both directions on both sides of netem (peers that do not
+    # relay for each other hid the commands from it)
+    bus = read_tables(out / "bus.mcap")
+    assert set(bus["/bus/state"]["key"]) == {"hil/plant/state", "hil/controller/state"}
+    assert set(bus["/bus/command"]["key"]) == {"hil/plant/command", "hil/controller/command"}
