@@ -381,7 +381,7 @@ def test_crc_is_the_common_crc32_the_docs_describe() -> None:
 
 
 def test_wire_and_transports_do_not_load_the_plant_model() -> None:
-    # The controller imports these; DESIGN.md forbids it the plant model.
+    # The controller imports these; docs/architecture.md forbids it the plant model.
     import subprocess
     import sys
 

@@ -1,8 +1,8 @@
 """Injected time source.
 
 Loop timing inside a process uses `monotonic_ns`; stamps that cross processes use `wall_ns`
-(integer nanoseconds, as DESIGN.md fixes). Tests and the offline simulator use `FakeClock`,
-which never sleeps: `sleep_until_ns` just moves its time forward.
+(integer nanoseconds, as docs/protocol.md fixes for every stamp). Tests and the offline
+simulator use `FakeClock`, which never sleeps: `sleep_until_ns` just moves its time forward.
 """
 
 from __future__ import annotations
