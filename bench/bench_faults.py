@@ -4,7 +4,7 @@ is lost (issue 8).
 Each scenario runs plant_node, the controller (and netem where named) as processes over
 loopback, with a moving reference (a 0.04 m sine, so that each fault finds the valve open),
 injects one fault 3.5 s into the controller's run, and reads the plant's recording back with
-`hil.analysis.replay.watchdog_episodes`:
+`hil.analysis.watchdog_episodes`:
 
 - ``controller-kill``: kill -9, a new controller 1.5 s later (tcp);
 - ``controller-stop``: SIGSTOP for 1.5 s, then SIGCONT (tcp);
@@ -37,7 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.analysis.replay import watchdog_episodes  # noqa: E402
+from hil.analysis import watchdog_episodes  # noqa: E402
 from hil.link import free_tcp_port  # noqa: E402
 from hil.recording.read import read_tables  # noqa: E402
 

@@ -32,7 +32,7 @@ import numpy as np
 from mcap.reader import make_reader
 from scipy.signal import lfilter
 
-from hil.analysis.replay import analyse
+from hil.analysis import analyse
 from hil.core.clock import FakeClock
 from hil.recording.recorder import Recorder
 

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from helpers import Node
 
-from hil.analysis.replay import watchdog_episodes
+from hil.analysis import watchdog_episodes
 from hil.link import free_tcp_port
 from hil.recording.read import read_tables
 from hil.session import limits
@@ -57,7 +57,7 @@ def kill(node: Node) -> int:
 
 class Outcome:
     """The plant's recording around one fault that began at `t_fault` (wall ns): the first
-    watchdog episode after it (`hil.analysis.replay.watchdog_episodes`)."""
+    watchdog episode after it (`hil.analysis.watchdog_episodes`)."""
 
     def __init__(self, record: Path, t_fault: int) -> None:
         tables = read_tables(record)

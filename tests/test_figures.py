@@ -43,7 +43,7 @@ def lab_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def lab(lab_dir: Path) -> Iterator[tuple[Any, dict[str, Figure]]]:
-    from hil.analysis.replay import analyse, figures
+    from hil.analysis import analyse, figures
 
     report = analyse(lab_dir)
     figs = figures(report)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from hil.analysis.replay import HeldProfile, analyse, load_recordings, resimulate
+from hil.analysis import HeldProfile, analyse, load_recordings, resimulate
 from hil.commands.main import main
 from hil.core.clock import FakeClock
 from hil.recording.recorder import Recorder
@@ -190,9 +190,9 @@ def test_const_rtt_recording(sim_const: tuple[Path, dict[str, Any]]) -> None:
     d = analyse(sim_const[0]).to_dict()
     assert d["rtt"]["mean_s"] == pytest.approx(0.03, abs=1e-9)
     assert d["rtt"]["p99_s"] == pytest.approx(0.03, abs=1e-9)
-    # one-way delays: half of the RTT each way
-    assert d["netem"]["uplink"]["mean_s"] == pytest.approx(0.015)
-    assert d["netem"]["downlink"]["p99_s"] == pytest.approx(0.015)
+    # one-way delays: netem's split, the whole round trip on the command
+    assert d["netem"]["uplink"]["mean_s"] == pytest.approx(0.0, abs=1e-12)
+    assert d["netem"]["downlink"]["p99_s"] == pytest.approx(0.03)
     # a constant has no spread to fit a gamma to: no fit, a warning, no crash
     assert d["rtt"]["fit"] is None
     assert any("gamma" in w for w in d["warnings"])
@@ -303,11 +303,11 @@ def test_node_files_merged_from_a_directory(node_session: tuple[Path, dict[str, 
 
 def test_reader_processes_give_the_same_report(node_session: tuple[Path, dict[str, Any]],
                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    import hil.analysis.replay
+    import hil.analysis.load
 
     one = analyse(node_session[0], workers=1).to_dict()
-    monkeypatch.setattr(hil.analysis.replay, "PARALLEL_MIN_MESSAGES", 0)  # split even small files
-    tasks, _ = hil.analysis.replay._read_tasks(sorted(node_session[0].glob("*.mcap")), 2)
+    monkeypatch.setattr(hil.analysis.load, "PARALLEL_MIN_MESSAGES", 0)  # split even small files
+    tasks, _ = hil.analysis.load._read_tasks(sorted(node_session[0].glob("*.mcap")), 2)
     assert len(tasks) == 4  # each file's topics in two groups
     assert analyse(node_session[0], workers=2).to_dict() == one
 

@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.analysis.replay import analyse, write_csv, write_plots
+    from hil.analysis import analyse, write_csv, write_plots
 
     if not args.rtt_quantum >= 0:
         raise ConfigError(f"--rtt-quantum must be >= 0 s, got {args.rtt_quantum!r}")
