@@ -24,13 +24,14 @@ from __future__ import annotations
 import json
 import logging
 import random
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from hil.core.clock import Clock
-from hil.core.errors import ConfigError, FrameVersionError
+from hil.core.errors import ConfigError, FrameError, FrameVersionError
 from hil.core.rt import Histogram, Ticker
 from hil.law.pid2dof import ControllerConfig, TwoDofPid
 from hil.law.profiles import parse_profile
@@ -48,7 +49,7 @@ class ControllerStats:
     commands: int = 0
     held: int = 0
     samples: int = 0
-    rejected: dict[str, int] = field(default_factory=dict)
+    rejected: Counter[str] = field(default_factory=Counter)  # the decoder's own counter
     restarts: int = 0
     standby: int = 0  # periods another controller owned the plant
     tracked_closed: int = 0  # periods the plant's watchdog held the valve closed
@@ -56,7 +57,7 @@ class ControllerStats:
 
     def summary(self) -> dict[str, Any]:
         return {"periods": self.periods, "commands": self.commands, "held": self.held,
-                "samples": self.samples, "rejected": self.rejected,
+                "samples": self.samples, "rejected": dict(self.rejected),
                 "plant_sessions": self.restarts, "standby": self.standby,
                 "tracked_closed": self.tracked_closed,
                 "lateness_us_p99": self.lateness.percentile_us(99)}
@@ -76,7 +77,7 @@ class ControllerNode:
         # holds the slot only once a frame of it decodes with the key (P-23).
         link.set_admission(key)
         self.law = TwoDofPid(config)
-        self.stats = ControllerStats()
+        self.stats = ControllerStats(rejected=self.decoder.rejected)
         self._plant_session: int | None = None
         self._sample: wire.State | None = None
         self._sample_ns = 0          # monotonic time the newest sample arrived
@@ -102,15 +103,13 @@ class ControllerNode:
         """Decode one arrival; True when it is a new sample."""
         if data is None:
             return False
-        frame = self.decoder.try_decode(data)
-        if frame is None:
-            err = self.decoder.last_error
-            if isinstance(err, FrameVersionError):
-                # A mismatch never resolves itself: stop with a clear error (protocol.md).
-                raise ConfigError(f"the plant speaks protocol v{err.peer_version}, this "
-                                  f"controller v{wire.VERSION}")
-            reason = err.reason if err else "decode"
-            self.stats.rejected[reason] = self.stats.rejected.get(reason, 0) + 1
+        try:
+            frame = self.decoder.decode(data)  # a rejection is counted in stats.rejected
+        except FrameVersionError as err:
+            # A mismatch never resolves itself: stop with a clear error (protocol.md).
+            raise ConfigError(f"the plant speaks protocol v{err.peer_version}, this "
+                              f"controller v{wire.VERSION}") from None
+        except FrameError:
             return False
         if isinstance(frame, wire.Hello):
             return False  # the session id also arrives with every STATE

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from hil.core.clock import Clock
-from hil.core.errors import FrameVersionError
+from hil.core.errors import FrameError, FrameVersionError
 from hil.core.rt import Histogram, Ticker
 from hil.link import Link
 from hil.protocol import wire
@@ -109,7 +109,7 @@ class PlantNode:
                                 owner_lapse_ns=int(round(self.limits["owner_lapse_s"] * 1e9)),
                                 echo_max_age_ns=int(round(self.limits["echo_max_age_s"] * 1e9)))
         self.encoder = wire.StateEncoder(key, self.session_id)
-        self.stats = PlantStats()
+        self.stats = PlantStats(rejected=self.decoder.rejected)  # one counter of rejections
         self.ticker = Ticker(self.period_ns, clock, spin_ns=spin_ns)
         self._seq = 0
         self._u = 0.0
@@ -291,9 +291,10 @@ class PlantNode:
         newest: wire.Command | None = None
         while (data := link.recv(0)) is not None:
             arrived = wall()  # stamped when read: a stall earlier in the tick dates nothing
-            frame = decoder.try_decode(data)
-            if frame is None:
-                self._rejected_frame(decoder.last_error)
+            try:
+                frame = decoder.decode(data)
+            except FrameError as err:  # counted by the decoder
+                self._rejected_frame(err)
                 continue
             if type(frame) is not wire.Command:
                 if type(frame) is wire.Hello:
@@ -329,7 +330,7 @@ class PlantNode:
             if gate.apply(newest, woke_ns):
                 self._event("watchdog_clear", f"commands resumed (seq {newest.seq})")
 
-    def _rejected_frame(self, err: Exception | None) -> None:
+    def _rejected_frame(self, err: FrameError) -> None:
         if isinstance(err, FrameVersionError):
             if err.peer_version not in self._versions_seen:
                 self._versions_seen.add(err.peer_version)
@@ -337,7 +338,7 @@ class PlantNode:
                                                 f"this plant v{wire.VERSION}")
             self._hello()  # so that the peer can report the mismatch in its own terms
             self.link.drop_peer(f"peer speaks protocol v{err.peer_version}")
-        self._reject(getattr(err, "reason", "decode"))
+        self._logged(err.reason)
 
     def _refuse(self, controller_id: int) -> None:
         if controller_id in self._refused:
@@ -356,7 +357,11 @@ class PlantNode:
         self.link.send(hello.encode(self.key))
 
     def _reject(self, reason: str) -> None:
+        """Count a frame that decoded but is refused (P-14..P-22), and log it."""
         self.stats.rejected[reason] += 1
+        self._logged(reason)
+
+    def _logged(self, reason: str) -> None:
         n = self.stats.rejected[reason]
         if n & (n - 1) == 0:  # log the 1st, 2nd, 4th, 8th … of each reason: counted, not spam
             self._event("frame_rejected", reason, n)

@@ -204,7 +204,9 @@ def test_malformed_state_is_rejected(data, error) -> None:
     dec = wire.Decoder()
     assert dec.try_decode(data) is None
     assert dec.rejected == {error.reason: 1} and dec.accepted == 0
-    assert isinstance(dec.last_error, error)
+    with pytest.raises(error):  # the decoder's decode raises what it counted
+        dec.decode(data)
+    assert dec.rejected == {error.reason: 2}
 
 
 CMD = wire.Command(9, 1_700_000_000_000_000_001, -0.25, 7, 1_700_000_000_000_000_000, 0x1234)

@@ -741,9 +741,8 @@ class Decoder:
         Frames decoded.
     rejected : collections.Counter
         Rejections by reason (``FrameError.reason``: "size", "magic", "version", "type",
-        "crc", "flags", "auth", "session", "value").
-    last_error : FrameError or None
-        The most recent rejection.
+        "crc", "flags", "auth", "session", "value"). A node counts its own refusals of frames
+        that decoded in the same Counter (`PlantStats.rejected` is it): one count each.
     """
 
     def __init__(self, key: bytes | None = None, *, verify: bool | None = None,
@@ -756,7 +755,6 @@ class Decoder:
         self._mac = _mac(self.key) if self.verify else None
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
-        self.last_error: FrameError | None = None
 
     @property
     def rejected_total(self) -> int:
@@ -768,7 +766,6 @@ class Decoder:
             frame = _decode(data, self._mac, self.session)
         except FrameError as e:
             self.rejected[e.reason] += 1
-            self.last_error = e
             raise
         self.accepted += 1
         return frame
