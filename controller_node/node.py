@@ -98,9 +98,15 @@ class ControllerNode:
     def stop(self) -> None:
         self._stop = True
 
+    @property
+    def sample(self) -> wire.State | None:
+        """The newest STATE taken, None before the first."""
+        return self._sample
+
     # -- receiving ----------------------------------------------------------------------------
-    def _take(self, data: bytes | None) -> bool:
-        """Decode one arrival; True when it is a new sample."""
+    def receive(self, data: bytes | None) -> bool:
+        """Decode one arrival; True when it is a new sample (the loop calls it with what the
+        link gave)."""
         if data is None:
             return False
         try:
@@ -259,13 +265,13 @@ class ControllerNode:
                 tick = ticker.wait()
                 data = self.link.recv_latest()
                 peers = self._greet(peers)
-                self._take(data)
+                self.receive(data)
                 self.step(tick.lateness_ns)
             else:  # every sample: wait for one, newest only
                 data = self.link.recv(0.05)
                 peers = self._greet(peers)
-                if self._take(data):
-                    while self._take(self.link.recv(0)):
+                if self.receive(data):
+                    while self.receive(self.link.recv(0)):
                         pass
                     peers = self._greet(peers)
                     self.step()

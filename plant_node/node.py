@@ -129,6 +129,11 @@ class PlantNode:
 
     # -- what others may look at --------------------------------------------------------------
     @property
+    def versions_seen(self) -> frozenset[int]:
+        """Protocol versions of peers whose frames this plant refused for their version."""
+        return frozenset(self._versions_seen)
+
+    @property
     def valve(self) -> float:
         """The valve command applied now (0 while the watchdog holds the valve closed)."""
         return self._u

@@ -367,7 +367,7 @@ def test_a_failed_dostep_closes_the_valve_is_counted_and_the_node_keeps_its_sche
         for i in range(ticks):
             plant.tick()
             if i % 20 == 0:
-                ctrl._take(ctrl.link.recv_latest())
+                ctrl.receive(ctrl.link.recv_latest())
                 ctrl.step()
         counters = driver.counters()
         assert counters["fmu_step_failures"] == ticks and counters["fmu_steps"] == 0
@@ -380,7 +380,7 @@ def test_a_failed_dostep_closes_the_valve_is_counted_and_the_node_keeps_its_sche
         assert driver.plant.fmu.getReal([vr_u]) == [0.0]  # the valve input: closed
         reading = driver.read(0, 0)
         assert reading.status & STATUS_DRIVER_FAULT and reading.position_m == pytest.approx(0.05)
-        assert ctrl._sample.status & STATUS_DRIVER_FAULT  # it travelled in the STATE frame
+        assert ctrl.sample.status & STATUS_DRIVER_FAULT  # it travelled in the STATE frame
     finally:
         plant.driver.close()
 

@@ -37,7 +37,7 @@ def run(plant: PlantNode, ctrl: ControllerNode | None, ticks: int, every: int = 
     for i in range(ticks):
         plant.tick()
         if ctrl is not None and i % every == 0:
-            ctrl._take(ctrl.link.recv_latest())
+            ctrl.receive(ctrl.link.recv_latest())
             ctrl.step()
 
 
@@ -214,8 +214,8 @@ def test_one_controller_drives_a_second_stands_by_and_takes_over_when_the_first_
             plant.tick()
             clock.advance(0.0005)
         sample = ctrl_link.recv_latest()
-        first._take(sample)
-        second._take(sample)
+        first.receive(sample)
+        second.receive(sample)
         first.step()
         second.step()
     assert second._standby and second.stats.standby == 4
@@ -231,7 +231,7 @@ def test_one_controller_drives_a_second_stands_by_and_takes_over_when_the_first_
             clock.advance(0.0005)
             if first_u is None and plant.owner == second.controller_id:
                 first_u = plant.valve
-        second._take(ctrl_link.recv_latest())
+        second.receive(ctrl_link.recv_latest())
         second.step()
     assert plant.stats.watchdog_trips == 1 and plant.stats.owners == 2
     assert plant.owner == second.controller_id and not second._standby
@@ -295,8 +295,8 @@ def test_a_custom_driver_runs_the_loop_and_absent_channels_travel_as_absent() ->
     ctrl = ControllerNode(session, c_link, ControllerConfig.load(None, overlap=0.0), clock)
     run(plant, ctrl, 2000 * 3)
     assert plant.driver.x > 0.1  # it followed the pulse up
-    assert ctrl._sample.velocity_m_s is None and ctrl._sample.load_pressure_pa is None
-    assert np.isfinite(ctrl._sample.position_m)
+    assert ctrl.sample.velocity_m_s is None and ctrl.sample.load_pressure_pa is None
+    assert np.isfinite(ctrl.sample.position_m)
 
 
 def test_session_start_hello_and_version_mismatch() -> None:
@@ -314,12 +314,12 @@ def test_session_start_hello_and_version_mismatch() -> None:
     ctrl_link.send(bytes(alien))
     plant.tick()
     assert plant.stats.rejected["version"] == 1 and plant.valve == 0.0
-    assert 9 in plant._versions_seen
+    assert 9 in plant.versions_seen
     # the controller stops with a clear error on a plant of another version
     bad_state = bytearray(wire.State(seq=1, stamp_ns=1, position_m=0.05).encode())
     bad_state[2] = 9
     with pytest.raises(ConfigError, match="v9"):
-        ctrl._take(bytes(bad_state))
+        ctrl.receive(bytes(bad_state))
 
 
 def test_the_controller_says_hello_on_every_connection_over_tcp() -> None:
