@@ -21,6 +21,7 @@ import math
 import random
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,7 @@ from hil.conformance.frames import (
 from hil.conformance.links import Arrival, KitError, Squatter, TcpRaw
 from hil.conformance.options import Options, open_raw
 from hil.conformance.report import Report
+from hil.conformance.run import KitRun, TargetGone
 from hil.plant.model import Cylinder
 from hil.plant.params import HydraulicParams
 from hil.protocol import wire
@@ -50,10 +52,6 @@ OTHER_U = -0.6        # the virtual owner's valve opening: beyond any overlap, a
 TRACK_TOL = 0.1       # |u - the valve opening reported| of a controller that tracks it
 BAD_EVERY_S = 0.04
 WINDOW_S = 0.3
-
-
-class TargetGone(Exception):
-    pass
 
 
 @dataclass
@@ -75,7 +73,7 @@ class SentState:
     x: float
 
 
-class ControllerRun:
+class ControllerRun(KitRun):
     def __init__(self, opts: Options, report: Report) -> None:
         self.o, self.r, self.key = opts, report, opts.key
         self.link = open_raw(opts, "plant")
@@ -224,27 +222,13 @@ class ControllerRun:
         ids = [c.controller_id for _, c in self.cmds]
         return max(set(ids), key=ids.count) if ids else 0
 
-    def run(self) -> None:
-        try:
-            self._connect()
-            for phase in (self._standby, self._watchdog, self._drive_and_abuse, self._hold,
-                          self._reconnect, self._version):
-                self.phase = phase.__name__.strip("_").replace("_", " ")
-                phase()
-        except TargetGone as e:
-            self.notes["gone"] = str(e)
-        finally:
-            for s in self.squatters:
-                s._close()
-            self.link.close()
-        self._judge()
+    def phases(self) -> tuple[Callable[[], None], ...]:
+        return (self._standby, self._watchdog, self._drive_and_abuse, self._hold,
+                self._reconnect, self._version)
 
     def _connect(self) -> None:
+        self._reach()
         o = self.o
-        if not self.link.reconnect(o.wait_s):
-            raise KitError(f"no {o.transport} target at {o.endpoint} within {o.wait_s:.0f} s"
-                           + (" (the kit listens: start the target with --connect)"
-                              if o.listen else ""))
         self.notes["start"] = time.monotonic_ns()
         if not self.run_for(min(o.wait_s, 8.0), until=lambda: len(self.cmds) >= 3):
             raise KitError(

@@ -36,16 +36,13 @@ from hil.conformance.frames import (
 from hil.conformance.links import Arrival, KitError, Squatter, TcpRaw
 from hil.conformance.options import Options, open_raw
 from hil.conformance.report import Report
+from hil.conformance.run import KitRun, TargetGone
 from hil.protocol import wire
 
 CMD_PERIOD_S = 0.01   # the kit's command period (the paper's controller)
 WINDOW_S = 0.3        # how long after a bad frame the valve is watched
 BAD_QUIET_S = 0.005  # 10 ticks of the 2 kHz plant, a tenth of the fastest watchdog
 BAD_EVERY_S = 0.04
-
-
-class TargetGone(Exception):
-    pass
 
 
 @dataclass
@@ -68,7 +65,7 @@ def _ids(n: int) -> list[int]:
     return list(ids)
 
 
-class PlantRun:
+class PlantRun(KitRun):
     def __init__(self, opts: Options, report: Report) -> None:
         self.o, self.r = opts, report
         self.key = opts.key
@@ -204,29 +201,16 @@ class PlantRun:
         return [s for _, s in self.states[i:j]]
 
     # -- the run -------------------------------------------------------------------------
-    def run(self) -> None:
-        try:
-            self._connect()
-            for phase in (self._watch, self._drive_and_abuse, self._watchdog, self._lapse,
-                          self._version, self._admission):
-                self.phase = phase.__name__.strip("_").replace("_", " ")
-                phase()
-            self.drive(None)
-        except TargetGone as e:
-            self.drive(None)
-            self.notes["gone"] = str(e)
-        finally:
-            for s in self.squatters:
-                s._close()
-            self.link.close()
-        self._judge()
+    def phases(self) -> tuple[Callable[[], None], ...]:
+        return (self._watch, self._drive_and_abuse, self._watchdog, self._lapse, self._version,
+                self._admission)
+
+    def _stop_driving(self) -> None:
+        self.drive(None)
 
     def _connect(self) -> None:
+        self._reach()
         o = self.o
-        if not self.link.reconnect(o.wait_s):
-            raise KitError(f"no {o.transport} target at {o.endpoint} within {o.wait_s:.0f} s"
-                           + (" (the kit listens: start the target with --connect)"
-                              if o.listen else ""))
         self.hello()
         if not self.pump(min(o.wait_s, 5.0), until=lambda: len(self.states) >= 20):
             raise KitError(
