@@ -14,6 +14,11 @@ what fails as `rejected`, and leaves the rest to a `hil.protocol.wire.Decoder`.
 
 A link is used from one thread (the node's loop). Peer loss never raises from `send` or
 `recv`: `connected` turns False and the counters say what happened.
+
+Two ways to receive: the owner pulls with `recv` / `recv_latest` (waiting on several links at
+once through `wait_fd`), or, on a back-end that receives on a thread of its own (`pushes`),
+it passes ``on_frame=`` and is handed every arrival on that thread (`recv` then raises). A
+relay between two links (`hil.link.relay`, what netem runs on) uses either.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from __future__ import annotations
 import threading
 from abc import ABC, abstractmethod
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar, Literal
 
@@ -32,6 +38,9 @@ Role = Literal["plant", "controller"]
 ROLES: tuple[str, ...] = ("plant", "controller")
 ENTRY_POINT_GROUP = "hil.transports"
 DEFAULT_PREFIX = "hil/session"
+
+#: `Link(on_frame=...)`: called with each well-framed arrival on the back-end's thread
+OnFrame = Callable[[bytes], None]
 
 
 @dataclass
@@ -82,6 +91,11 @@ class Link(ABC):
     role : {"plant", "controller"}
         Which end this is: the plant sends STATE and receives COMMAND, the controller the
         reverse. Back-ends use it to pick directions, keys and who listens.
+    on_frame : callable, optional
+        Only on a back-end that `pushes`: called with each well-framed arrival on the
+        back-end's receive thread instead of queueing it (`recv` and `recv_latest` then raise
+        `TransportError`). It must be quick and must not raise. Given to a back-end that
+        does not push, a `ConfigError`.
     """
 
     #: registry name of the back-end
@@ -91,6 +105,22 @@ class Link(ABC):
     #: False for a back-end whose peer lives in the caller's process (the loopback twin): it
     #: cannot run in a helper process (`hil.link.process`)
     crosses_processes: ClassVar[bool] = True
+    #: True if the back-end receives on a thread of its own and can hand each arrival to
+    #: ``on_frame`` there (no queue, no hand-off); False: the owner pulls with `recv`
+    pushes: ClassVar[bool] = False
+    #: True for a byte stream (tcp): frames arrive in the order sent (netem never releases a
+    #: frame before the one ahead of it, its order "auto" is fifo), and frames sent together
+    #: go out in one write (`send_many`)
+    stream: ClassVar[bool] = False
+    #: the port the plant listens on by default (None: the back-end has no ports); netem
+    #: listens on the next one
+    default_port: ClassVar[int | None] = None
+
+    @classmethod
+    def endpoint(cls, host: str, port: int) -> str:
+        """This back-end's spelling of an endpoint at `host`:`port` (``HOST:PORT``; zenoh:
+        ``tcp/HOST:PORT``), for `hil lab` and netem's defaults."""
+        return f"{host}:{port}"
 
     @classmethod
     def session_options(cls, link: dict[str, Any]) -> dict[str, Any]:
@@ -98,9 +128,14 @@ class Link(ABC):
         keys, e.g. zenoh's `zenoh_mode`); none by default."""
         return {}
 
-    def __init__(self, role: str):
+    def __init__(self, role: str, *, on_frame: OnFrame | None = None):
         if role not in ROLES:
             raise ConfigError(f"role {role!r} is not one of {ROLES}")
+        if on_frame is not None and not self.pushes:
+            raise ConfigError(f"{self.name} link has no receive thread of its own to call "
+                              f"on_frame on: pull its frames with recv")
+        #: the arrival callback (`pushes` back-ends only), or None: frames wait for `recv`
+        self.on_frame: OnFrame | None = on_frame
         self.role: str = role
         self.counters = LinkCounters()
         self._closed = False
@@ -111,12 +146,14 @@ class Link(ABC):
     # --- what a back-end implements -------------------------------------------------------
 
     @abstractmethod
-    def send(self, frame: bytes) -> None:
+    def send(self, frame: bytes) -> bool | None:
         """Send one frame (a complete wire frame, as `hil.protocol.wire` encodes it).
 
-        Never blocks for long and never raises for a missing peer: the frame is then
-        counted as `dropped`. Raises `FrameError` for bytes that are not one frame (a
-        programming error) and `TransportError` after `close`.
+        Returns True when the frame was handed to the network, False when it was not (it is
+        then counted as `dropped`); a back-end that cannot tell returns None, read as
+        delivered. Never blocks for long and never raises for a missing peer. Raises
+        `FrameError` for bytes that are not one frame (a programming error) and
+        `TransportError` after `close`.
         """
 
     @abstractmethod
@@ -152,12 +189,23 @@ class Link(ABC):
         session). A back-end with a single peer slot uses it to tell a working peer from one
         that only holds the slot (tcp: `idle_s`); the others ignore it."""
 
+    def send_many(self, frames: Sequence[bytes]) -> int:
+        """Send several frames back to back (a train); returns how many were handed to the
+        network. This default sends them one by one; a byte stream writes them at once."""
+        return sum(1 for frame in frames if self.send(frame) is not False)
+
+    def wait_fd(self) -> int | None:
+        """A file descriptor that turns readable when `recv(0)` has something to do (a frame,
+        a connection), for an owner that waits on several links at once with `select`/`poll`
+        (python-can's `fileno`); None when the back-end has none (the owner then polls)."""
+        return None
+
     def recv(self, timeout_s: float | None = None) -> bytes | None:
         """Return the next frame in arrival order, or None if none came within `timeout_s`.
 
         `timeout_s` None waits forever, 0 only polls.
         """
-        self._check_open()
+        self._check_pull()
         if timeout_s is not None and timeout_s < 0:
             raise ValueError(f"timeout_s={timeout_s} is negative")
         return self._recv(timeout_s)
@@ -165,7 +213,7 @@ class Link(ABC):
     def recv_latest(self) -> bytes | None:
         """Return the newest pending frame without waiting, discarding (and counting) older
         ones; None if nothing is pending. What a loop that acts on the newest sample calls."""
-        self._check_open()
+        self._check_pull()
         newest = self._recv(0.0)
         if newest is None:
             return None
@@ -199,6 +247,12 @@ class Link(ABC):
         if self._closed:
             raise TransportError(f"{self.name} link ({self.role}) is closed")
 
+    def _check_pull(self) -> None:
+        self._check_open()
+        if self.on_frame is not None:
+            raise TransportError(f"{self.name} link ({self.role}) hands its frames to on_frame: "
+                                 f"recv has nothing to return")
+
     def _check_outgoing(self, frame: bytes) -> None:
         self._check_open()
         wire.check_framing(frame)
@@ -209,22 +263,29 @@ class Inbox:
 
     `put` is called from whichever thread delivers (the loopback peer, a plug-in's receive
     thread or callback); `get` from the link's owner. When full, the oldest frame makes room
-    and is counted as discarded: capacity 1 is "newest sample only".
+    and is counted as discarded: capacity 1 is "newest sample only". With `on_frame`, a frame
+    is handed to it on the delivering thread instead of being queued (`Link(on_frame=)`).
     """
 
-    def __init__(self, capacity: int, counters: LinkCounters):
+    def __init__(self, capacity: int, counters: LinkCounters,
+                 on_frame: OnFrame | None = None):
         if capacity < 1:
             raise ConfigError(f"receive queue capacity {capacity} must be >= 1")
         self._q: deque[bytes] = deque()
         self._capacity = capacity
         self._cond = threading.Condition(threading.Lock())
         self._counters = counters
+        self._on_frame = on_frame
 
     def put(self, frame: bytes) -> None:
         try:
             wire.check_framing(frame)
         except FrameError:
             self._counters.rejected += 1
+            return
+        if self._on_frame is not None:
+            self._counters.received += 1
+            self._on_frame(frame)
             return
         with self._cond:
             self._counters.received += 1
@@ -306,6 +367,9 @@ def open_link(name: str, role: str, *, listen: str | list[str] | None = None,
     cls = get_link_class(name)
     if role not in ROLES:
         raise ConfigError(f"role {role!r} is not one of {ROLES}")
+    if options.get("on_frame") is not None and not cls.pushes:
+        raise ConfigError(f"{name} link has no receive thread of its own to call on_frame on: "
+                          f"pull its frames with recv")
     try:
         return cls(role, listen=listen, connect=connect, **options)
     except TypeError as e:

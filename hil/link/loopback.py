@@ -11,7 +11,7 @@ import threading
 from typing import Any, ClassVar
 
 from hil.core.errors import ConfigError, TransportError
-from hil.link.base import Inbox, Link
+from hil.link.base import Inbox, Link, OnFrame
 
 _channels: dict[str, dict[str, LoopbackLink]] = {}
 _lock = threading.Lock()
@@ -27,21 +27,24 @@ class LoopbackLink(Link):
         The channel name (either; they mean the same here). Default "default".
     queue_size : int
         Receive queue capacity (1: newest frame only). Default 65536.
+    on_frame : callable, optional
+        Called with each frame on the sending thread instead of queueing it (`Link`).
     """
 
     name: ClassVar[str] = "loopback"
     crosses_processes: ClassVar[bool] = False
+    pushes: ClassVar[bool] = True  # the peer's `send` is the receive thread
 
     def __init__(self, role: str, *, listen: str | None = None, connect: str | None = None,
-                 queue_size: int = 65536, **options: Any):
+                 queue_size: int = 65536, on_frame: OnFrame | None = None, **options: Any):
         if options:
             raise ConfigError(f"loopback link: unknown option(s) {sorted(options)}")
-        super().__init__(role)
+        super().__init__(role, on_frame=on_frame)
         if listen and connect and listen != connect:
             raise ConfigError(f"loopback link: listen={listen!r} and connect={connect!r} name "
                               f"two channels")
         self.channel = listen or connect or "default"
-        self._inbox = Inbox(queue_size, self.counters)
+        self._inbox = Inbox(queue_size, self.counters, on_frame)
         self._ever_connected = False
         with _lock:
             ends = _channels.setdefault(self.channel, {})
@@ -68,14 +71,15 @@ class LoopbackLink(Link):
     def connected(self) -> bool:
         return not self._closed and self._peer_locked() is not None
 
-    def send(self, frame: bytes) -> None:
+    def send(self, frame: bytes) -> bool:
         self._check_outgoing(frame)
         peer = self._peer_locked()
         if peer is None:
             self.counters.dropped += 1
-            return
-        peer._inbox.put(bytes(frame))
+            return False
         self.counters.sent += 1
+        peer._inbox.put(bytes(frame))
+        return True
 
     def inject(self, data: bytes) -> None:
         """Deliver raw bytes to this link as if the peer had sent them (tests: garbage)."""

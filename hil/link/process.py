@@ -213,16 +213,17 @@ def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
     import threading
 
     from hil.core.rt import configure_realtime
-    from hil.link.base import open_link
+    from hil.link.base import get_link_class, open_link
 
     configure_realtime(switch_interval_s=None)  # 1 ns timer slack: the poll wakes on time
     rf = RingFile.attach(ring_path)
     caller, w = rf.writer_pid, rf.words
     out, inbound = FrameReader(rf, _OUT), FrameWriter(rf, _IN)
     options = dict(spec["options"])
-    if spec["inner"] == "zenoh":
-        # Inbound frames go into the ring on zenoh's thread as they arrive, so that the loop
-        # below need not poll for them (locked: zenoh may call back from more than one thread).
+    if get_link_class(spec["inner"]).pushes:
+        # Inbound frames go into the ring on the back-end's thread as they arrive, so that
+        # the loop below need not poll for them (locked: zenoh may call back from more than
+        # one thread).
         pushed = threading.Lock()
 
         def into_ring(frame: bytes) -> None:
@@ -268,13 +269,16 @@ def serve(ring_path: str, control_fd: int, spec: dict[str, Any]) -> int:
             if int(w[rf.user(_U_VOUCH)]) != vouched:
                 vouched = int(w[rf.user(_U_VOUCH)])
                 link.vouch()
-            # Wait up to poll_s for an inbound frame (a socket's select; for zenoh, whose
+            # Wait up to poll_s for an inbound frame (a socket's select; for a back-end whose
             # frames arrive above, a sleep): inbound frames reach the ring at once, outbound
             # ones wait at most poll_s.
-            frame = link.recv(poll_s)
-            while frame is not None:
-                inbound.write(frame)
-                frame = link.recv(0)
+            if link.on_frame is not None:
+                time.sleep(poll_s)
+            else:
+                frame = link.recv(poll_s)
+                while frame is not None:
+                    inbound.write(frame)
+                    frame = link.recv(0)
             w[rf.user(_U_PEERS)] = link.peers  # at once: the caller's new-peer rule reads it
             now = time.monotonic()
             if now >= next_check:  # the slow things, 20 times a second

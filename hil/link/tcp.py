@@ -25,6 +25,9 @@ with one `poll`, in the caller's thread, so a frame reaches the caller with no t
   rest of the frame is kept and goes out before anything else (a frame is never cut), new
   frames are dropped meanwhile (counted), and a peer that has not taken that rest within
   `send_timeout_s` (it stopped reading) is dropped.
+- `send_many` writes a train of frames with one system call, as a real link carries them
+  back to back (netem releases the frames due at once this way).
+- `wait_fd` is the link's epoll descriptor: a relay waits on two links at once with it.
 - While a client is connected the listener is looked at every `accept_interval_s` only, and
   refusals are logged at the 1st, 2nd, 4th, ... time: a flood of connections costs the loop a
   bounded share, not an accept, a close and a log line each.
@@ -38,6 +41,7 @@ import select
 import socket
 import time
 from collections import deque
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 from hil.core.errors import ConfigError, FrameError, TransportError
@@ -48,8 +52,9 @@ log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "127.0.0.1:7600"
 _READ_SIZE = 65536
-_POLL_IN = select.POLLIN | select.POLLPRI
-_POLL_BAD = select.POLLERR | select.POLLHUP | select.POLLNVAL
+_POLL_IN = select.EPOLLIN | select.EPOLLPRI
+_POLL_OUT = select.EPOLLOUT
+_POLL_BAD = select.EPOLLERR | select.EPOLLHUP
 
 
 def _resolve(endpoint: str, *, passive: bool) -> tuple[int, tuple]:
@@ -101,6 +106,8 @@ class TcpLink(Link):
     """
 
     name: ClassVar[str] = "tcp"
+    stream: ClassVar[bool] = True
+    default_port: ClassVar[int | None] = 7600
 
     def __init__(self, role: str, *, listen: str | None = None, connect: str | None = None,
                  backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
@@ -164,7 +171,7 @@ class TcpLink(Link):
         self._ready: deque[bytes] = deque()
         self._in_garbage = False
         self.rejected_bytes = 0
-        self._poll = select.poll()
+        self._poll = select.epoll()
         self._polled: dict[int, socket.socket] = {}
 
         self._listener: socket.socket | None = None
@@ -216,27 +223,42 @@ class TcpLink(Link):
         if self._sock is not None:
             self._lost(reason)
 
-    def send(self, frame: bytes) -> None:
+    def wait_fd(self) -> int | None:
+        return self._poll.fileno()
+
+    def send(self, frame: bytes) -> bool:
         self._check_outgoing(frame)
+        return self._write(frame, 1) == 1
+
+    def send_many(self, frames: Sequence[bytes]) -> int:
+        for frame in frames:
+            self._check_outgoing(frame)
+        if len(frames) == 1:
+            return self._write(frames[0], 1)
+        return self._write(b"".join(frames), len(frames))
+
+    def _write(self, data: bytes, n_frames: int) -> int:
+        """Write `n_frames` whole frames in `data` at once; how many went (all or none)."""
         if self._sock is None:
             self._service(0.0)
             if self._sock is None:
-                self.counters.dropped += 1
-                return
+                self.counters.dropped += n_frames
+                return 0
         if self._out and not self._flush():
-            self.counters.dropped += 1  # the peer is behind: this frame waits for nobody
-            return
+            self.counters.dropped += n_frames  # the peer is behind: these wait for nobody
+            return 0
         try:
-            n = self._sock.send(frame)
+            n = self._sock.send(data)
         except BlockingIOError:
             n = 0
         except OSError as e:
             self._lost(f"send failed: {e}")
-            self.counters.dropped += 1
-            return
-        if n < len(frame):
-            self._out, self._out_since = frame[n:], time.monotonic()
-        self.counters.sent += 1
+            self.counters.dropped += n_frames
+            return 0
+        if n < len(data):
+            self._out, self._out_since = data[n:], time.monotonic()
+        self.counters.sent += n_frames
+        return n_frames
 
     def _flush(self) -> bool:
         """Send the held rest of a frame; True when it has all gone."""
@@ -363,9 +385,11 @@ class TcpLink(Link):
         if self._pending is not None:
             left = self._pending_deadline - time.monotonic()
             wait_s = left if wait_s is None else min(wait_s, left)
-        timeout_ms = None if wait_s is None else max(0, int(wait_s * 1000 + 0.999))
+        # epoll's timeout is in seconds, but the kernel rounds it up to whole milliseconds
+        # as poll did: 0 polls, None waits forever
+        timeout = -1 if wait_s is None else max(0.0, wait_s)
         try:
-            events = self._poll.poll(timeout_ms)
+            events = self._poll.poll(timeout)
         except InterruptedError:
             return
         for fd, ev in events:
@@ -535,7 +559,7 @@ class TcpLink(Link):
         if err in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EAGAIN):
             self._pending = sock
             self._pending_deadline = time.monotonic() + self._connect_timeout
-            self._watch(sock, select.POLLOUT)
+            self._watch(sock, _POLL_OUT)
         else:
             sock.close()
             self._schedule_retry(f"connect to {self.endpoint} failed: {errno.errorcode.get(err)}")
@@ -585,6 +609,7 @@ class TcpLink(Link):
                 self._unwatch(sock)
                 sock.close()
         self._sock = self._pending = self._listener = None
+        self._poll.close()
 
 
 class _Candidate:

@@ -28,13 +28,12 @@ import re
 import threading
 import time
 import weakref
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 import zenoh
 
 from hil.core.errors import ConfigError, FrameError, TransportError
-from hil.link.base import DEFAULT_PREFIX, Link
+from hil.link.base import DEFAULT_PREFIX, Link, OnFrame
 from hil.protocol import wire
 
 log = logging.getLogger(__name__)
@@ -140,12 +139,18 @@ class ZenohLink(Link):
     config : str, optional
         A zenoh JSON5 configuration file to start from; the settings above override it.
     on_frame : callable, optional
-        Called with each well-framed arrival on zenoh's thread instead of queueing it (`recv`
-        then returns nothing): for a relay that must not wait for a thread hand-off (netem).
+        Called with each well-framed arrival on zenoh's thread instead of queueing it (`Link`;
+        `recv` then raises): for a relay that must not wait for a thread hand-off (netem).
         It must be quick and must not raise.
     """
 
     name: ClassVar[str] = "zenoh"
+    pushes: ClassVar[bool] = True
+    default_port: ClassVar[int | None] = 7447
+
+    @classmethod
+    def endpoint(cls, host: str, port: int) -> str:
+        return f"tcp/{host}:{port}"
 
     @classmethod
     def session_options(cls, link: dict[str, Any]) -> dict[str, Any]:
@@ -157,11 +162,11 @@ class ZenohLink(Link):
                  connect: str | list[str] | None = None, mode: str = "peer",
                  prefix: str = DEFAULT_PREFIX, newest_only: bool = False,
                  queue_size: int = 4096, congestion_control: str = "drop",
-                 config: str | None = None, on_frame: Callable[[bytes], None] | None = None,
+                 config: str | None = None, on_frame: OnFrame | None = None,
                  **options: Any):
         if options:
             raise ConfigError(f"zenoh link: unknown option(s) {sorted(options)}")
-        super().__init__(role)
+        super().__init__(role, on_frame=on_frame)
         if congestion_control not in ("drop", "block"):
             raise ConfigError(f"zenoh congestion_control {congestion_control!r} is not 'drop' "
                               f"or 'block'")
@@ -230,7 +235,6 @@ class ZenohLink(Link):
                 congestion_control=getattr(zenoh.CongestionControl, congestion_control.upper()),
                 priority=zenoh.Priority.REAL_TIME, express=True,
                 reliability=zenoh.Reliability.RELIABLE)
-            self._on_frame = on_frame
             handler = zenoh.handlers.RingChannel(self._capacity) if on_frame is None else \
                 zenoh.handlers.Callback(self._deliver)
             self._sub = self._session.declare_subscriber(self.in_key, handler)
@@ -265,15 +269,16 @@ class ZenohLink(Link):
         except Exception:  # session already gone
             return False
 
-    def send(self, frame: bytes) -> None:
+    def send(self, frame: bytes) -> bool:
         self._check_outgoing(frame)
         try:
             self._pub.put(frame)
         except Exception as e:  # zenoh raises ZError when the session is closing
             log.info("zenoh %s link: put failed: %s", self.role, e)
             self.counters.dropped += 1
-            return
+            return False
         self.counters.sent += 1
+        return True
 
     def _take(self, sample: Any) -> bytes | None:
         """The frame in `sample`, or None for a wake-up or a rejected sample."""
@@ -291,8 +296,8 @@ class ZenohLink(Link):
     def _deliver(self, sample: Any) -> None:
         """`on_frame` mode: hand each frame over on zenoh's thread."""
         frame = self._take(sample)
-        if frame is not None and self._on_frame is not None:
-            self._on_frame(frame)
+        if frame is not None and self.on_frame is not None:
+            self.on_frame(frame)
 
     def _newest(self, frame: bytes) -> bytes:
         """With newest_only, skip to the newest frame already queued (counting the rest)."""
@@ -305,10 +310,6 @@ class ZenohLink(Link):
         return frame
 
     def _recv(self, timeout_s: float | None) -> bytes | None:
-        if self._on_frame is not None:  # every frame went to on_frame
-            if timeout_s:
-                time.sleep(timeout_s)
-            return None
         sub = self._sub
         self._drain_matching()
         while (sample := sub.try_recv()) is not None:
