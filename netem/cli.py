@@ -1,9 +1,11 @@
 """`hil netem` / `python -m netem`: the latency shim between plant and controller.
 
-TCP: listens for the controller on --listen, connects to the plant at --connect, and delays
-each frame on its own (in order). zenoh: bridges {plant-prefix}/state to
-{controller-prefix}/state and {controller-prefix}/command to {plant-prefix}/command, each
-sample delayed on its own. The round-trip model is applied as --split says (docs/netem.md).
+netem is a relay between two links of the session's transport (`hil.link.relay.Relay`, any
+transport of the registry, plug-ins included): one connects to the plant at --connect, the
+other listens for the controller on --listen, and each frame is delayed on its own (on a
+byte stream such as TCP, in order). On a transport with key prefixes (zenoh) the plant side
+uses --plant-prefix and the controller side --controller-prefix. The round-trip model is
+applied as --split says (docs/netem.md).
 
 Also: `--export-tc FILE` writes the model as a Linux tc netem table and exits;
 `--send-control EP JSON` sends one request to a running shim's --control interface.
@@ -31,8 +33,6 @@ from hil.session.keys import node_key
 
 log = logging.getLogger("netem")
 
-DEFAULT_TCP = ("127.0.0.1:7601", "127.0.0.1:7600")  # listen, connect
-DEFAULT_ZENOH = ("tcp/127.0.0.1:7448", "tcp/127.0.0.1:7447")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,8 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--delay", help="round-trip delay model spec (default: the paper's gamma, "
                                    "docs/delay-models.md)")
     p.add_argument("--loss", help="loss model: none, bernoulli:p=P, gilbert:p=P,r=R[,h=H][,k=K]")
-    p.add_argument("--order", help="auto (fifo on tcp, independent on zenoh), independent, "
-                                   "ar1[:tau=S], hold[:tau=S], fifo")
+    p.add_argument("--order", help="auto (fifo on a byte stream such as tcp, independent on "
+                                   "zenoh), independent, ar1[:tau=S], hold[:tau=S], fifo")
     p.add_argument("--split", help="rtt (default: the whole round trip on the downlink, "
                                    "against the echoed sample's stamp) or the uplink fraction "
                                    "0..1 of a per-direction split")
@@ -49,9 +49,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="rtt mode: release this many seconds early, or auto (default): "
                         "measured from the STATEs, the latency from a release to the plant's "
                         "reading of the command (starting at half the plant tick)")
-    p.add_argument("--plant-prefix", help="zenoh key prefix of the plant (default: --prefix)")
+    p.add_argument("--plant-prefix", help="key prefix of the plant, on a transport with "
+                                          "prefixes (zenoh; default: --prefix)")
     p.add_argument("--controller-prefix",
-                   help="zenoh key prefix the controller uses (default: PREFIX/netem)")
+                   help="key prefix the controller uses (default: PREFIX/netem)")
     p.add_argument("--control", metavar="EP",
                    help="serve the control interface on this localhost HOST:PORT")
     p.add_argument("--rt-priority", type=int,
@@ -138,14 +139,46 @@ def run(args: argparse.Namespace) -> int:
     return serve(session, args, stop)
 
 
+def link_sides(session: Any, args: argparse.Namespace) -> tuple[dict[str, Any],
+                                                                 dict[str, Any]]:
+    """`open_link` options of the side facing the plant and of the side facing the
+    controller: the session's [link] options for its transport, netem's endpoints (defaults:
+    the transport's port and the next one), and on a transport with key prefixes one each."""
+    from hil.link import get_link_class
+    from hil.session.config import link_options
+
+    transport = session["link.transport"]
+    cls = get_link_class(transport)
+    listen, connect = session["netem.listen"], session["netem.connect"]
+    if cls.default_port is not None:
+        listen = listen or cls.endpoint("127.0.0.1", cls.default_port + 1)
+        connect = connect or cls.endpoint("127.0.0.1", cls.default_port)
+    if not listen or not connect:
+        raise ConfigError(f"netem over {transport!r} needs --listen and --connect (the "
+                          f"transport has no default port)")
+    options = link_options(session)
+    plant_side = options | {"connect": connect}
+    controller_side = options | {"listen": listen}
+    if "prefix" in options:
+        prefix = session["link.prefix"]
+        plant_side["prefix"] = args.plant_prefix or prefix
+        controller_side["prefix"] = args.controller_prefix or f"{prefix}/netem"
+        if plant_side["prefix"] == controller_side["prefix"]:
+            raise ConfigError(f"netem: the plant and controller prefixes must differ (both "
+                              f"{plant_side['prefix']!r}), or the two sides would talk past "
+                              f"the shim")
+    return plant_side, controller_side
+
+
 def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
     from hil.channel.delay import parse_split
+    from hil.link import get_link_class
+    from hil.link.relay import Relay
     from netem.core import NetemCore
     from netem.scheduler import Shaper
 
     transport = session["link.transport"]
-    if transport not in ("tcp", "zenoh"):
-        raise ConfigError(f"netem runs over tcp or zenoh, not {transport!r}")
+    cls = get_link_class(transport)
     tick = session["plant.tick_s"]
     split = parse_split(session["netem.split"])
     clock = SystemClock()
@@ -155,12 +188,12 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
     except ValueError:
         raise ConfigError(f"--lead {args.lead!r}: give seconds (e.g. 0.00025) or auto") \
             from None
+    plant_side, controller_side = link_sides(session, args)
     # The processes follow the frames' own times: nothing about the controller is needed.
     shaper = Shaper(session["netem.delay"], session["netem.loss"], session["netem.order"],
-                    split, keeps_order=transport == "tcp", seed=session["session.seed"],
+                    split, keeps_order=cls.stream, seed=session["session.seed"],
                     lead_s=tick / 2 if auto_lead else lead, adapt_lead=auto_lead)
-    default_listen, default_connect = DEFAULT_TCP if transport == "tcp" else DEFAULT_ZENOH
-    listen = session["netem.listen"] or default_listen
+    listen, connect = controller_side["listen"], plant_side["connect"]
     key = node_key(session, "netem", listen)
     recorder = None
     if args.record:
@@ -173,27 +206,17 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
                                    capacities={"/netem/delay": 32768, "/events": 1024}).start()
         recorder.add_metadata("session", session.to_dict())
     core = NetemCore(shaper, clock=clock, recorder=recorder, key=key)
-    connect = session["netem.connect"] or default_connect
     spin = int(args.spin_us * 1e3)
     control = None
-    shim: Any = None
+    relay: Any = None
     try:
-        if transport == "tcp":
-            from netem.tcp_proxy import TcpProxy
-
-            shim = TcpProxy(core, listen, connect, spin_ns=spin)
-        else:
-            from netem.zenoh_bridge import ZenohBridge
-
-            prefix = session["link.prefix"]
-            shim = ZenohBridge(core, listen, connect, spin_ns=spin,
-                               plant_prefix=args.plant_prefix or prefix,
-                               controller_prefix=args.controller_prefix or f"{prefix}/netem")
+        relay = Relay(core, transport, plant_side=plant_side, controller_side=controller_side,
+                      spin_ns=spin)
         if args.control:
             from netem.control import ControlServer
 
             control = ControlServer(core, args.control).start()
-        stop.attach(shim.stop)
+        stop.attach(relay.stop)
         priority = session["netem.rt_priority"]
         rt = configure_realtime(priority=priority, switch_interval_s=0.0002)
         if priority > 0:
@@ -208,12 +231,12 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
         # a full collection does not scan numpy's, scipy's and zenoh's objects (tens of ms).
         gc.collect()
         gc.freeze()
-        shim.run(run_duration(session, args), on_status=status_sink(args))
+        relay.run(run_duration(session, args), on_status=status_sink(args))
     finally:
         if control is not None:
             control.close()
-        if shim is not None:
-            shim.close()
+        if relay is not None:
+            relay.close()
         if recorder is not None:
             recorder.close()
     _print({"node": "netem", "final": core.summary()})

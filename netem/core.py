@@ -1,8 +1,8 @@
 """The transport-independent part of the shim: shaper + release queue + counters + recording.
 
-A transport (tcp_proxy, zenoh_bridge) calls `on_frame` for each frame that arrives and
-`release_due(send)` when the first queued frame is due (`stream=True` on TCP: a train of
-frames leaves in one send); `NetemCore` decides, queues, counts
+The relay between two links (`hil.link.relay.Relay`, any transport) calls `on_frame` for each
+frame that arrives and `release_due(send)` when the first queued frame is due (`stream=True`
+on a byte stream: a train of frames leaves in one send); `NetemCore` decides, queues, counts
 and records every frame on ``/netem/delay`` (forwarded or dropped) and every configuration
 change on ``/events`` (kind ``config_change``).
 """
@@ -13,7 +13,6 @@ import json
 import logging
 import math
 import threading
-import time
 from collections.abc import Callable
 from itertools import groupby
 from typing import Any
@@ -26,17 +25,10 @@ from netem.scheduler import DIRECTIONS, Decision, ReleaseQueue, Shaper
 
 log = logging.getLogger("netem")
 
-Send = Callable[[str, bytes], bool]
+#: ``send(direction, frame) -> delivered``; with ``stream=True`` the second argument is the
+#: list of frames of one train
+Send = Callable[[str, Any], bool]
 CONTROL_KEYS = ("delay", "loss", "order", "split", "partition_s", "get")
-
-
-def wait_until_wall(clock: Clock, t_ns: int, spin_ns: int) -> None:
-    """Sleep until `spin_ns` before `t_ns` (wall ns), then spin, yielding the GIL."""
-    remaining = t_ns - clock.wall_ns()
-    if remaining > spin_ns:
-        time.sleep((remaining - spin_ns) / 1e9)
-    while clock.wall_ns() < t_ns:
-        time.sleep(0)
 
 
 class NetemCore:
@@ -104,9 +96,9 @@ class NetemCore:
         Every frame of the batch goes out before any is counted or recorded, so the last
         frame of a train (a fifo process releases the commands a long draw held back all
         at once) does not wait for the bookkeeping of those ahead of it. On a byte stream
-        (`stream`, TCP) the frames of one direction leave in one `send`, as a real link
-        carries a train back to back: per-frame sends made the 8th frame of a train leave
-        120 µs late at the median."""
+        (`stream`, TCP) the frames of one direction leave in one `send(direction, frames)`
+        (a list; `hil.link.Link.send_many`), as a real link carries a train back to back:
+        per-frame sends made the 8th frame of a train leave 120 µs late at the median."""
         wall = self.clock.wall_ns
         items = self.queue.pop_due(wall())
         if not items:
@@ -115,7 +107,7 @@ class NetemCore:
         if stream:
             for direction, run in groupby(items, key=lambda item: item[0].direction):
                 train = list(run)
-                ok = send(direction, b"".join(frame for _, frame in train))
+                ok = send(direction, [frame for _, frame in train])
                 t = wall()
                 done.extend((d, t, ok) for d, _ in train)
         else:

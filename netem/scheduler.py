@@ -56,11 +56,11 @@ from hil.channel.delay import (
     resolve_order,
 )
 from hil.core.errors import ConfigError, FrameError
+from hil.link.relay import DOWNLINK, UPLINK  # the relay names the directions
 from hil.protocol import wire
 
 log = logging.getLogger("netem")
 
-UPLINK, DOWNLINK = "uplink", "downlink"
 DIRECTIONS = (UPLINK, DOWNLINK)
 _SEQ = struct.Struct("<I")
 _OFFSET = {name: off for off, _, _, name in wire.layout(wire.FrameType.STATE)}

@@ -1,5 +1,6 @@
-"""The netem shim: shaper decisions (fake times, deterministic), the TCP proxy and the zenoh
-bridge over real sockets, loss, partitions, the control interface, the CLI and the tc export."""
+"""The netem shim: shaper decisions (fake times, deterministic), the relay over TCP and zenoh
+on real sockets, loss, partitions, the control interface, the CLI and the tc export (the relay
+over the loopback twin and a plug-in: tests/test_relay.py)."""
 
 from __future__ import annotations
 
@@ -22,13 +23,13 @@ from hil.channel.delay import DEFAULT_DELAY_SPEC, netem_table, parse_delay, pars
 from hil.core.clock import FakeClock
 from hil.core.errors import ConfigError
 from hil.link import free_tcp_port, open_link
+from hil.link.relay import Relay
 from hil.protocol import wire
 from hil.recording import Recorder
 from hil.recording.read import read_tables
 from netem.control import ControlServer, send_control
 from netem.core import NetemCore
 from netem.scheduler import DOWNLINK, UPLINK, Shaper
-from netem.tcp_proxy import TcpProxy, cut_frames
 
 MODEL = parse_delay(DEFAULT_DELAY_SPEC)
 T0 = 1_700_000_000_000_000_000  # a wall-clock epoch for fake times
@@ -303,39 +304,47 @@ def test_partition_drops_everything_for_its_duration() -> None:
 
 # -- framing ------------------------------------------------------------------------------------
 
-def test_cut_frames_reassembles_and_skips_garbage() -> None:
+def test_tcp_framing_reassembles_and_skips_garbage() -> None:
+    """(Was TcpProxy's `cut_frames`: the deframing now lives in `hil.link.tcp` only.)"""
     frames = [state(1), command(2), state(3)]
     stream = b"xyz" + frames[0] + b"HLgarbage!" + frames[1] + frames[2]
-    buf = bytearray()
-    out: list[bytes] = []
-    garbage = 0
-    for i in range(0, len(stream), 7):  # arbitrary read boundaries
-        buf += stream[i:i + 7]
-        got, g = cut_frames(buf)
-        out += got
-        garbage += g
-    assert out == frames and garbage >= 2 and not buf
+    with open_link("tcp", "plant", listen="127.0.0.1:0") as link, \
+            socket.create_connection(("127.0.0.1",
+                                      int(link.local_endpoint.rsplit(":")[1]))) as s:
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        out: list[bytes] = []
+        for i in range(0, len(stream), 7):  # arbitrary read boundaries
+            s.sendall(stream[i:i + 7])
+            time.sleep(0.001)
+            while (f := link.recv(0.005)) is not None:
+                out.append(f)
+        deadline = time.monotonic() + 5
+        while len(out) < 3 and time.monotonic() < deadline:
+            if (f := link.recv(0.01)) is not None:
+                out.append(f)
+        assert out == frames and link.counters.rejected >= 2
 
 
-# -- the TCP proxy over real sockets ---------------------------------------------------------------
+# -- the relay over TCP, real sockets ------------------------------------------------------------
 
 @pytest.fixture
 def tcp_shim(request) -> Iterator[tuple]:
     shaper = request.param if hasattr(request, "param") else Shaper("const:0", keeps_order=True)
     core = NetemCore(shaper)
     plant = open_link("tcp", "plant", listen="127.0.0.1:0")
-    proxy = TcpProxy(core, "127.0.0.1:0", plant.local_endpoint)
-    thread = threading.Thread(target=proxy.run, daemon=True)
+    relay = Relay(core, "tcp", plant_side={"connect": plant.local_endpoint},
+                  controller_side={"listen": "127.0.0.1:0"})
+    thread = threading.Thread(target=relay.run, daemon=True)
     thread.start()
-    ctrl = open_link("tcp", "controller", connect=proxy.local_endpoint)
+    ctrl = open_link("tcp", "controller", connect=relay.controller_side.local_endpoint)
     deadline = time.monotonic() + 10
-    while not (plant.connected and ctrl.connected and proxy.plant_connected
-               and proxy.controller_connected) and time.monotonic() < deadline:
+    while not (plant.connected and ctrl.connected and relay.plant_connected
+               and relay.controller_connected) and time.monotonic() < deadline:
         plant.recv(0.01)
         ctrl.recv(0.01)
     assert plant.connected and ctrl.connected
-    yield plant, ctrl, proxy, core
-    proxy.stop()
+    yield plant, ctrl, relay, core
+    relay.stop()
     thread.join(5)
     plant.close()
     ctrl.close()
@@ -431,14 +440,15 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
     ctrl.send(command(1))
     assert [f for f, _ in _collect(plant, 1)] == [command(1)]
     assert core.counters["rejected"] >= 1
-    with socket.create_connection(("127.0.0.1", int(proxy.local_endpoint.rsplit(":")[1]))) as s:
+    endpoint = proxy.controller_side.local_endpoint
+    with socket.create_connection(("127.0.0.1", int(endpoint.rsplit(":")[1]))) as s:
         s.settimeout(2)
         assert s.recv(10) == b""  # a second controller is refused while one is connected
     ctrl.close()  # the controller goes; the next one is accepted
-    again = open_link("tcp", "controller", connect=proxy.local_endpoint)
+    again = open_link("tcp", "controller", connect=proxy.controller_side.local_endpoint)
     try:
         deadline = time.monotonic() + 10
-        while proxy.connections["controller"] < 2 and time.monotonic() < deadline:
+        while proxy.controller_side.peers < 2 and time.monotonic() < deadline:
             again.recv(0.01)
         plant.send(state(5))
         assert [f for f, _ in _collect(again, 1)] == [state(5)]
@@ -460,14 +470,14 @@ def test_with_the_session_key_forged_frames_go_no_further_than_the_shim() -> Non
 
 def test_tcp_a_silent_controller_is_replaced_by_the_next_one(tcp_shim) -> None:
     plant, ctrl, proxy, core = tcp_shim
-    proxy._idle_s = 0.2  # the shim's default is 1 s
+    proxy.controller_side._idle_s = 0.2  # the shim's default is 1 s
     time.sleep(0.3)  # ctrl sends nothing: it only holds the slot
-    again = open_link("tcp", "controller", connect=proxy.local_endpoint)
+    again = open_link("tcp", "controller", connect=proxy.controller_side.local_endpoint)
     try:
         deadline = time.monotonic() + 10
-        while proxy.connections["controller"] < 2 and time.monotonic() < deadline:
+        while proxy.controller_side.peers < 2 and time.monotonic() < deadline:
             again.recv(0.01)
-        assert proxy.connections["refused"] == 0
+        assert proxy.controller_side.counters.refused == 0
         again.send(command(7))
         assert [f for f, _ in _collect(plant, 1)] == [command(7)]
     finally:
@@ -476,15 +486,19 @@ def test_tcp_a_silent_controller_is_replaced_by_the_next_one(tcp_shim) -> None:
 
 # -- zenoh ---------------------------------------------------------------------------------------
 
-def test_zenoh_bridge_delays_and_forwards() -> None:
-    from netem.zenoh_bridge import ZenohBridge
+def test_zenoh_relay_delays_and_forwards() -> None:
+    import argparse
+
+    from hil.session.config import load_session
+    from netem.cli import link_sides
 
     p_plant, p_netem = free_tcp_port(), free_tcp_port()
     tag = f"test/netem{p_plant}"
     plant = open_link("zenoh", "plant", listen=f"tcp/127.0.0.1:{p_plant}", prefix=f"{tag}/p")
     core = NetemCore(Shaper("const:0.04", split=0.5, keeps_order=False))
-    bridge = ZenohBridge(core, f"tcp/127.0.0.1:{p_netem}", f"tcp/127.0.0.1:{p_plant}",
-                         plant_prefix=f"{tag}/p", controller_prefix=f"{tag}/c")
+    bridge = Relay(core, "zenoh",
+                   plant_side={"connect": f"tcp/127.0.0.1:{p_plant}", "prefix": f"{tag}/p"},
+                   controller_side={"listen": f"tcp/127.0.0.1:{p_netem}", "prefix": f"{tag}/c"})
     thread = threading.Thread(target=bridge.run, daemon=True)
     thread.start()
     ctrl = open_link("zenoh", "controller", connect=f"tcp/127.0.0.1:{p_netem}",
@@ -509,9 +523,9 @@ def test_zenoh_bridge_delays_and_forwards() -> None:
         thread.join(5)
         plant.close()
         ctrl.close()
-    with pytest.raises(ConfigError, match="differ"):
-        ZenohBridge(core, "tcp/127.0.0.1:1", "tcp/127.0.0.1:2", plant_prefix="a",
-                    controller_prefix="a")
+    with pytest.raises(ConfigError, match="differ"):  # netem gives each side its prefix
+        link_sides(load_session(overrides={"link.transport": "zenoh"}),
+                   argparse.Namespace(plant_prefix="a", controller_prefix="a"))
 
 
 # -- the command line ----------------------------------------------------------------------------
