@@ -27,7 +27,7 @@ from typing import Any
 
 from hil.core.errors import ConfigError
 from hil.core.rt import Placement, plan_placement
-from hil.link import free_tcp_port
+from hil.link import free_tcp_port, get_link_class
 from hil.protocol.command_gate import split_rejections
 from hil.session import limits
 from hil.session.config import load_session, setpoint_weight
@@ -96,8 +96,8 @@ def check_session(session: Any) -> Placement:
 
     def order() -> None:
         model = parse_delay(session["netem.delay"])
-        parse_process(resolve_order(session["netem.order"], model,
-                                    keeps_order=session["link.transport"] == "tcp"), model)
+        stream = get_link_class(session["link.transport"]).stream
+        parse_process(resolve_order(session["netem.order"], model, keeps_order=stream), model)
 
     checks: list[tuple[str, Any]] = [
         ("netem.delay", lambda: parse_delay(session["netem.delay"])),
@@ -135,11 +135,9 @@ def build_children(session: Any, out: Path, args: argparse.Namespace,
                    placement: Placement) -> list[Child]:
     py = [sys.executable, "-m"]
     transport = session["link.transport"]
-    p_plant, p_netem = free_tcp_port(), free_tcp_port()
-    if transport == "tcp":
-        plant_ep, netem_ep = f"127.0.0.1:{p_plant}", f"127.0.0.1:{p_netem}"
-    else:
-        plant_ep, netem_ep = f"tcp/127.0.0.1:{p_plant}", f"tcp/127.0.0.1:{p_netem}"
+    endpoint = get_link_class(transport).endpoint
+    plant_ep = endpoint("127.0.0.1", free_tcp_port())
+    netem_ep = endpoint("127.0.0.1", free_tcp_port())
     common = ["--transport", transport, "--duration", "0", "--seed", str(session["session.seed"])]
     if args.config:
         common += ["--config", args.config]
