@@ -132,7 +132,11 @@ def check_session(session: Any) -> Placement:
 
 
 def build_children(session: Any, out: Path, args: argparse.Namespace,
-                   placement: Placement) -> list[Child]:
+                   placement: Placement, *, prefix: str | None = None,
+                   router: str | None = None) -> list[Child]:
+    """The three nodes of one session (one rig), recording into `out`. With `router` (a zenoh
+    endpoint) every node is a client of that router and listens on nothing (`hil lab
+    --rigs`); else the plant and netem listen on free ports of 127.0.0.1 (peers, or TCP)."""
     py = [sys.executable, "-m"]
     transport = session["link.transport"]
     p_plant, p_netem = free_tcp_port(), free_tcp_port()
@@ -145,21 +149,28 @@ def build_children(session: Any, out: Path, args: argparse.Namespace,
         common += ["--config", args.config]
     if session["session.scenario"]:
         common += ["--scenario", session["session.scenario"]]
-    prefix = session["link.prefix"]
+    prefix = prefix or session["link.prefix"]
     cpu = placement.tick_cpu if placement.tick_cpu is not None else "none"
+    if router is not None:
+        client = ["--zenoh-mode", "client", "--connect", router]
+        plant_at, netem_at, controller_at = client, client, client
+    else:
+        plant_at = ["--listen", plant_ep]
+        netem_at = ["--listen", netem_ep, "--connect", plant_ep]
+        controller_at = ["--connect", netem_ep]
     # Every node gets the session's delay model: the plant's watchdog and the controller's
     # hold time derive from it (hil/session/limits.py).
-    plant = ["plant_node", *common, "--listen", plant_ep, "--record", str(out / "plant.mcap"),
+    plant = ["plant_node", *common, *plant_at, "--record", str(out / "plant.mcap"),
              "--status", "--prefix", f"{prefix}/plant", "--cpu", str(cpu),
              "--delay", session["netem.delay"]]
     for key, flag in (("plant.driver", "--driver"), ("plant.fmu", "--fmu"),
                       ("plant.fmu_map", "--fmu-map")):
         if session.sources.get(key) == "flag":  # from a file or the environment the plant
             plant += [flag, session[key]]         # reads it itself
-    netem = ["netem", *common, "--listen", netem_ep, "--connect", plant_ep,
+    netem = ["netem", *common, *netem_at,
              "--record", str(out / "netem.mcap"), "--status", "--delay", session["netem.delay"],
              "--plant-prefix", f"{prefix}/plant", "--controller-prefix", f"{prefix}/controller"]
-    controller = ["controller_node", *common, "--connect", netem_ep,
+    controller = ["controller_node", *common, *controller_at,
                   "--record", str(out / "controller.mcap"), "--status",
                   "--profile", session["controller.profile"], "--prefix",
                   f"{prefix}/controller", "--delay", session["netem.delay"]]
@@ -229,7 +240,13 @@ def run_lab(args: argparse.Namespace) -> int:
         "session.scenario": args.scenario, "plant.driver": args.driver,
         "plant.fmu": args.fmu, "plant.fmu_map": args.fmu_map})
     duration = session["session.duration_s"]
+    if args.rigs < 1:
+        raise ConfigError(f"--rigs must be >= 1, got {args.rigs}")
     placement = check_session(session)
+    if args.rigs > 1:
+        from hil.commands.lab_rigs import run_rigs
+
+        return run_rigs(session, args, placement)
     out = Path(args.out or Path(session["session.out"]) / time.strftime("lab-%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
     (out / "session.json").write_text(json.dumps(
@@ -345,5 +362,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                                     "name or module:Class (docs/drivers.md)")
     p.add_argument("--fmu", help="the fmu driver's co-simulation FMU (docs/fmi.md)")
     p.add_argument("--fmu-map", help="the fmu driver's map TOML (docs/fmi.md)")
+    p.add_argument("--rigs", type=int, default=1, metavar="N",
+                   help="N plant/controller pairs (rigs) on one zenoh router, each with its "
+                        "own netem, key prefix PREFIX/rigK and random session key; "
+                        "recordings in DIR/rigK/ (default 1: the two-node session)")
     p.add_argument("--no-live", action="store_true", help="no live view (logs only)")
     p.set_defaults(func=run_lab)
