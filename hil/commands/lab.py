@@ -243,7 +243,7 @@ def run_lab(args: argparse.Namespace) -> int:
     if args.rigs < 1:
         raise ConfigError(f"--rigs must be >= 1, got {args.rigs}")
     placement = check_session(session)
-    if args.rigs > 1:
+    if args.rigs > 1 or args.router:
         from hil.commands.lab_rigs import run_rigs
 
         return run_rigs(session, args, placement)
@@ -366,5 +366,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="N plant/controller pairs (rigs) on one zenoh router, each with its "
                         "own netem, key prefix PREFIX/rigK and random session key; "
                         "recordings in DIR/rigK/ (default 1: the two-node session)")
+    p.add_argument("--router", action="store_true",
+                   help="every node a zenoh client of one `hil zenoh-router` this session "
+                        "starts, recordings in DIR/rig1/ (implied by --rigs N > 1)")
     p.add_argument("--no-live", action="store_true", help="no live view (logs only)")
     p.set_defaults(func=run_lab)

@@ -1,5 +1,7 @@
 """`hil lab --rigs N`: N rigs (plant, netem, controller) on one zenoh router, in one command.
 
+(`hil lab --router` is the same with one rig: the two-node session through a router.)
+
 One `hil zenoh-router` on a free port of 127.0.0.1; every node of every rig is a client of it
 and of nothing else (the README's router mode). Rig K uses the key prefix `PREFIX/rigK`
 (`PREFIX/rigK/plant`, `PREFIX/rigK/controller`) and its own random session key, handed to its
@@ -109,8 +111,9 @@ def rig_figures(report: dict[str, Any]) -> dict[str, Any]:
 def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> int:
     n = args.rigs
     if session["link.transport"] != "zenoh":
-        raise ConfigError(f"--rigs {n}: several rigs share one zenoh router, so they run over "
-                          f"zenoh only; drop --transport {session['link.transport']}")
+        what = f"--rigs {n}: several rigs share" if n > 1 else "--router: the nodes share"
+        raise ConfigError(f"{what} one zenoh router, so they run over zenoh only; drop "
+                          f"--transport {session['link.transport']}")
     if session_key(session) is not None:
         raise ConfigError(f"--rigs {n} makes a fresh random key for each rig; a configured "
                           f"session key (session.key, HIL_KEY, HIL_KEY_FILE) would be shared "
@@ -143,6 +146,7 @@ def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> in
     failure = None
     cpu0 = cpu1 = None
     t0 = t1 = time.monotonic()
+    wall0 = wall1 = None
     try:
         router.start(out, env)
         if placement.others:
@@ -156,6 +160,7 @@ def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> in
             for r in names:
                 _wait_ready(rigs[r][i], timeout_s=60.0)
         t0, cpu0 = time.monotonic(), cpu_seconds(router.proc.pid)  # type: ignore[union-attr]
+        wall0 = time.time_ns()
         live = None
         if not args.no_live:
             from rich.live import Live
@@ -176,6 +181,7 @@ def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> in
                     live.update(_view(rigs, elapsed, duration))
                 time.sleep(0.25)
         finally:
+            wall1 = time.time_ns()
             if router.alive:
                 t1, cpu1 = time.monotonic(), cpu_seconds(router.proc.pid)  # type: ignore
             if live is not None:
@@ -196,7 +202,8 @@ def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> in
         router_cpu = {"cpu_s": cpu1 - cpu0, "window_s": t1 - t0,
                       "cpu_fraction_of_one_core": (cpu1 - cpu0) / (t1 - t0),
                       "endpoint": router_ep}
-    report: dict[str, Any] = {"rigs": {}, "router": router_cpu,
+    # The wall-clock window in which every node of every rig ran (the nodes' stamps)
+    report: dict[str, Any] = {"rigs": {}, "router": router_cpu, "window_wall_ns": [wall0, wall1],
                               "placement": placement.as_dict(), "limits": limits.describe(session)}
     replay_failed = False
     for r in names:
