@@ -8,6 +8,9 @@ prints for the session's files) and the plots of `hil replay --plot` into the sa
 Stopping: after `--duration` (or on Ctrl-C / SIGTERM) the plant stops first, so its
 recording ends while it is still under control, then netem, then the controller. A child that
 dies on its own is reported and the session is stopped the same way.
+
+`--rigs N` (N > 1) runs N such rigs as zenoh clients of one router, `--router` one rig so:
+hil/commands/lab_rigs.py.
 """
 
 from __future__ import annotations
