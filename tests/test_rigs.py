@@ -20,7 +20,6 @@ from helpers import Node
 
 from hil.link import free_tcp_port, open_link
 from hil.protocol import wire
-from hil.protocol.command_gate import split_rejections
 from hil.recording.read import read_metadata, read_tables, recording_info
 
 KEY_A, KEY_B = "a1" * 32, "b2" * 32
@@ -67,6 +66,13 @@ def _stats_event(path: Path, source: str) -> dict:
                                              strict=True) if k == "stats" and s == source]
     assert found, f"no stats event in {path}"
     return found[-1]
+
+
+def _owners(path: Path) -> set[str]:
+    """The controller ids the plant's recording says drove it ("owner" events)."""
+    ev = read_tables(path, ["/events"])["/events"]
+    return {d.split()[1] for k, d in zip(ev["kind"], ev["detail"], strict=True)
+            if k == "owner"}
 
 
 @pytest.mark.slow
@@ -124,9 +130,13 @@ def test_a_holder_of_rig_a_key_never_drives_rig_b(tmp_path: Path) -> None:
     # with drop congestion control, so at least 90 % of them arrived, none beyond them).
     auth = pb["rejected"].get("auth", 0)
     assert 0.9 * sent <= auth <= sent + 10, (auth, relayed, forged)
-    by_design, bad = split_rejections(pb["rejected"])
-    assert set(bad) == {"auth"}, pb["rejected"]  # no A-frame got as far as session/owner
-    assert pb["owners"] == 1  # only B's controller ever drove B
+    # No A-frame got past its tag: none was refused for its session or its owner (stale and
+    # reordered ones are B's own commands, late on a loaded host)
+    assert not {"session", "not_owner"} & set(pb["rejected"]), pb["rejected"]
+    # Only B's controller ever drove B (on a loaded host it may lapse and claim B again)
+    owners_b = _owners(tmp_path / "rigB" / "plant.mcap")
+    assert len(owners_b) == 1 and pb["owners"] >= 1, owners_b
+    assert f"{ident:08x}" not in owners_b  # not the forger (nor A's controller: below)
     assert pb["accepted"] <= cb["commands"]
     # The recording counts the same rejections (the plant's closing stats event)
     rec = _stats_event(tmp_path / "rigB" / "plant.mcap", "plant")
@@ -149,7 +159,9 @@ def test_a_holder_of_rig_a_key_never_drives_rig_b(tmp_path: Path) -> None:
     assert matched(tmp_path / "rigB" / "controller.mcap").all()
     assert not matched(tmp_path / "rigA" / "controller.mcap").any()
     # Rig A itself was untouched, and ran closed-loop throughout
-    assert "auth" not in pa["rejected"] and pa["owners"] == 1 and pa["accepted"] > 100
+    assert "auth" not in pa["rejected"] and pa["accepted"] > 100
+    owners_a = _owners(tmp_path / "rigA" / "plant.mcap")
+    assert len(owners_a) == 1 and not owners_a & owners_b
     for rig in ("rigA", "rigB"):
         for node in ("plant", "netem", "controller"):
             assert sum(recording_info(tmp_path / rig / f"{node}.mcap")

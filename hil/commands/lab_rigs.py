@@ -64,11 +64,25 @@ def _wait_port(child: Child, port: int, timeout_s: float = 30.0) -> None:
 
 
 def _stop_all(group: list[Child], timeout_s: float = 30.0) -> list[int | None]:
-    """SIGTERM to every child of `group` at once, then wait for each (`Child.stop`)."""
+    """One SIGTERM to every child of `group` at once, then wait for each; SIGKILL only after
+    `timeout_s`. Never a second SIGTERM: a node that is already finishing its recording may
+    be in interpreter shutdown, where its handlers are gone and SIGTERM kills it."""
     for c in group:
         if c.alive and c.proc is not None:
             c.proc.send_signal(signal.SIGTERM)
-    return [c.stop(timeout_s) for c in group]
+    deadline = time.monotonic() + timeout_s
+    codes: list[int | None] = []
+    for c in group:
+        if c.proc is None:
+            codes.append(None)
+            continue
+        try:
+            c.proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+        codes.append(c.proc.returncode)
+    return codes
 
 
 def _view(rigs: dict[str, list[Child]], elapsed: float, duration: float) -> Any:
@@ -114,7 +128,8 @@ def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> in
         what = f"--rigs {n}: several rigs share" if n > 1 else "--router: the nodes share"
         raise ConfigError(f"{what} one zenoh router, so they run over zenoh only; drop "
                           f"--transport {session['link.transport']}")
-    if session_key(session) is not None:
+    configured = session_key(session) is not None
+    if configured and n > 1:
         raise ConfigError(f"--rigs {n} makes a fresh random key for each rig; a configured "
                           f"session key (session.key, HIL_KEY, HIL_KEY_FILE) would be shared "
                           f"by all of them: unset it")
@@ -140,8 +155,9 @@ def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> in
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     env = dict(os.environ)
-    # One key per rig, never on a command line nor in a file (ps shows argv)
-    envs = {r: env | {"HIL_KEY": secrets.token_hex(32)} for r in names}
+    # One key per rig, never on a command line nor in a file (ps shows argv); one rig
+    # (--router) with a configured key uses that
+    envs = {r: env if configured else env | {"HIL_KEY": secrets.token_hex(32)} for r in names}
     everyone = [router, *(c for cs in rigs.values() for c in cs)]
     failure = None
     cpu0 = cpu1 = None
@@ -193,7 +209,7 @@ def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> in
         for i, node in enumerate(NODES):  # plants first: see the module docstring
             for r, code in zip(names, _stop_all([rigs[r][i] for r in names]), strict=True):
                 codes[f"{r}/{node}"] = code
-        codes["router"] = router.stop()
+        codes["router"] = _stop_all([router])[0]
     if failure:
         print(f"hil lab: {failure}; the session was stopped", file=sys.stderr)
     print(f"hil lab: exit codes {codes}; recordings in {out}/rig1..rig{n}")
