@@ -8,12 +8,17 @@ import logging
 import sys
 
 from controller_node.node import ControllerNode
-from hil.core.clock import SystemClock
 from hil.core.rt import StopSignals
 from hil.law.pid2dof import ControllerConfig
 from hil.link import open_link
 from hil.recording.messages import CONTROLLER_COMMAND, CONTROLLER_REFERENCE, EVENTS
-from hil.session.config import link_endpoints, link_options, load_session, setpoint_weight
+from hil.session.config import (
+    link_endpoints,
+    link_options,
+    load_session,
+    node_clock,
+    setpoint_weight,
+)
 from hil.session.flags import add_node_arguments, node_overrides, run_duration, status_sink
 from hil.session.keys import node_key
 
@@ -54,13 +59,14 @@ def run(args: argparse.Namespace) -> int:
                                    b=setpoint_weight(session),
                                    setpoint_filter=session["controller.setpoint_filter"],
                                    antiwindup=session["controller.antiwindup"])
-    clock = SystemClock()
+    clock = node_clock(session)
     recorder = None
     if args.record:
         from hil.recording.process import RecorderProcess
 
-        recorder = RecorderProcess(args.record, node="controller", messages=[
-            CONTROLLER_COMMAND, CONTROLLER_REFERENCE, EVENTS]).start()
+        recorder = RecorderProcess(args.record, node="controller", wall_ns=clock.wall_ns,
+                                   messages=[CONTROLLER_COMMAND, CONTROLLER_REFERENCE,
+                                             EVENTS]).start()
         recorder.add_metadata("session", session.to_dict())
         recorder.add_metadata("design", config.to_dict())
     options = link_options(session)

@@ -22,10 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from hil.channel import netem_table, parse_delay
-from hil.core.clock import SystemClock
 from hil.core.errors import ConfigError
 from hil.core.rt import StopSignals, configure_realtime
-from hil.session.config import load_session
+from hil.session.config import load_session, node_clock
 from hil.session.flags import add_node_arguments, run_duration, status_sink
 from hil.session.keys import node_key
 
@@ -148,7 +147,7 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
         raise ConfigError(f"netem runs over tcp or zenoh, not {transport!r}")
     tick = session["plant.tick_s"]
     split = parse_split(session["netem.split"])
-    clock = SystemClock()
+    clock = node_clock(session)
     auto_lead = args.lead == "auto"
     try:
         lead = 0.0 if auto_lead else float(args.lead)
@@ -169,7 +168,8 @@ def serve(session: Any, args: argparse.Namespace, stop: StopSignals) -> int:
 
         # Two frames per plant tick at 2 kHz (STATE up, COMMAND down in every-sample mode):
         # 8 s of them.
-        recorder = RecorderProcess(args.record, node="netem", messages=[NETEM_DELAY, EVENTS],
+        recorder = RecorderProcess(args.record, node="netem", wall_ns=clock.wall_ns,
+                                   messages=[NETEM_DELAY, EVENTS],
                                    capacities={"/netem/delay": 32768, "/events": 1024}).start()
         recorder.add_metadata("session", session.to_dict())
     core = NetemCore(shaper, clock=clock, recorder=recorder, key=key)

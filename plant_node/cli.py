@@ -9,13 +9,12 @@ import os
 import sys
 from typing import Any
 
-from hil.core.clock import SystemClock
 from hil.core.errors import ConfigError
 from hil.core.rt import StopSignals, configure_realtime, place_other_threads, plan_placement
 from hil.link import get_link_class, open_link
 from hil.recording.messages import EVENTS, LINK_RTT, PLANT_STATE, PLANT_TIMING
 from hil.session import limits
-from hil.session.config import link_endpoints, link_options, load_session
+from hil.session.config import link_endpoints, link_options, load_session, node_clock
 from hil.session.flags import add_node_arguments, node_overrides, run_duration, status_sink
 from hil.session.keys import node_key
 from plant_node.driver import load_driver
@@ -80,13 +79,14 @@ def run(args: argparse.Namespace) -> int:
         # From here on every thread and process this one starts (the recorder process, the
         # link's threads) inherits the other CPUs; the tick thread moves to its own below.
         os.sched_setaffinity(0, placement.others)
-    clock = SystemClock()
+    clock = node_clock(session)
     driver = load_driver(session["plant.driver"])(session)
     recorder = None
     if args.record:
         from hil.recording.process import RecorderProcess
 
-        recorder = RecorderProcess(args.record, node="plant", cpus=placement.others,
+        recorder = RecorderProcess(args.record, node="plant", wall_ns=clock.wall_ns,
+                                   cpus=placement.others,
                                    messages=[PLANT_STATE, PLANT_TIMING, LINK_RTT, EVENTS],
                                    capacities=RING_CAPACITIES).start()
         recorder.add_metadata("session", session.to_dict())

@@ -137,3 +137,25 @@ def test_histogram_percentiles_mean_and_max_in_fixed_memory() -> None:
         step_ns = 1_000 if exact_ns < 10_000_000 else 1_000_000
         assert 0 <= h.percentile_us(q) * 1e3 - exact_ns <= step_ns  # its bin's upper edge
     assert len(h.bins) == 20_001 and Histogram().percentile_us(50) is None
+
+
+def test_clock_offset_moves_the_wall_clock_only() -> None:
+    import time
+
+    from hil.session.config import node_clock
+
+    assert node_clock(load_session(None, env={})).offset_ns == 0
+    session = load_session(None, env={"HIL_CLOCK_OFFSET_S": "5"})  # the generic rule
+    assert session["clock.offset_s"] == 5.0 and session.sources["clock.offset_s"] == \
+        "$HIL_CLOCK_OFFSET_S"
+    clock = node_clock(session)
+    before = time.time_ns()
+    wall, mono = clock.wall_ns(), clock.monotonic_ns()
+    after = time.time_ns()
+    assert before + 5_000_000_000 <= wall <= after + 5_000_000_000
+    assert abs(mono - time.monotonic_ns()) < 1_000_000_000  # monotonic time untouched
+    t0 = time.monotonic_ns()
+    clock.sleep_until_ns(t0 + 2_000_000)  # sleeps on monotonic time: 2 ms, not 5 s
+    assert time.monotonic_ns() - t0 < 1_000_000_000
+    with pytest.raises(ConfigError, match="clock.offset_s"):
+        load_session(None, env={"HIL_CLOCK_OFFSET_S": "late"})

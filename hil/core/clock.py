@@ -22,13 +22,18 @@ class Clock(Protocol):
 
 
 class SystemClock:
-    """The real clocks of the host."""
+    """The real clocks of the host. `offset_ns` is added to the wall clock only (the session
+    setting `clock.offset_s`): a node whose stamps are off by a constant, as a host whose clock
+    is not synchronised; loop timing (`monotonic_ns`, `sleep_until_ns`) is untouched."""
+
+    def __init__(self, offset_ns: int = 0) -> None:
+        self.offset_ns = int(offset_ns)
 
     def monotonic_ns(self) -> int:
         return time.monotonic_ns()
 
     def wall_ns(self) -> int:
-        return time.time_ns()
+        return time.time_ns() + self.offset_ns
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
         # clock_nanosleep(TIMER_ABSTIME) would be ideal; time.sleep on a relative delay is what

@@ -26,7 +26,7 @@ import logging
 import os
 import sys
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -59,17 +59,21 @@ class RecorderProcess:
         CPUs the recorder process may use (None: inherit).
     flush_interval_s
         How often the recorder process flushes and fsyncs.
+    wall_ns
+        The log time of the node's messages: its clock's `wall_ns` (`clock.offset_s` moves it;
+        the recorder process's own /recorder/stats are on the host's clock).
     """
 
     def __init__(self, path: str | os.PathLike[str], *, node: str, messages: Sequence[Message],
                  capacities: Mapping[str, int] | None = None, default_capacity: int = 16384,
-                 cpus: Iterable[int] | None = None, flush_interval_s: float = 0.25) -> None:
+                 cpus: Iterable[int] | None = None, flush_interval_s: float = 0.25,
+                 wall_ns: Callable[[], int] = time.time_ns) -> None:
         self.path = Path(path)
         self.node = node
         self.cpus = set(cpus) if cpus is not None else None
         self.flush_interval_s = float(flush_interval_s)
         self.ring = RingWriter(messages, capacities=capacities, name=node,
-                               default_capacity=default_capacity)
+                               default_capacity=default_capacity, wall_ns=wall_ns)
         self.restarts = 0
         self._pid: int | None = None
         self._closed = False

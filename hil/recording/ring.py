@@ -38,7 +38,7 @@ import secrets
 import struct
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -216,7 +216,8 @@ class TopicWriter:
                  "_w_head", "_w_tail", "_w_dropped", "dropped", "_always", "_nullable",
                  "_clock")
 
-    def __init__(self, rf: RingFile, message: Message) -> None:
+    def __init__(self, rf: RingFile, message: Message,
+                 clock: Callable[[], int] = time.time_ns) -> None:
         s = rf.slots(message.topic)
         w = rf.words
         self.message = message
@@ -228,7 +229,7 @@ class TopicWriter:
         self.dropped = int(w[s.w_dropped])
         self._always = any(f.kind in ("str", "enum") for f in message.fields)
         self._nullable = any(f.nullable for f in message.fields)
-        self._clock = time.time_ns
+        self._clock = clock  # the log time: the node's wall clock
 
     @property
     def written(self) -> int:
@@ -258,11 +259,13 @@ class RingWriter:
         The message types this node records (`hil.recording.messages`).
     capacities
         Slots per topic; topics not named get `default_capacity`.
+    wall_ns
+        The log time of every slot: the node's wall clock (its `Clock.wall_ns`).
     """
 
     def __init__(self, messages: Sequence[Message], *, capacities: Mapping[str, int] | None = None,
                  default_capacity: int = 4096, path: str | os.PathLike[str] | None = None,
-                 name: str = "node") -> None:
+                 name: str = "node", wall_ns: Callable[[], int] = time.time_ns) -> None:
         capacities = dict(capacities or {})
         rings = [(m.topic, m.slot.size, capacities.pop(m.topic, default_capacity))
                  for m in messages]
@@ -273,7 +276,7 @@ class RingWriter:
         self.file = rf = RingFile.create(rings, name=name, path=path)
         self.path = rf.path
         self.messages = {m.topic: m for m in messages}
-        self._writers = {m.topic: TopicWriter(rf, m) for m in messages}
+        self._writers = {m.topic: TopicWriter(rf, m, wall_ns) for m in messages}
         self._meta = rf.slots(METADATA_TOPIC)
 
     def channel(self, topic: str) -> TopicWriter:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.channel import DEFAULT_DELAY_SPEC
+from hil.core.clock import SystemClock
 from hil.core.errors import ConfigError
 from hil.law.profiles import DEFAULT_PROFILE_SPEC
 
@@ -93,6 +94,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "rt_priority": 40,      # SCHED_FIFO priority of its forwarding thread (0: do not ask)
         "listen": "",
         "connect": "",
+    },
+    "clock": {
+        "offset_s": 0.0,        # added to the node's wall clock (every stamp it sends and
+                                # records; loop timing untouched): a host whose clock is off,
+                                # for tests of `hil replay`'s clock alignment (docs/recording.md)
     },
 }
 
@@ -283,6 +289,11 @@ def setpoint_weight(session: SessionConfig) -> float | None:
         raise ConfigError(f"{session.where('controller.b')} must be 'design' or a number in "
                           f"[0, 1], got {text!r}")
     return b
+
+
+def node_clock(session: SessionConfig) -> SystemClock:
+    """The clock a node stamps with: the host's, its wall clock moved by `clock.offset_s`."""
+    return SystemClock(offset_ns=int(round(session["clock.offset_s"] * 1e9)))
 
 
 def link_endpoints(session: SessionConfig, role: str) -> dict[str, str | None]:
