@@ -82,6 +82,7 @@ def write_session(path: Path, minutes: float, seed: int = 0) -> int:
                 r = float(reference[c])
                 ok &= rec.write("/controller/command", {
                     "seq": c + 1, "stamp_ns": stamp, "echo_seq": i, "echo_stamp_ns": stamp,
+                    "echo_arrival_ns": stamp,
                     "u": 0.1, "v": 0.1, "p_term": 0.05, "i_term": 0.05, "d_term": 0.0,
                     "reference_m": r, "measured_m": float(position[i]), "saturated": False},
                     publish_time_ns=stamp, sequence=c + 1)

@@ -80,6 +80,7 @@ class ControllerNode:
         self._plant_session: int | None = None
         self._sample: wire.State | None = None
         self._sample_ns = 0          # monotonic time the newest sample arrived
+        self._sample_wall_ns = 0     # ... and on the wall clock (recorded: echo_arrival_ns)
         self._used_seq = 0           # seq of the sample the last update used
         self._seq = 0
         self._seq_hello = 0
@@ -127,6 +128,7 @@ class ControllerNode:
             self._restart(frame)
         self._sample = frame
         self._sample_ns = self.clock.monotonic_ns()
+        self._sample_wall_ns = self.clock.wall_ns()
         self.link.vouch()
         return True
 
@@ -209,7 +211,8 @@ class ControllerNode:
         self.link.send(cmd.encode(self.key))
         self.stats.commands += 1
         if self._rec_command is not None:
-            self._rec_command(self._seq, stamp, sample.seq, sample.stamp_ns, u, float(out.v),
+            self._rec_command(self._seq, stamp, sample.seq, sample.stamp_ns,
+                              self._sample_wall_ns, u, float(out.v),
                               float(out.p_term), float(out.i_term), float(out.d_term), r,
                               sample.position_m, bool(out.saturated))
             self._rec_reference(self._seq, stamp, r, float(out.reference_filtered))

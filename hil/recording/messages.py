@@ -276,6 +276,9 @@ CONTROLLER_COMMAND = Message(
     (_seq(), _stamp(),
      Field("echo_seq", "uint", "seq of the plant sample this command answers", "-"),
      Field("echo_stamp_ns", "int", "stamp_ns of that sample", "ns"),
+     Field("echo_arrival_ns", "int", "when the controller took that sample from its link (its "
+           "wall clock): with echo_stamp_ns, stamp_ns and the plant's /link/rtt, the four "
+           "stamps of a clock-offset estimate (docs/replay.md)", "ns"),
      Field("u", "float", "valve command sent, after the inverse dead-zone", "1"),
      Field("v", "float", "law output before the inverse dead-zone", "1"),
      Field("p_term", "float", "proportional term", "1"),

@@ -124,6 +124,7 @@ def example_message(topic: str, seq: int = 0, stamp_ns: int = 1_700_000_000_000_
         "/controller/command": {
             "echo_seq": seq * 20,
             "echo_stamp_ns": stamp_ns - 3_000_000,
+            "echo_arrival_ns": stamp_ns - 100_000,
             "u": 0.05,
             "v": 0.03,
             "p_term": 0.02,

@@ -56,6 +56,7 @@ def record_sim(result: SimResult, path: str | Path, *,
             measured = float(x[j]) if j >= 0 else float(x[0])
             yield stamp, "/controller/command", (
                 c + 1, stamp, j + 1 if j >= 0 else 0, ns(result.t[j]) if j >= 0 else 0,
+                stamp,  # the simulated controller takes its sample when it runs
                 float(result.command_u[0, c]), float(result.command_v[0, c]),
                 float(terms["p_term"][c]), float(terms["i_term"][c]), float(terms["d_term"][c]),
                 float(result.command_reference[c]), measured, bool(terms["saturated"][c]))
