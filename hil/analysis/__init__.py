@@ -1,6 +1,7 @@
 """What a recorded session says (`hil replay`, docs/replay.md), from its MCAP files alone.
 
 - `hil.analysis.load`: the files read back and merged (`load_recordings`, `RecordedSession`);
+- `hil.analysis.clocks`: each file's clock offset from the plant's, estimated and applied;
 - `hil.analysis.sections`: tracking, RTT, netem, timing, events and watchdog, recorder drops;
 - `hil.analysis.refit`: the design method on the fitted RTT model;
 - `hil.analysis.resim`: the offline model on the recorded reference and delays;

@@ -1,7 +1,9 @@
 """`hil replay`: what a recorded session says, from its MCAP file(s) alone.
 
 `analyse(paths)` reads one or more recordings (each node records its own file; a directory
-stands for every ``*.mcap`` in it), merges their topics by log time and computes:
+stands for every ``*.mcap`` in it), merges their topics by log time, moves the controller's
+and netem's stamps onto the plant's clock (`hil.analysis.clocks`: each file's clock offset,
+estimated from the frames, NTP-style) and computes:
 
 - tracking metrics per step (`hil.sim.metrics.tracking_metrics`): the position from /plant/state,
   the reference from /controller/reference held (zero-order) onto the /plant/state stamps, both
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from hil.analysis.clocks import clocks_section
 from hil.analysis.load import load_recordings
 from hil.analysis.refit import design_command, refit_design
 from hil.analysis.report import ReplayReport
@@ -46,7 +49,8 @@ __all__ = ["analyse"]
 
 
 def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum: float = 0.0,
-            params: Any = None, workers: int | None = None) -> ReplayReport:
+            params: Any = None, workers: int | None = None,
+            align_clocks: bool = True) -> ReplayReport:
     """Analyse a recorded session.
 
     Parameters
@@ -63,6 +67,10 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
         The plant for `refit` and `resim` (default the shipped set).
     workers : int, optional
         Reader processes for long sessions (see `load_recordings`).
+    align_clocks : bool
+        Move the controller's and netem's stamps onto the plant's clock by the offsets
+        estimated from the frames (`hil.analysis.clocks`); False: estimate and report them
+        only, the stamps as recorded.
 
     Returns
     -------
@@ -75,6 +83,8 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
     """
     s = load_recordings(paths, workers=workers)
     warnings: list[str] = []
+    # first: every time computed below is on the plant's clock
+    clocks = clocks_section(s, warnings, apply=align_clocks)
     counts = {topic: len(t) for topic, t in sorted(s.tables.items())}
     if s.tables:
         start = min(int(t.log_time_ns.min()) for t in s.tables.values())
@@ -89,6 +99,7 @@ def analyse(paths: Any, *, refit: bool = False, resim: bool = False, rtt_quantum
                             "flushed when it died is missing")
     report = ReplayReport(files=[str(p) for p in s.paths], topics=counts, duration_s=duration,
                           time_origin=s.time_origin, session=s)
+    report.clocks = clocks
     report.design = s.metadata.get("design")
     report.tracking = tracking_section(s, warnings)
     report.rtt, report.rtt_fit = rtt_section(s, warnings, rtt_quantum)

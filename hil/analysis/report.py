@@ -26,6 +26,10 @@ class ReplayReport:
     time_origin : dict
         What t = 0 is in every time of the report (`RecordedSession.time_origin`): the first
         reference step, as wall-clock ns and UTC.
+    clocks : dict or None
+        Each node's clock offset from the plant's, estimated from the frames, and whether it
+        was applied (`hil.analysis.clocks.clocks_section`); the one-way delays on the plant's
+        clock.
     tracking, rtt, netem, timing, watchdog, rejected_frames, recorder : dict or None
     node_stats : dict or None
         Each node's final "stats" event (by source), as the node wrote it.
@@ -46,6 +50,7 @@ class ReplayReport:
     topics: dict[str, int]
     duration_s: float
     time_origin: dict[str, Any] = field(default_factory=dict)
+    clocks: dict[str, Any] | None = None
     tracking: dict[str, Any] | None = None
     rtt: dict[str, Any] | None = None
     netem: dict[str, Any] | None = None
@@ -63,9 +68,9 @@ class ReplayReport:
 
     def to_dict(self) -> dict[str, Any]:
         """Nested, JSON-ready (SI units, fractions; non-finite numbers become None)."""
-        keys = ("files", "topics", "duration_s", "time_origin", "tracking", "rtt", "netem",
-                "timing", "watchdog", "rejected_frames", "recorder", "node_stats", "design",
-                "refit", "resimulation", "warnings")
+        keys = ("files", "topics", "duration_s", "time_origin", "clocks", "tracking", "rtt",
+                "netem", "timing", "watchdog", "rejected_frames", "recorder", "node_stats",
+                "design", "refit", "resimulation", "warnings")
         return json_safe({k: getattr(self, k) for k in keys})
 
 

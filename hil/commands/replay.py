@@ -81,6 +81,12 @@ def _print_report(d: dict[str, Any]) -> None:
     origin = d["time_origin"]
     console.print(f"t = 0 s: the {origin['basis']}, {origin['t0_utc']} "
                   f"({origin['t0_ns']} ns); every time below counts from it")
+    for node, c in ((d.get("clocks") or {}).get("nodes") or {}).items():
+        console.print(f"clock of {node}: {_fmt(c['offset_s'], 1e3, 3)} ms "
+                      f"± {_fmt(c['uncertainty_s'], 1e3, 3)} ms from the plant's "
+                      f"({c['method']}, {c['pairs']} pairs; "
+                      + ("applied)" if c["applied"] else "within its uncertainty of 0: not "
+                         "applied)"))
     tr = d["tracking"]
     if tr:
         console.print(step_table(tr, f"tracking ({tr['source']}, {tr['steps']} steps)"))
