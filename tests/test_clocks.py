@@ -178,3 +178,40 @@ def test_tracking_and_rtt_equal_the_session_without_offset(sessions: dict[str, A
     assert not raw["clocks"]["nodes"]["controller"]["applied"]
     assert (raw["time_origin"]["t0_ns"] - a["time_origin"]["t0_ns"]) / 1e9 == pytest.approx(
         OFFSET_S, abs=1e-3)
+
+
+def test_a_shifted_controller_file_is_found_and_moved_back(tmp_path: Path) -> None:
+    """A `hil sim --record` file (one clock) with the controller's stamps moved 3 s ahead, as
+    a controller host 3 s off would have written them: the estimate finds 3 s, and aligned,
+    every figure is the unshifted file's."""
+    from hil.analysis.clocks import clocks_section
+    from hil.analysis.sections import netem_section, rtt_section
+    from hil.commands.main import main
+
+    path = tmp_path / "sim.mcap"
+    assert main(["sim", "--seed", "2", "--duration", "4", "--record", str(path)]) == 0
+    plain = analyse(path).to_dict()
+    assert not plain["clocks"]["nodes"]["controller"]["applied"]  # one clock: left alone
+    s = load_recordings(path)
+    apply_offset(s, "controller", -3.0)  # its stamps 3 s later: a clock 3 s ahead
+    warnings: list[str] = []
+    c = clocks_section(s, warnings)
+    ctrl = c["nodes"]["controller"]
+    assert ctrl["applied"] and ctrl["method"] == "via_netem"
+    assert abs(ctrl["offset_s"] - 3.0) <= ctrl["uncertainty_s"] + 1e-9  # (the sim: on it)
+    assert ctrl["uncertainty_s"] < 1e-4
+    # the end-to-end estimate is bounded by half the round trip (the sim's rtt split puts it
+    # all on the commands), and holds the truth within that
+    e2e = ctrl["estimates"]["end_to_end"]
+    assert abs(e2e["offset_s"] - 3.0) <= e2e["uncertainty_s"]
+    aligned = tracking_section(s, [])
+    assert aligned is not None
+    for key, value in plain["tracking"].items():
+        if isinstance(value, float):  # the estimate is 9 µs off the truth: within a tick
+            assert aligned[key] == pytest.approx(value, abs=1e-3), key
+        elif key == "samples":  # one at the window's edge
+            assert abs(aligned[key] - value) <= 1
+        elif key != "per_step":
+            assert aligned[key] == value, key
+    assert rtt_section(s, [], 0.0)[0] == plain["rtt"]
+    assert netem_section(s, []) == plain["netem"]
