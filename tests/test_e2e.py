@@ -95,3 +95,72 @@ def test_bus_recorder_records_the_frames_of_the_peers_it_joins(tmp_path: Path) -
     assert len(state) > 1000
     assert set(state["key"]) == {f"bus{port}/p/state"}
     assert np.all(np.diff(state["seq"]) > 0)
+
+
+def _wait_port(port: int, timeout_s: float = 60.0) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), 0.5).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"nothing listens on port {port}") from None
+            time.sleep(0.1)
+
+
+@pytest.mark.slow
+def test_bus_recorder_as_a_router_client_records_both_directions(tmp_path: Path) -> None:
+    """Plant, netem and controller all clients of `hil zenoh-router`, as the README's router
+    setup; the bus recorder, a client of the same router, sees the STATE and the COMMAND
+    frames on both sides of netem."""
+    port = free_tcp_port()
+    router_ep = f"tcp/127.0.0.1:{port}"
+    prefix = f"bus{port}"
+    client = ["--transport", "zenoh", "--zenoh-mode", "client", "--connect", router_ep,
+              "--duration", "0"]
+    router = Node(["hil", "zenoh-router", "--listen", router_ep, "--duration", "0"],
+                  status=False)
+    nodes = [router]
+    try:
+        _wait_port(port)
+        nodes.append(Node(["plant_node", *client, "--prefix", f"{prefix}/plant",
+                           "--rt-priority", "0"]).ready())
+        nodes.append(Node(["netem", *client, "--plant-prefix", f"{prefix}/plant",
+                           "--controller-prefix", f"{prefix}/controller", "--rt-priority", "0",
+                           "--delay", "const:0.01"]).ready())
+        ctrl = Node(["controller_node", *client, "--prefix", f"{prefix}/controller",
+                     "--delay", "const:0.01"])
+        nodes.append(ctrl)
+        ctrl.until(lambda s: s.get("position_m") is not None)
+        bus = subprocess.run([sys.executable, "-m", "hil", "record-bus", *client[:-2],
+                              "--prefix", prefix, "--duration", "3",
+                              "--record", str(tmp_path / "bus.mcap")],
+                             capture_output=True, text=True, timeout=120)
+        assert bus.returncode == 0, bus.stderr
+        final = json.loads(bus.stdout.strip().splitlines()[-1])["final"]
+        ctrl.signal(signal.SIGTERM)
+        ctrl.final()
+    finally:
+        for n in nodes:
+            n.stop()
+    tables = read_tables(tmp_path / "bus.mcap")
+    state, cmd = tables["/bus/state"], tables["/bus/command"]
+    # both sides of netem, both directions
+    assert set(state["key"]) == {f"{prefix}/plant/state", f"{prefix}/controller/state"}
+    assert set(cmd["key"]) == {f"{prefix}/plant/command", f"{prefix}/controller/command"}
+    assert final["commands"] == len(cmd) and final["states"] == len(state)
+    up = cmd["key"] == f"{prefix}/controller/command"   # as the controller sent them
+    down = cmd["key"] == f"{prefix}/plant/command"      # as netem forwarded them
+    assert up.sum() > 150  # 3 s at 100 Hz (some lost to a loaded host)
+    # netem forwards each command unchanged: the plant side sees the controller's commands
+    sent = dict(zip(cmd["seq"][up].tolist(), cmd["u"][up].tolist(), strict=True))
+    forwarded = cmd["seq"][down].tolist()
+    assert len(set(forwarded) & set(sent)) > 0.8 * min(len(forwarded), len(sent))
+    assert all(sent[s] == u for s, u in zip(forwarded, cmd["u"][down].tolist(), strict=True)
+               if s in sent)
+    # and each echoes a STATE the plant published
+    plant_seqs = set(state["seq"][state["key"] == f"{prefix}/plant/state"].tolist())
+    assert np.isin(cmd["echo_seq"][up], list(plant_seqs)).mean() > 0.9

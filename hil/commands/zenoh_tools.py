@@ -2,12 +2,18 @@
 
 - `hil zenoh-router`: a zenoh router (this process, in router mode), for nodes or tools that
   run as zenoh clients, or to join networks; it can also connect to peers (`--connect`).
-- `hil record-bus`: subscribes to every key under a prefix and records each wire frame it
-  sees (decoded, tag not verified) to MCAP: /bus/state and /bus/command, with the zenoh key.
-  It is passive: it never publishes. zenoh peers do not relay for each other, so it sees what
-  the sessions it connects to publish: connected to the plant and to netem's controller-side
-  endpoint (compose), the STATE stream on both sides of netem; the commands travel on
-  sessions it cannot reach (they are in the controller's and netem's own recordings).
+- `hil record-bus`: subscribes to every key under a prefix (`--prefix hil` covers the
+  plant's `hil/plant/...` and the controller's `hil/controller/...`, both sides of netem) and
+  records each wire frame it sees (decoded, tag not verified) to MCAP, both directions:
+  STATE frames on /bus/state and COMMAND frames on /bus/command, each with its zenoh key. It
+  is passive: it never publishes. zenoh peers do not relay for each other, so as a peer it
+  sees only what the sessions it connects to publish themselves: connected to the plant and
+  to netem's controller-side endpoint, the STATE stream on both sides of netem, but no
+  COMMAND (those come from the controller's session and netem's plant-side one, which it
+  cannot reach). As a client of the router the nodes are clients of
+  (`--zenoh-mode client --connect tcp/ROUTER:7447`) it sees every frame of both directions
+  on both sides. Its final line counts the frames per kind and per key, and warns when it saw
+  no COMMAND.
 """
 
 from __future__ import annotations
@@ -92,6 +98,8 @@ def run_record_bus(args: argparse.Namespace) -> int:
     duration = run_duration(session, args)
     end = time.monotonic() + duration if duration else None
     seen = 0
+    kinds = {"states": 0, "commands": 0, "other": 0}
+    keys: dict[str, int] = {}
     try:
         while not halt["now"] and (end is None or time.monotonic() < end):
             sample = sub.try_recv()
@@ -108,16 +116,25 @@ def run_record_bus(args: argparse.Namespace) -> int:
                                                 "status": frame.status,
                                                 "applied_seq": frame.applied_seq},
                           publish_time_ns=frame.stamp_ns, sequence=frame.seq)
+                kinds["states"] += 1
             elif isinstance(frame, wire.Command):
                 rec.write("/bus/command", base | {"u": frame.u, "echo_seq": frame.echo_seq,
                                                   "echo_stamp_ns": frame.echo_stamp_ns},
                           publish_time_ns=frame.stamp_ns, sequence=frame.seq)
+                kinds["commands"] += 1
+            else:
+                kinds["other"] += 1
+            keys[key] = keys.get(key, 0) + 1
             seen += 1
     finally:
         sub.undeclare()
         z.close()
         rec.close()
-    print(json.dumps({"node": "bus", "final": {"frames": seen,
+    if kinds["states"] and not kinds["commands"]:
+        log.warning("record-bus: no COMMAND frame seen: zenoh peers do not relay for each "
+                    "other; join the nodes' router as its client (--zenoh-mode client "
+                    "--connect tcp/ROUTER:7447) to see both directions")
+    print(json.dumps({"node": "bus", "final": {"frames": seen, **kinds, "keys": keys,
                                               "rejected": decoder.rejected_total}}))
     return 0
 
@@ -131,6 +148,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     r.add_argument("--linger", type=float, default=0.0)
     r.set_defaults(func=run_router)
     b = sub.add_parser("record-bus", help="record every frame on the zenoh bus (compose "
-                                          "profile 'recorder')")
+                                          "profile 'recorder')",
+                       description="Record the STATE and COMMAND frames under --prefix. "
+                                   "zenoh peers do not relay for each other: to see both "
+                                   "directions, join the nodes' router as its client "
+                                   "(--zenoh-mode client --connect tcp/ROUTER:7447).")
     add_node_arguments(b)
     b.set_defaults(func=run_record_bus)
