@@ -70,9 +70,9 @@ def run(args: argparse.Namespace) -> int:
         recorder.add_metadata("session", session.to_dict())
         recorder.add_metadata("design", config.to_dict())
     options = link_options(session)
-    if session["link.transport"] == "zenoh" and session["controller.mode"] == "periodic":
-        # A periodic law acts on the newest sample only: zenoh's own ring keeps it and drops
-        # the rest without Python touching them (2 kHz in, 100 Hz used; docs/protocol.md).
+    if session["controller.mode"] == "periodic":
+        # A periodic law acts on the newest sample only: the link keeps it and discards the
+        # rest (zenoh's own ring, without Python touching them: 2 kHz in, 100 Hz used).
         options["newest_only"] = True
     link = open_link(session["link.transport"], "controller", **endpoints, **options)
     node = ControllerNode(session, link, config, clock, recorder=recorder,

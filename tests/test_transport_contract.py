@@ -305,3 +305,30 @@ def test_garbage_is_rejected_and_counted_without_killing_the_link(harness: Harne
     assert wait_until(lambda: plant.connected and controller.connected, plant, controller)
     assert exchange(controller, plant, command(8))
     assert exchange(plant, controller, state(1))
+
+
+def test_newest_only_keeps_only_the_newest_on_every_transport(harness: Harness) -> None:
+    plant, controller = lossless_pair(harness)
+    controller.close()
+    controller = harness.open("controller", newest_only=True,
+                              **({"congestion_control": "block"} if harness.name == "zenoh"
+                                 else {}))
+    assert wait_until(lambda: plant.connected and controller.connected, plant, controller)
+    assert exchange(plant, controller, state(1))
+    for i in range(2, 30):
+        plant.send(state(i))
+    got: list[int] = []
+
+    def newest_seen() -> bool:
+        frame = controller.recv(0.05)
+        if frame is not None:
+            got.append(wire.decode(frame).seq)
+        return bool(got) and got[-1] == 29
+
+    assert wait_until(newest_seen, controller)
+    assert got == sorted(set(got))  # only ever newer
+    if harness.name == "loopback":  # sends land in the peer's queue at once: one recv, newest
+        assert got == [29]
+    # every frame that reached the link was returned or counted as discarded (zenoh's own
+    # ring sheds some before that, unreported: it keeps only the newest below Python)
+    assert controller.counters.received == 1 + len(got) + controller.counters.discarded

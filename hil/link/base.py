@@ -96,6 +96,10 @@ class Link(ABC):
         back-end's receive thread instead of queueing it (`recv` and `recv_latest` then raise
         `TransportError`). It must be quick and must not raise. Given to a back-end that
         does not push, a `ConfigError`.
+    newest_only : bool
+        `recv` returns the newest pending frame and discards (and counts) the older ones: what
+        a loop that acts on the newest sample at its own period wants. Every back-end takes it;
+        one that can keep only the newest itself (zenoh's ring) does so below Python.
     """
 
     #: registry name of the back-end
@@ -128,7 +132,8 @@ class Link(ABC):
         keys, e.g. zenoh's `zenoh_mode`); none by default."""
         return {}
 
-    def __init__(self, role: str, *, on_frame: OnFrame | None = None):
+    def __init__(self, role: str, *, on_frame: OnFrame | None = None,
+                 newest_only: bool = False):
         if role not in ROLES:
             raise ConfigError(f"role {role!r} is not one of {ROLES}")
         if on_frame is not None and not self.pushes:
@@ -136,6 +141,7 @@ class Link(ABC):
                               f"on_frame on: pull its frames with recv")
         #: the arrival callback (`pushes` back-ends only), or None: frames wait for `recv`
         self.on_frame: OnFrame | None = on_frame
+        self.newest_only = bool(newest_only)
         self.role: str = role
         self.counters = LinkCounters()
         self._closed = False
@@ -208,7 +214,12 @@ class Link(ABC):
         self._check_pull()
         if timeout_s is not None and timeout_s < 0:
             raise ValueError(f"timeout_s={timeout_s} is negative")
-        return self._recv(timeout_s)
+        frame = self._recv(timeout_s)
+        if self.newest_only and frame is not None:
+            while (newer := self._recv(0.0)) is not None:
+                frame = newer
+                self.counters.discarded += 1
+        return frame
 
     def recv_latest(self) -> bytes | None:
         """Return the newest pending frame without waiting, discarding (and counting) older

@@ -36,10 +36,11 @@ class LoopbackLink(Link):
     pushes: ClassVar[bool] = True  # the peer's `send` is the receive thread
 
     def __init__(self, role: str, *, listen: str | None = None, connect: str | None = None,
-                 queue_size: int = 65536, on_frame: OnFrame | None = None, **options: Any):
+                 queue_size: int = 65536, on_frame: OnFrame | None = None,
+                 newest_only: bool = False, **options: Any):
         if options:
             raise ConfigError(f"loopback link: unknown option(s) {sorted(options)}")
-        super().__init__(role, on_frame=on_frame)
+        super().__init__(role, on_frame=on_frame, newest_only=newest_only)
         if listen and connect and listen != connect:
             raise ConfigError(f"loopback link: listen={listen!r} and connect={connect!r} name "
                               f"two channels")

@@ -74,8 +74,10 @@ class ProcessLink(Link):
 
     def __init__(self, inner: str, role: str, *, listen: Any = None, connect: Any = None,
                  cpus: set[int] | frozenset[int] | None = None, poll_s: float = 2.5e-4,
-                 start_timeout_s: float = 30.0, **options: Any) -> None:
-        super().__init__(role)
+                 start_timeout_s: float = 30.0, newest_only: bool = False,
+                 **options: Any) -> None:
+        # newest_only is applied here, on this side of the ring (the helper forwards all)
+        super().__init__(role, newest_only=newest_only)
         self.inner = inner
         if not 0 < poll_s <= 0.1:
             raise ConfigError(f"process link: poll_s={poll_s} must be in (0, 0.1] s")

@@ -114,10 +114,10 @@ class TcpLink(Link):
                  connect_timeout_s: float = 1.0, send_timeout_s: float = 0.05,
                  max_pending: int = 65536, idle_s: float = 1.0,
                  accept_interval_s: float = 0.1, max_candidates: int = 4,
-                 admit_timeout_s: float = 2.0, **options: Any):
+                 admit_timeout_s: float = 2.0, newest_only: bool = False, **options: Any):
         if options:
             raise ConfigError(f"tcp link: unknown option(s) {sorted(options)}")
-        super().__init__(role)
+        super().__init__(role, newest_only=newest_only)
         for name, value in (("listen", listen), ("connect", connect)):
             if isinstance(value, list | tuple):
                 if len(value) != 1:

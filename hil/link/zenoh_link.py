@@ -166,7 +166,7 @@ class ZenohLink(Link):
                  **options: Any):
         if options:
             raise ConfigError(f"zenoh link: unknown option(s) {sorted(options)}")
-        super().__init__(role, on_frame=on_frame)
+        super().__init__(role, on_frame=on_frame, newest_only=newest_only)
         if congestion_control not in ("drop", "block"):
             raise ConfigError(f"zenoh congestion_control {congestion_control!r} is not 'drop' "
                               f"or 'block'")
@@ -194,7 +194,6 @@ class ZenohLink(Link):
             raise ConfigError(f"zenoh receive queue capacity {queue_size} must be >= 1")
         # newest_only: a 2-slot ring, so that a stray wake-up sample (below) can never evict
         # the newest frame; `_recv` returns the newest of what is there.
-        self._newest_only = newest_only
         self._capacity = 2 if newest_only else queue_size
         self._matched_once = False
         self._was_matched = False
@@ -301,7 +300,7 @@ class ZenohLink(Link):
 
     def _newest(self, frame: bytes) -> bytes:
         """With newest_only, skip to the newest frame already queued (counting the rest)."""
-        if self._newest_only:
+        if self.newest_only:
             while (sample := self._sub.try_recv()) is not None:
                 newer = self._take(sample)
                 if newer is not None:
