@@ -37,6 +37,7 @@ from hil.law.pid2dof import ControllerConfig, TwoDofPid
 from hil.law.profiles import parse_profile
 from hil.link import Link
 from hil.protocol import wire
+from hil.recording.events import EventLog
 from hil.session import limits
 from hil.session.config import SessionConfig
 
@@ -90,11 +91,11 @@ class ControllerNode:
         self.controller_id = random.SystemRandom().randrange(1, 1 << 32)
         self._standby = False
         self._arbitrated = False  # this plant session has named an owner
-        self._event_seq = 0
         ch = recorder.channel if recorder is not None else None
         self._rec_command = ch("/controller/command").write if ch else None
         self._rec_reference = ch("/controller/reference").write if ch else None
-        self._rec_event = ch("/events").write if ch else None
+        # recorded, not logged: the controller logs what changes itself (ownership, restarts)
+        self._event = EventLog("controller", clock.wall_ns, recorder, None)
 
     def stop(self) -> None:
         self._stop = True
@@ -152,11 +153,6 @@ class ControllerNode:
         delta = self.config.overlap
         opening = float(np.sign(u) * max(abs(u) - delta, 0.0)) if delta else u
         self.law.reset(self.reference_now(), sample.position_m, u0=opening)
-
-    def _event(self, kind: str, detail: str) -> None:
-        self._event_seq += 1
-        if self._rec_event is not None:
-            self._rec_event(self._event_seq, self.clock.wall_ns(), "controller", kind, detail, 1)
 
     def _ownership(self, sample: wire.State) -> None:
         """Stand by (law tracking the valve, commands sent to claim) whenever an arbitrating

@@ -21,6 +21,7 @@ from hil.core.clock import Clock, SystemClock
 from hil.core.errors import ConfigError
 from hil.core.rt import Histogram
 from hil.protocol import wire
+from hil.recording.events import EventLog
 from netem.scheduler import DIRECTIONS, Decision, ReleaseQueue, Shaper
 
 log = logging.getLogger("netem")
@@ -56,12 +57,13 @@ class NetemCore:
         self.release_error = Histogram()  # fixed memory; every release is in the recording
         self._lock = threading.Lock()
         self._record_seq = 0
-        self._event_seq = 0
         # A ring topic has one writer: frames are recorded from zenoh's threads and the release
         # thread alike, so each write happens under the lock.
         ch = recorder.channel if recorder is not None else None
         self._rec_delay = ch("/netem/delay").write if ch else None
-        self._rec_event = ch("/events").write if ch else None
+        #: netem's events (every kind at WARNING: a change of the link is worth seeing)
+        self.event = EventLog("netem", self.clock.wall_ns, recorder, log, warn=None,
+                              threadsafe=True)
 
     # -- frames --------------------------------------------------------------------------------
     def on_frame(self, direction: str, frame: bytes,
@@ -148,16 +150,6 @@ class NetemCore:
                             d.drawn_s, d.anchor_ns)
 
     # -- control -------------------------------------------------------------------------------
-    def event(self, kind: str, detail: str) -> None:
-        stamp = self.clock.wall_ns()
-        with self._lock:
-            self._event_seq += 1
-            seq = self._event_seq
-        log.warning("netem %s: %s", kind, detail)
-        if self._rec_event is not None:
-            with self._lock:
-                self._rec_event(seq, stamp, "netem", kind, detail, 1)
-
     def apply(self, message: dict[str, Any]) -> dict[str, Any]:
         """Apply one control message (see docs/netem.md); returns the current configuration.
 

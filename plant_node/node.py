@@ -38,6 +38,7 @@ from hil.core.rt import Histogram, Ticker
 from hil.link import Link
 from hil.protocol import wire
 from hil.protocol.command_gate import CommandGate
+from hil.recording.events import EventLog
 from hil.session import limits
 from hil.session.config import SessionConfig
 from plant_node.driver import PlantDriver
@@ -113,7 +114,6 @@ class PlantNode:
         self.ticker = Ticker(self.period_ns, clock, spin_ns=spin_ns)
         self._seq = 0
         self._u = 0.0
-        self._event_seq = 0
         self._stop = False
         self._last_position = float("nan")
         self._hello_seq = 0
@@ -125,7 +125,9 @@ class PlantNode:
         self._rec_state = ch("/plant/state").write if ch else None
         self._rec_timing = ch("/plant/timing").write if ch else None
         self._rec_rtt = ch("/link/rtt").write if ch else None
-        self._rec_event = ch("/events").write if ch else None
+        self._event = EventLog("plant", clock.wall_ns, recorder, log, warn=(
+            "watchdog_trip", "overrun", "controller_refused", "recorder_restart",
+            "invalid_reading"))
 
     # -- what others may look at --------------------------------------------------------------
     @property
@@ -152,14 +154,6 @@ class PlantNode:
         return self._seq
 
     # -- events -------------------------------------------------------------------------------
-    def _event(self, kind: str, detail: str, count: int = 1) -> None:
-        self._event_seq += 1
-        warn = kind in {"watchdog_trip", "overrun", "controller_refused", "recorder_restart",
-                        "invalid_reading"}
-        (log.warning if warn else log.info)("%s: %s", kind, detail)
-        if self._rec_event is not None:
-            self._rec_event(self._event_seq, self.clock.wall_ns(), "plant", kind, detail, count)
-
     # -- the loop -----------------------------------------------------------------------------
     def stop(self) -> None:
         self._stop = True
