@@ -24,6 +24,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -233,6 +234,37 @@ def _view(children: list[Child], elapsed: float, duration: float,
     return t
 
 
+def supervise(children: list[Child], duration: float, stop: threading.Event,
+              view: Callable[[float], Any] | None, refresh_per_second: float = 4) -> str | None:
+    """Watch a running session until `duration` s have passed (0: until `stop`) or a child
+    exits; `view(elapsed)` is the live table (rich), None for none. Returns what failed, or
+    None. `hil lab` and `hil lab --rigs` both run on it."""
+    t0 = time.monotonic()
+    live = None
+    if view is not None:
+        from rich.live import Live
+
+        live = Live(view(0.0), refresh_per_second=refresh_per_second)
+        live.start()
+    try:
+        while not stop.is_set():
+            elapsed = time.monotonic() - t0
+            if duration and elapsed >= duration:
+                return None
+            dead = [c for c in children if not c.alive]
+            if dead:
+                return f"{dead[0].name} exited with {dead[0].proc.returncode} (see {dead[0].log})"
+            if live is not None:
+                live.update(view(elapsed))
+            time.sleep(0.25)
+        return None
+    finally:
+        if live is not None:
+            live.update(view(time.monotonic() - t0))  # type: ignore[misc]
+            live.stop()
+            print()
+
+
 def run_lab(args: argparse.Namespace) -> int:
     session = load_session(args.config, overrides={
         "link.transport": args.transport, "session.duration_s": args.duration,
@@ -274,31 +306,9 @@ def run_lab(args: argparse.Namespace) -> int:
         _wait_ready(netem)
         controller.start(out, env)
         _wait_ready(controller)  # the duration counts from when all three run
-        t0 = time.monotonic()
-        live = None
-        if not args.no_live:
-            from rich.live import Live
-
-            live = Live(_view(children, 0.0, duration, placement), refresh_per_second=4)
-            live.start()
-        try:
-            while not stop.is_set():
-                elapsed = time.monotonic() - t0
-                if duration and elapsed >= duration:
-                    break
-                dead = [c for c in children if not c.alive]
-                if dead:
-                    failure = f"{dead[0].name} exited with {dead[0].proc.returncode} " \
-                              f"(see {dead[0].log})"
-                    break
-                if live is not None:
-                    live.update(_view(children, elapsed, duration, placement))
-                time.sleep(0.25)
-        finally:
-            if live is not None:
-                live.update(_view(children, time.monotonic() - t0, duration, placement))
-                live.stop()
-                print()
+        failure = supervise(children, duration, stop,
+                            None if args.no_live else
+                            (lambda elapsed: _view(children, elapsed, duration, placement)))
     finally:
         codes = {c.name: c.stop() for c in children}  # plant first: see the module docstring
     if failure:

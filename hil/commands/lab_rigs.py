@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.commands.lab import NODES, Child, _wait_ready, build_children
+from hil.commands.lab import NODES, Child, _wait_ready, build_children, supervise
 from hil.core.errors import ConfigError
 from hil.core.rt import Placement
 from hil.link import free_tcp_port
@@ -177,33 +177,15 @@ def run_rigs(session: Any, args: argparse.Namespace, placement: Placement) -> in
                 _wait_ready(rigs[r][i], timeout_s=60.0)
         t0, cpu0 = time.monotonic(), cpu_seconds(router.proc.pid)  # type: ignore[union-attr]
         wall0 = time.time_ns()
-        live = None
-        if not args.no_live:
-            from rich.live import Live
-
-            live = Live(_view(rigs, 0.0, duration), refresh_per_second=2)
-            live.start()
         try:
-            while not stop.is_set():
-                elapsed = time.monotonic() - t0
-                if duration and elapsed >= duration:
-                    break
-                dead = [c for c in everyone if not c.alive]
-                if dead:
-                    failure = f"{dead[0].name} ({dead[0].log}) exited with " \
-                              f"{dead[0].proc.returncode}"  # type: ignore[union-attr]
-                    break
-                if live is not None:
-                    live.update(_view(rigs, elapsed, duration))
-                time.sleep(0.25)
+            failure = supervise(everyone, duration, stop,
+                                None if args.no_live else
+                                (lambda elapsed: _view(rigs, elapsed, duration)),
+                                refresh_per_second=2)
         finally:
             wall1 = time.time_ns()
             if router.alive:
                 t1, cpu1 = time.monotonic(), cpu_seconds(router.proc.pid)  # type: ignore
-            if live is not None:
-                live.update(_view(rigs, time.monotonic() - t0, duration))
-                live.stop()
-                print()
     finally:
         codes: dict[str, Any] = {}
         for i, node in enumerate(NODES):  # plants first: see the module docstring
