@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 DROP_WAIT_US = 50  # a tenth of the plant's 0.5 ms tick (see ZenohLink.__init__)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_TLS_ENDPOINT = "tls/127.0.0.1:7447"
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9]*/\S+$")
 _open_links: weakref.WeakSet[ZenohLink] = weakref.WeakSet()
 
@@ -54,6 +55,59 @@ def _endpoints(value: str | list[str] | tuple[str, ...] | None, what: str) -> li
             raise ConfigError(f"zenoh {what} endpoint {e!r} is not PROTO/ADDRESS "
                               f"(e.g. tcp/127.0.0.1:7447)")
     return items
+
+
+def _conf_has(conf: Any, key: str) -> bool:
+    try:
+        return bool(json.loads(conf.get_json(f"transport/link/tls/{key}")))
+    except Exception:  # no such key in this zenoh
+        return False
+
+
+def _tls(conf: Any, ca: str | None, cert: str | None, key: str | None, mtls: bool) -> bool:
+    """Put the TLS options into `conf`; True when the session's links are TLS.
+
+    zenoh's keys (transport/link/tls): root_ca_certificate verifies the other side,
+    listen_certificate / listen_private_key are shown to a connecting peer,
+    connect_certificate / connect_private_key to the listener when it asks (enable_mtls).
+    verify_name_on_connect stays on: the listener's certificate must name the host connected
+    to (the session CA's certificates name 127.0.0.1 and localhost, hil/session/tls.py).
+    """
+    if not ca:
+        if cert or key:
+            raise ConfigError("zenoh TLS: a certificate or key without the CA (tls_ca; "
+                              "link.zenoh_tls_ca) that verifies the other side")
+        return _conf_has(conf, "root_ca_certificate") or _conf_has(conf, "listen_certificate")
+    if bool(cert) != bool(key):
+        raise ConfigError("zenoh TLS: the certificate and its private key go together "
+                          "(tls_cert and tls_key; link.zenoh_tls_cert, link.zenoh_tls_key)")
+    if mtls and not cert:
+        raise ConfigError("zenoh mTLS needs this node's certificate and key (tls_cert, "
+                          "tls_key), or tls_mtls=False (link.zenoh_tls_mtls = false)")
+    for what, path in (("CA", ca), ("certificate", cert), ("key", key)):
+        if path and not os.path.isfile(path):
+            raise ConfigError(f"zenoh TLS {what} {path!r}: no such file")
+    tls = {"root_ca_certificate": ca, "enable_mtls": bool(mtls)}
+    if cert:
+        tls |= {"listen_certificate": cert, "listen_private_key": key,
+                "connect_certificate": cert, "connect_private_key": key}
+    for name, value in tls.items():
+        conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
+    # no link of another protocol either, even to a locator a peer gossips
+    conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+    return True
+
+
+def _check_tls_endpoints(tls: bool, listen: list[str], connect: list[str]) -> None:
+    for e in (*listen, *connect):
+        proto = e.split("/", 1)[0]
+        if tls and proto != "tls":
+            raise ConfigError(f"zenoh endpoint {e!r} with TLS on: use tls/{e.split('/', 1)[1]} "
+                              f"(every link of a TLS session is TLS)")
+        if not tls and proto == "tls":
+            raise ConfigError(f"zenoh endpoint {e!r} with TLS off: give the session's CA, "
+                              f"certificate and key (link.zenoh_tls_ca, zenoh_tls_cert, "
+                              f"zenoh_tls_key) or use tcp/{e.split('/', 1)[1]}")
 
 
 class _Waker:
@@ -138,6 +192,17 @@ class ZenohLink(Link):
         "block" until there is room (lossless, for bulk transfers, never for the loop).
     config : str, optional
         A zenoh JSON5 configuration file to start from; the settings above override it.
+    tls_ca, tls_cert, tls_key : str, optional
+        TLS on zenoh's links (files, PEM): the CA that signs every node's certificate of the
+        session, and this node's certificate and private key. TLS is on when `tls_ca` is
+        given (or the `config` file sets zenoh's own ``transport/link/tls``); then every
+        endpoint must be ``tls/HOST:PORT``, and with it off none may be. A listening node needs
+        its certificate and key; with `tls_mtls` a connecting node does too.
+    tls_mtls : bool
+        Mutual TLS (default True): each side proves itself with a certificate signed by the
+        CA, so a zenoh peer without one is refused at the transport, before any of its
+        frames is decoded (docs/protocol.md, "Authentication"). False: only the listening
+        side is authenticated.
     on_frame : callable, optional
         Called with each well-framed arrival on zenoh's thread instead of queueing it (`Link`;
         `recv` then raises): for a relay that must not wait for a thread hand-off (netem).
@@ -156,13 +221,19 @@ class ZenohLink(Link):
     def session_options(cls, link: dict[str, Any]) -> dict[str, Any]:
         return {"prefix": link["prefix"], "mode": link["zenoh_mode"],
                 "congestion_control": link["zenoh_congestion"],
-                "config": link["zenoh_config"] or None}
+                "config": link["zenoh_config"] or None,
+                "tls_ca": link["zenoh_tls_ca"] or None,
+                "tls_cert": link["zenoh_tls_cert"] or None,
+                "tls_key": link["zenoh_tls_key"] or None,
+                "tls_mtls": link["zenoh_tls_mtls"]}
 
     def __init__(self, role: str, *, listen: str | list[str] | None = None,
                  connect: str | list[str] | None = None, mode: str = "peer",
                  prefix: str = DEFAULT_PREFIX, newest_only: bool = False,
                  queue_size: int = 4096, congestion_control: str = "drop",
-                 config: str | None = None, on_frame: OnFrame | None = None,
+                 config: str | None = None, tls_ca: str | None = None,
+                 tls_cert: str | None = None, tls_key: str | None = None,
+                 tls_mtls: bool = True, on_frame: OnFrame | None = None,
                  **options: Any):
         if options:
             raise ConfigError(f"zenoh link: unknown option(s) {sorted(options)}")
@@ -178,9 +249,18 @@ class ZenohLink(Link):
                               f"'hil/session'")
         listen_eps = _endpoints(listen, "listen")
         connect_eps = _endpoints(connect, "connect")
+        try:
+            conf = zenoh.Config.from_file(config) if config else zenoh.Config()
+        except Exception as e:  # zenoh raises its own ZError for a bad file
+            raise ConfigError(f"zenoh config {config!r}: {e}") from e
+        self.tls = _tls(conf, tls_ca, tls_cert, tls_key, tls_mtls)
         if not listen_eps and not connect_eps:
             (listen_eps if role == "plant" and mode == "peer" else connect_eps).append(
-                DEFAULT_ENDPOINT)
+                DEFAULT_TLS_ENDPOINT if self.tls else DEFAULT_ENDPOINT)
+        _check_tls_endpoints(self.tls, listen_eps, connect_eps)
+        if self.tls and listen_eps and not (tls_cert or _conf_has(conf, "listen_certificate")):
+            raise ConfigError("zenoh TLS: a listening node needs its certificate and key "
+                              "(tls_cert, tls_key; link.zenoh_tls_cert, link.zenoh_tls_key)")
         if mode == "client" and not connect_eps:
             raise ConfigError("zenoh client mode needs a router endpoint in connect")
         self.prefix = prefix
@@ -200,10 +280,6 @@ class ZenohLink(Link):
         # A wake-up sample carries this link's random marker, so no peer can forge one.
         self._wake_prefix = b"\0hil-wake" + os.urandom(8)
         self._waker: _Waker | None = None
-        try:
-            conf = zenoh.Config.from_file(config) if config else zenoh.Config()
-        except Exception as e:  # zenoh raises its own ZError for a bad file
-            raise ConfigError(f"zenoh config {config!r}: {e}") from e
         conf.insert_json5("mode", json.dumps(mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("listen/endpoints", json.dumps(listen_eps))

@@ -84,6 +84,14 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         # good (docs/zenoh-targets.md). Block is safe in a node: its link runs in a helper.
         "zenoh_congestion": "drop",
         "zenoh_config": "",     # a zenoh JSON5 config file for the node's session ("" = none)
+        # TLS on zenoh links (PEM files; "" = off): the session CA, this node's certificate
+        # and key. With TLS on every endpoint is tls/HOST:PORT. mTLS: each side shows a
+        # certificate the CA signed, so an unauthenticated zenoh session is refused at the
+        # transport (docs/protocol.md, "Authentication"; `hil lab --tls` makes a CA per session)
+        "zenoh_tls_ca": "",
+        "zenoh_tls_cert": "",
+        "zenoh_tls_key": "",
+        "zenoh_tls_mtls": True,
     },
     "netem": {
         "delay": DEFAULT_DELAY_SPEC,  # round-trip delay model (docs/delay-models.md)
