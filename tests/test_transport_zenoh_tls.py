@@ -162,7 +162,7 @@ def test_session_keys_reach_the_link(ca: SessionCA, tmp_path: Path) -> None:
            "HIL_LINK_ZENOH_TLS_MTLS": "false"}
     options = link_options(load_session(env=env))
     assert options["tls_ca"] == str(ca.ca) and options["tls_mtls"] is False
-    assert link_options(load_session(env={}))["tls_ca"] is None
+    assert "tls_ca" not in link_options(load_session(env={}))
 
 
 def test_certificates_name_the_local_host_and_given_hosts(tmp_path: Path) -> None:

@@ -219,13 +219,15 @@ class ZenohLink(Link):
 
     @classmethod
     def session_options(cls, link: dict[str, Any]) -> dict[str, Any]:
-        return {"prefix": link["prefix"], "mode": link["zenoh_mode"],
-                "congestion_control": link["zenoh_congestion"],
-                "config": link["zenoh_config"] or None,
-                "tls_ca": link["zenoh_tls_ca"] or None,
-                "tls_cert": link["zenoh_tls_cert"] or None,
-                "tls_key": link["zenoh_tls_key"] or None,
-                "tls_mtls": link["zenoh_tls_mtls"]}
+        options = {"prefix": link["prefix"], "mode": link["zenoh_mode"],
+                   "congestion_control": link["zenoh_congestion"],
+                   "config": link["zenoh_config"] or None}
+        tls = {"tls_ca": link["zenoh_tls_ca"] or None,
+               "tls_cert": link["zenoh_tls_cert"] or None,
+               "tls_key": link["zenoh_tls_key"] or None}
+        if any(tls.values()):  # TLS off: no TLS options at all
+            options |= tls | {"tls_mtls": link["zenoh_tls_mtls"]}
+        return options
 
     def __init__(self, role: str, *, listen: str | list[str] | None = None,
                  connect: str | list[str] | None = None, mode: str = "peer",
