@@ -52,3 +52,35 @@ def test_bad_input_is_one_error_before_anything_starts(tmp_path: Path, argv: lis
     assert p.returncode == 2
     assert message in p.stderr, p.stderr
     assert not out.exists()  # no half-made session folder
+
+
+@pytest.mark.slow
+def test_lab_over_tls_closes_the_loop_with_the_session_ca(tmp_path: Path) -> None:
+    out = tmp_path / "lab"
+    p = subprocess.run([sys.executable, "-m", "hil", "lab", "--tls", "--duration", "6",
+                        "--no-live", "--out", str(out), "--seed", "5",
+                        "--delay", "gamma:shape=2,scale=0.01,loc=0.01"],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rtt"]["n"] > 200  # commands came back through netem: the loop closed
+    assert summary["tracking"]["overshoot"] is not None
+    assert summary["netem"]["n"] > 1000
+    assert {f.name for f in (out / "tls").iterdir()} == {
+        "ca.pem", *(f"{n}.{x}" for n in ("plant", "netem", "controller") for x in ("pem", "key"))}
+    for node in ("plant", "netem", "controller"):
+        log = (out / f"{node}.log").read_text()
+        assert "signed and verified with the session key" in log, node  # and the HMAC too
+        if node == "plant":  # its link runs in a helper process, which logs only warnings
+            assert "zenoh on tls/127.0.0.1:" in log
+        else:
+            assert "TLS on every link with mutual authentication (mTLS)" in log, node
+
+
+def test_lab_tls_is_zenoh_only(tmp_path: Path) -> None:
+    out = tmp_path / "lab"
+    p = subprocess.run([sys.executable, "-m", "hil", "lab", "--tls", "--transport", "tcp",
+                        "--no-live", "--out", str(out)], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and "--tls is TLS on zenoh links" in p.stderr, p.stderr
+    assert not out.exists()

@@ -9,6 +9,11 @@ Stopping: after `--duration` (or on Ctrl-C / SIGTERM) the plant stops first, so 
 recording ends while it is still under control, then netem, then the controller. A child that
 dies on its own is reported and the session is stopped the same way.
 
+`--tls` (zenoh) makes a throwaway CA in `DIR/tls/` (hil/session/tls.py) with a certificate
+for each node, and every link of the session, netem's two sides included, is a `tls/`
+endpoint with mutual TLS: a zenoh session without a certificate of that CA is refused at the
+transport, next to the frame HMAC of the session key (docs/protocol.md, "Authentication").
+
 `--rigs N` (N > 1) runs N such rigs as zenoh clients of one router, `--router` one rig so:
 hil/commands/lab_rigs.py.
 """
@@ -50,11 +55,13 @@ class Child:
     status: dict[str, Any] = field(default_factory=dict)
     final: dict[str, Any] | None = None
     log: Path | None = None
+    env: dict[str, str] = field(default_factory=dict)  # this child's own, over the session's
 
     def start(self, out: Path, env: dict[str, str]) -> None:
         self.log = out / f"{self.name}.log"
         self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE,
-                                     stderr=self.log.open("w"), text=True, env=env,
+                                     stderr=self.log.open("w"), text=True,
+                                     env=env | self.env,
                                      start_new_session=True)
         threading.Thread(target=self._read, daemon=True, name=f"lab-{self.name}").start()
 
@@ -137,13 +144,17 @@ def check_session(session: Any) -> Placement:
 
 def build_children(session: Any, out: Path, args: argparse.Namespace,
                    placement: Placement, *, prefix: str | None = None,
-                   router: str | None = None) -> list[Child]:
+                   router: str | None = None, tls: bool = False) -> list[Child]:
     """The three nodes of one session (one rig), recording into `out`. With `router` (a zenoh
     endpoint) every node is a client of that router and listens on nothing (`hil lab
-    --rigs`); else the plant and netem listen on free ports of 127.0.0.1 (peers, or TCP)."""
+    --rigs`); else the plant and netem listen on free ports of 127.0.0.1 (peers, or TCP).
+    `tls`: zenoh `tls/` endpoints (the nodes' certificates come through their environment)."""
     py = [sys.executable, "-m"]
     transport = session["link.transport"]
     endpoint = get_link_class(transport).endpoint
+    if tls:
+        def endpoint(host: str, port: int) -> str:
+            return f"tls/{host}:{port}"
     plant_ep = endpoint("127.0.0.1", free_tcp_port())
     netem_ep = endpoint("127.0.0.1", free_tcp_port())
     common = ["--transport", transport, "--duration", "0", "--seed", str(session["session.seed"])]
@@ -276,6 +287,12 @@ def run_lab(args: argparse.Namespace) -> int:
     if args.rigs < 1:
         raise ConfigError(f"--rigs must be >= 1, got {args.rigs}")
     placement = check_session(session)
+    tls = args.tls or bool(session["link.zenoh_tls_ca"])
+    if tls and session["link.transport"] != "zenoh":
+        raise ConfigError(f"--tls is TLS on zenoh links; the transport is "
+                          f"{session['link.transport']!r} (--transport zenoh)")
+    if args.tls and (args.rigs > 1 or args.router):
+        raise ConfigError("--tls runs the two-node session; not yet with --rigs or --router")
     if args.rigs > 1 or args.router:
         from hil.commands.lab_rigs import run_rigs
 
@@ -285,7 +302,13 @@ def run_lab(args: argparse.Namespace) -> int:
     (out / "session.json").write_text(json.dumps(
         session.to_dict() | {"placement": placement.as_dict(),
                              "limits": limits.describe(session)}, indent=2))
-    children = build_children(session, out, args, placement)
+    children = build_children(session, out, args, placement, tls=tls)
+    if args.tls:
+        from hil.session.tls import make_session_ca
+
+        ca = make_session_ca(out / "tls", NODES)
+        for child in children:
+            child.env = ca.link_settings(child.name)
     env = dict(os.environ)
     if session_key(session) is None:
         # A fresh key per session, to the nodes through the environment (not argv: ps shows it)
@@ -380,5 +403,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--router", action="store_true",
                    help="every node a zenoh client of one `hil zenoh-router` this session "
                         "starts, recordings in DIR/rig1/ (implied by --rigs N > 1)")
+    p.add_argument("--tls", action="store_true",
+                   help="zenoh links over TLS with mutual authentication: a throwaway CA "
+                        "and a certificate per node in DIR/tls/, every endpoint tls/")
     p.add_argument("--no-live", action="store_true", help="no live view (logs only)")
     p.set_defaults(func=run_lab)

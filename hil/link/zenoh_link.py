@@ -322,6 +322,9 @@ class ZenohLink(Link):
             raise TransportError(f"zenoh link could not declare {self.out_key} / "
                                  f"{self.in_key}: {e}") from e
         _open_links.add(self)
+        if self.tls:
+            log.info("zenoh %s link: TLS on every link%s", role,
+                     " with mutual authentication (mTLS)" if tls_ca and tls_mtls else "")
 
     def _drain_matching(self) -> bool:
         """Apply pending matching events (peer came or went); return the current state."""
