@@ -18,7 +18,8 @@ def add_node_arguments(parser: Any) -> None:
     parser.add_argument("--transport", help="link transport: tcp, zenoh or an installed "
                                             "plug-in (default zenoh; $HIL_TRANSPORT)")
     parser.add_argument("--listen", help="endpoint to listen on (tcp HOST:PORT, zenoh "
-                                         "tcp/HOST:PORT)")
+                                         "tcp/HOST:PORT, or tls/HOST:PORT with "
+                                         "link.zenoh_tls_*)")
     parser.add_argument("--connect", help="endpoint to connect to")
     parser.add_argument("--duration", type=float, help="seconds to run; 0 = until stopped")
     parser.add_argument("--record", help="MCAP file to record to")
