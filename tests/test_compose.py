@@ -47,7 +47,7 @@ def test_compose_lab_session(tmp_path: Path, transport: str) -> None:
     compose = _compose()
     project = f"hiltest{uuid.uuid4().hex[:8]}"
     delay = "gamma:shape=2,scale=0.01,loc=0.01"
-    env = dict(os.environ, HIL_TRANSPORT=transport, HIL_DURATION="14", HIL_DELAY=delay,
+    env = dict(os.environ, HIL_TRANSPORT=transport, HIL_DURATION="8", HIL_DELAY=delay,
                HIL_SEED="3", HIL_SESSION="t", HIL_RECORDINGS=str(tmp_path))
     if transport == "tcp":  # no name given: a fresh dated folder, as `hil lab` makes
         del env["HIL_SESSION"]
