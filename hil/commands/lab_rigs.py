@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.commands.lab import NODES, Child, _wait_ready, build_children, supervise
+from hil.commands.lab_processes import NODES, Child, _wait_ready, build_children, supervise
 from hil.core.errors import ConfigError
 from hil.core.rt import Placement
 from hil.link import free_tcp_port
