@@ -491,10 +491,17 @@ class PlantRun(KitRun):
         self.notes["free_until_claim"] = all(s.owner == 0 for s in self.states_between(
             t, time.monotonic_ns()))
         t = time.monotonic_ns()
-        seq = self.command_good(self.B)
-        self.notes["claim"] = (t, seq)
+        first = len(self.good)
+
+        def claims() -> set[int]:  # B's commands since it began to claim
+            return {g[1] for g in self.good[first:] if g[3] == self.B}
+
+        # B claims as a controller does, a fresh command every period, so one command that
+        # a stall on the kit's host made stale is not taken for a refused hand-over
+        self.drive(self.B)
         took = self.pump(0.5, until=self._seen(lambda s: s.owner == self.B
-                                               and s.applied_seq == seq))
+                                               and s.applied_seq in claims()))
+        self.notes["claim"] = (t, claims())
         # whoever owns the plant drives on (a plant that never released keeps A)
         owner = self.newest.owner
         self.drive(self.B if took or owner == self.B else self.A if owner == self.A
@@ -858,9 +865,9 @@ class PlantRun(KitRun):
         r.check("P-24", ok, f"owner 0 in STATE {rel.seq}, {dt * 1e3:.1f} ms after the last "
                             f"command was applied (owner lapse {L * 1e3:.0f} ms + 1 tick; within "
                             f"[-2 ticks, +1 tick + 25 %] required)")
-        t, seq = self.notes["claim"]
+        t, seqs = self.notes["claim"]
         shown = next((s for s in self.states_between(t, 1 << 62)
-                      if s.applied_seq == seq and s.owner == self.B), None)
+                      if s.applied_seq in seqs and s.owner == self.B), None)
         free = self.notes.get("free_until_claim")
         if not free:
             r.na("P-24", "hand-over not tested: the plant was not free when B claimed")
