@@ -3,6 +3,7 @@ clean-up that leaves no socket behind, whether the target stayed to the end or w
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import Any
 
@@ -13,7 +14,7 @@ class TargetGone(Exception):
     """The target stopped answering in the middle of a phase: the phases so far are judged."""
 
 
-class KitRun:
+class KitRun(ABC):
     """A kit's run: `run()` reaches the target, runs `phases()` in order and judges them.
 
     A side fills in `phases`, `_connect` (after `_reach`), `_judge`, and `_stop_driving`
@@ -25,16 +26,19 @@ class KitRun:
     notes: dict[str, Any]
     phase: str
 
+    @abstractmethod
     def phases(self) -> tuple[Callable[[], None], ...]:
-        raise NotImplementedError
+        """The side's phases, in the order they run."""
 
+    @abstractmethod
     def _connect(self) -> None:
-        raise NotImplementedError
+        """Reach the target (`_reach`) and see it answer."""
 
+    @abstractmethod
     def _judge(self) -> None:
-        raise NotImplementedError
+        """Turn what the phases saw into the report's verdicts."""
 
-    def _stop_driving(self) -> None:
+    def _stop_driving(self) -> None:  # noqa: B027 - optional hook: most sides undo nothing
         """Leave the target as found (the plant kit stops commanding); nothing by default."""
 
     def run(self) -> None:
