@@ -134,3 +134,15 @@ class Node:
         if self.proc.poll() is None:
             self.proc.kill()
         self.wait()
+
+
+def collect_frames(link: Any, n: int, timeout_s: float = 10.0,
+                   poll_s: float = 0.005) -> list[tuple[bytes, int]]:
+    """Up to `n` frames from `link`, each with its wall-clock arrival (ns), within `timeout_s`."""
+    out: list[tuple[bytes, int]] = []
+    deadline = time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < deadline:
+        f = link.recv(poll_s)
+        if f is not None:
+            out.append((f, time.time_ns()))
+    return out

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import collect_frames
 from scipy import stats
 
 from hil.channel import DEFAULT_DELAY_SPEC, netem_table, parse_delay, parse_split
@@ -350,26 +351,16 @@ def tcp_shim(request) -> Iterator[tuple]:
     ctrl.close()
 
 
-def _collect(link, n: int, timeout_s: float = 10.0) -> list[tuple[bytes, int]]:
-    out = []
-    deadline = time.monotonic() + timeout_s
-    while len(out) < n and time.monotonic() < deadline:
-        f = link.recv(0.01)
-        if f is not None:
-            out.append((f, time.time_ns()))
-    return out
-
-
 def test_tcp_frames_pass_intact_and_in_order(tcp_shim) -> None:
     plant, ctrl, proxy, core = tcp_shim
     ups = [state(k + 1, T0 + k) for k in range(300)]
     for f in ups:
         plant.send(f)
-    assert [f for f, _ in _collect(ctrl, 300)] == ups
+    assert [f for f, _ in collect_frames(ctrl, 300)] == ups
     downs = [command(k + 1, k + 1, T0 + k) for k in range(300)]
     for f in downs:
         ctrl.send(f)
-    assert [f for f, _ in _collect(plant, 300)] == downs
+    assert [f for f, _ in collect_frames(plant, 300)] == downs
     deadline = time.monotonic() + 5.0  # the forwarding thread counts right after it sends
     while core.counters["forwarded"] < 600 and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -385,7 +376,7 @@ def test_tcp_constant_delay_is_applied(tcp_shim) -> None:
         sent[k + 1] = time.time_ns()
         plant.send(state(k + 1, sent[k + 1]))
         time.sleep(0.002)
-    got = _collect(ctrl, 20)
+    got = collect_frames(ctrl, 20)
     delays = np.array([(t - sent[wire.decode(f).seq]) / 1e9 for f, t in got])
     assert len(delays) == 20
     assert delays.min() >= 0.03  # never early: half the round trip each way
@@ -422,7 +413,7 @@ def test_tcp_round_trip_follows_the_model(tcp_shim) -> None:
         stamps[k] = time.time_ns()
         plant.send(state(k, stamps[k]))
         next_ns += 2_000_000
-    for f, arrived in _collect(plant, n - len(rtts), timeout_s=2.0):
+    for f, arrived in collect_frames(plant, n - len(rtts), timeout_s=2.0):
         rtts.append((arrived - stamps[wire.decode(f).echo_seq]) / 1e9)
     stop.set()
     t.join(2)
@@ -438,7 +429,7 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
     plant, ctrl, proxy, core = tcp_shim
     ctrl._sock.sendall(b"\x00garbage HL\xff\xff nonsense" * 20)
     ctrl.send(command(1))
-    assert [f for f, _ in _collect(plant, 1)] == [command(1)]
+    assert [f for f, _ in collect_frames(plant, 1)] == [command(1)]
     assert core.counters["rejected"] >= 1
     endpoint = proxy.controller_side.local_endpoint
     with socket.create_connection(("127.0.0.1", int(endpoint.rsplit(":")[1]))) as s:
@@ -451,7 +442,7 @@ def test_tcp_garbage_is_rejected_without_killing_the_proxy(tcp_shim) -> None:
         while proxy.controller_side.peers < 2 and time.monotonic() < deadline:
             again.recv(0.01)
         plant.send(state(5))
-        assert [f for f, _ in _collect(again, 1)] == [state(5)]
+        assert [f for f, _ in collect_frames(again, 1)] == [state(5)]
     finally:
         again.close()
 
@@ -479,7 +470,7 @@ def test_tcp_a_silent_controller_is_replaced_by_the_next_one(tcp_shim) -> None:
             again.recv(0.01)
         assert proxy.controller_side.counters.refused == 0
         again.send(command(7))
-        assert [f for f, _ in _collect(plant, 1)] == [command(7)]
+        assert [f for f, _ in collect_frames(plant, 1)] == [command(7)]
     finally:
         again.close()
 
@@ -513,8 +504,8 @@ def test_zenoh_relay_delays_and_forwards() -> None:
             plant.send(state(k, sent[k]))
             ctrl.send(command(k))
             time.sleep(0.002)
-        ups = _collect(ctrl, 20)
-        downs = _collect(plant, 20)
+        ups = collect_frames(ctrl, 20)
+        downs = collect_frames(plant, 20)
         assert sorted(wire.decode(f).seq for f, _ in ups) == list(range(1, 21))
         assert sorted(wire.decode(f).seq for f, _ in downs) == list(range(1, 21))
         assert min((t - sent[wire.decode(f).seq]) / 1e9 for f, t in ups) >= 0.02

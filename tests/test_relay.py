@@ -14,6 +14,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from helpers import collect_frames
 
 from hil.core import plugins as plugin_loader
 from hil.core.clock import FakeClock
@@ -164,16 +165,6 @@ def running(request, monkeypatch) -> Iterator[tuple]:
     ctrl.close()
 
 
-def _collect(link, n: int, timeout_s: float = 10.0) -> list[tuple[bytes, int]]:
-    out = []
-    deadline = time.monotonic() + timeout_s
-    while len(out) < n and time.monotonic() < deadline:
-        f = link.recv(0.005)
-        if f is not None:
-            out.append((f, time.time_ns()))
-    return out
-
-
 def test_frames_pass_both_ways_with_the_delay(running) -> None:
     plant, ctrl, relay, core = running
     assert relay.pushes == (relay.transport == "loopback")
@@ -184,7 +175,7 @@ def test_frames_pass_both_ways_with_the_delay(running) -> None:
         sent_down[k] = time.time_ns()
         ctrl.send(command(k))
         time.sleep(0.001)
-    ups, downs = _collect(ctrl, 20), _collect(plant, 20)
+    ups, downs = collect_frames(ctrl, 20), collect_frames(plant, 20)
     assert sorted(wire.decode(f).seq for f, _ in ups) == list(range(1, 21))
     assert sorted(wire.decode(f).seq for f, _ in downs) == list(range(1, 21))
     # never early: half the 20 ms round trip each way
@@ -200,7 +191,7 @@ def test_garbage_is_counted_while_running(running) -> None:
     plant, ctrl, relay, core = running
     relay.controller_side.inject(b"\x00garbage")
     ctrl.send(command(1))
-    assert [f for f, _ in _collect(plant, 1)] == [command(1)]
+    assert [f for f, _ in collect_frames(plant, 1)] == [command(1)]
     deadline = time.monotonic() + 5.0  # counted on the next pass (or status tick)
     while core.counters["rejected"] < 1 and time.monotonic() < deadline:
         time.sleep(0.01)
